@@ -1,0 +1,545 @@
+"""``experiments.toml`` -> frozen, validated objects.
+
+The file is parsed and validated once; unknown keys, wrong types, unknown preset names and
+out-of-range values raise :class:`~capctl.errors.ConfigError` naming the file, the key and,
+where it can be found, the line. Nothing downstream reads the TOML again.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from capctl.errors import ConfigError
+from capctl.sim.perturbations import (
+    AXES,
+    GyroBias,
+    GyroDrift,
+    GyroNoise,
+    Misalignment,
+    Perturbation,
+    TorqueFailure,
+)
+from capctl.sim.rewards import RewardWeights
+
+__all__ = [
+    "PerturbationSpec",
+    "EnvSpec",
+    "AlgoSpec",
+    "ProfileSpec",
+    "ExperimentSpec",
+    "Matrix",
+    "load_matrix",
+    "default_matrix_path",
+    "PERTURBATION_KINDS",
+]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------- perturbations
+@dataclass(frozen=True)
+class PerturbationSpec:
+    """A named perturbation preset: its ``kind`` and parameters (TOML units)."""
+
+    name: str
+    kind: str
+    params: tuple[tuple[str, Any], ...] = ()
+
+    def build(self, agent_dt: float) -> Perturbation:
+        """The runtime perturbation object (a fresh one: they hold per-episode state)."""
+        p = dict(self.params)
+        if self.kind == "gyro_noise":
+            return GyroNoise(sigma_deg_s=p["sigma_deg_s"], name=self.name)
+        if self.kind == "gyro_bias":
+            return GyroBias(sigma_deg_s=p["sigma_deg_s"], name=self.name)
+        if self.kind == "gyro_drift":
+            return GyroDrift(sigma=p["sigma_deg_s_sqrt_s"], dt=agent_dt, name=self.name)
+        if self.kind == "torque_failure":
+            axes = tuple(AXES[a] for a in p["axes"])
+            return TorqueFailure(axes=axes, gamma=p.get("gamma", 0.0), mode=p["mode"], name=self.name)
+        if self.kind == "misalignment":
+            return Misalignment(euler_321_deg=tuple(p["euler_321_deg"]), name=self.name)
+        raise ConfigError(f"unknown perturbation kind {self.kind!r}")  # unreachable after validation
+
+
+def _nonneg(v: float) -> bool:
+    return v >= 0
+
+
+# kind -> {param: (type, required, check, description)}
+PERTURBATION_KINDS: dict[str, dict[str, tuple[type | tuple[type, ...], bool, Any, str]]] = {
+    "gyro_noise": {"sigma_deg_s": ((int, float), True, _nonneg, "a number >= 0")},
+    "gyro_bias": {"sigma_deg_s": ((int, float), True, _nonneg, "a number >= 0")},
+    "gyro_drift": {"sigma_deg_s_sqrt_s": ((int, float), True, _nonneg, "a number >= 0")},
+    "torque_failure": {
+        "axes": (str, True, lambda s: bool(s) and set(s) <= set("xyz") and len(set(s)) == len(s),
+                 'axis letters such as "x", "yz" or "xyz"'),
+        "mode": (str, True, lambda s: s in ("scaled", "dead"), '"scaled" or "dead"'),
+        "gamma": ((int, float), False, lambda g: 0 <= g <= 1, "a number in [0, 1]"),
+    },
+    "misalignment": {
+        "euler_321_deg": (list, True,
+                          lambda v: len(v) == 3 and all(isinstance(a, (int, float)) for a in v),
+                          "three numbers [phi, theta, psi] in degrees"),
+    },
+}
+
+
+# --------------------------------------------------------------------------- env
+@dataclass(frozen=True)
+class EnvSpec:
+    """Everything the environment needs, resolved (paths absolute, presets expanded)."""
+
+    model_path: Path = REPO_ROOT / "models" / "capstone.xml"
+    frame_skip: int = 10
+    max_torque_nm: float = 0.1
+    antenna_axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    target_direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    max_rate_deg_s: float = 10.0
+    max_episode_steps: int = 1000
+    initial_rate_max_deg_s: float = 0.5
+    reward_name: str = "refined"
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    perturbations: tuple[PerturbationSpec, ...] = ()
+    eval_seed: int = 20250701
+    eval_states: int = 6
+    eval_horizon_s: float = 2500.0
+
+    def __post_init__(self) -> None:
+        for name in ("antenna_axis", "target_direction"):
+            v = getattr(self, name)
+            if len(v) != 3 or not all(math.isfinite(float(a)) for a in v):
+                raise ConfigError(f"{name} must be three finite numbers, got {v!r}")
+            if math.sqrt(sum(float(a) ** 2 for a in v)) < 1e-9:
+                raise ConfigError(f"{name} must not be the zero vector")
+        for name in ("frame_skip", "max_episode_steps", "eval_states"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("max_torque_nm", "max_rate_deg_s", "eval_horizon_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.initial_rate_max_deg_s < 0:
+            raise ConfigError("initial_rate_max_deg_s must be >= 0")
+
+    def with_overrides(self, **kw: Any) -> EnvSpec:
+        """A copy with some fields replaced (unknown names rejected)."""
+        known = {f.name for f in fields(self)}
+        bad = sorted(set(kw) - known)
+        if bad:
+            raise ConfigError(f"unknown environment option(s): {', '.join(bad)}; known: {', '.join(sorted(known))}")
+        for key in ("antenna_axis", "target_direction"):
+            if key in kw:
+                kw[key] = tuple(float(a) for a in kw[key])
+        return replace(self, **kw)
+
+
+# --------------------------------------------------------------------------- algorithms
+@dataclass(frozen=True)
+class AlgoSpec:
+    """An RL algorithm preset (SB3 hyperparameters, paper Appendix A for SAC)."""
+
+    name: str
+    kind: str  # "sac" | "ddpg" | "ppo"
+    learning_rate_start: float
+    learning_rate_end: float
+    batch_size: int
+    buffer_size: int = 1_000_000
+    learning_starts: int = 1000
+    train_freq: int = 1
+    gradient_steps: int = 1
+    gamma: float = 0.99
+    tau: float = 0.005
+    net_arch: tuple[int, ...] = (256, 256)
+    action_noise_sigma: float = 0.1  # DDPG exploration (Gaussian, fraction of the action range)
+    n_steps: int = 2048  # PPO rollout length
+    n_epochs: int = 10  # PPO epochs
+
+
+# --------------------------------------------------------------------------- profiles
+@dataclass(frozen=True)
+class ProfileSpec:
+    """Budget scaling without editing the matrix.
+
+    ``timesteps`` replaces every experiment's budget; else ``timesteps_scale`` multiplies it.
+    ``eval_horizon_s`` / ``max_episode_steps`` override the experiment's where set.
+    """
+
+    name: str
+    description: str = ""
+    timesteps: int | None = None
+    timesteps_scale: float = 1.0
+    eval_horizon_s: float | None = None
+    max_episode_steps: int | None = None
+    learning_starts: int | None = None
+    checkpoint_every: int = 100_000
+
+    def budget(self, paper_timesteps: int) -> int:
+        if self.timesteps is not None:
+            return self.timesteps
+        return max(1, int(round(paper_timesteps * self.timesteps_scale)))
+
+
+# --------------------------------------------------------------------------- experiments
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """One row of the paper's Table 1 (or a variant of it, ``key = "11:1e-2"``)."""
+
+    id: int
+    variant: str
+    description: str
+    perturbations: tuple[str, ...]
+    timesteps: int
+    eval_horizon_s: float
+    is_default_variant: bool = True
+
+    @property
+    def key(self) -> str:
+        return str(self.id) if self.is_default_variant else f"{self.id}:{self.variant}"
+
+    @property
+    def label(self) -> str:
+        return f"exp{self.id:02d}" + ("" if self.is_default_variant else f"-{self.variant}")
+
+
+@dataclass(frozen=True)
+class Matrix:
+    """The parsed ``experiments.toml``."""
+
+    path: Path
+    env: EnvSpec
+    rewards: Mapping[str, RewardWeights]
+    perturbations: Mapping[str, PerturbationSpec]
+    algorithms: Mapping[str, AlgoSpec]
+    profiles: Mapping[str, ProfileSpec]
+    experiments: tuple[ExperimentSpec, ...]
+
+    def experiment(self, key: str | int) -> ExperimentSpec:
+        """Look up ``"2"``, ``2`` or ``"11:1e-3"``; a clear error for anything else."""
+        text = str(key).strip()
+        for e in self.experiments:
+            if text == e.key or (e.is_default_variant and text == f"{e.id}:{e.variant}"):
+                return e
+        ids = sorted({e.key for e in self.experiments}, key=_natural)
+        raise ConfigError(f"experiment {text} is not in {self.path.name}; known: {', '.join(ids)}")
+
+    def profile(self, name: str) -> ProfileSpec:
+        if name not in self.profiles:
+            raise ConfigError(f"profile {name!r} is not in {self.path.name}; known: {', '.join(self.profiles)}")
+        return self.profiles[name]
+
+    def algorithm(self, name: str) -> AlgoSpec:
+        if name not in self.algorithms:
+            raise ConfigError(f"algorithm {name!r} is not in {self.path.name}; known: {', '.join(self.algorithms)}")
+        return self.algorithms[name]
+
+    def env_spec(self, key: str | int, *, reward: str | None = None, profile: str | None = None,
+                 eval_horizon_s: float | None = None) -> EnvSpec:
+        """The resolved environment for an experiment (and optionally a reward / profile)."""
+        exp = self.experiment(key)
+        rname = reward or self.env.reward_name
+        if rname not in self.rewards:
+            raise ConfigError(f"reward {rname!r} is not in {self.path.name}; known: {', '.join(self.rewards)}")
+        spec = replace(
+            self.env,
+            reward_name=rname,
+            reward=self.rewards[rname],
+            perturbations=tuple(self.perturbations[p] for p in exp.perturbations),
+            eval_horizon_s=exp.eval_horizon_s,
+        )
+        if profile is not None:
+            prof = self.profile(profile)
+            if prof.eval_horizon_s is not None:
+                spec = replace(spec, eval_horizon_s=prof.eval_horizon_s)
+            if prof.max_episode_steps is not None:
+                spec = replace(spec, max_episode_steps=prof.max_episode_steps)
+        if eval_horizon_s is not None:
+            spec = replace(spec, eval_horizon_s=float(eval_horizon_s))
+        return spec
+
+
+def _natural(s: str) -> tuple:
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s))
+
+
+# --------------------------------------------------------------------------- parsing
+def default_matrix_path() -> Path:
+    """``$CAPCTL_EXPERIMENTS``, else ``./experiments.toml``, else the repository's own."""
+    env = os.environ.get("CAPCTL_EXPERIMENTS")
+    if env:
+        return Path(env)
+    cwd = Path.cwd() / "experiments.toml"
+    if cwd.exists():
+        return cwd
+    return REPO_ROOT / "experiments.toml"
+
+
+class _Reader:
+    """Type-checked access to a TOML table, with error messages that name file, key and line."""
+
+    def __init__(self, path: Path, text: str) -> None:
+        self.path = path
+        self.lines = text.splitlines()
+
+    def line_of(self, keypath: str) -> int | None:
+        """Best-effort line number of a dotted key (``experiment[3].timesteps``)."""
+        parts = keypath.split(".")
+        start = 0
+        header = None
+        # find the table header: the longest prefix that appears as [a.b] or [[a]]
+        m = re.match(r"(\w+)\[(\d+)\]", parts[0])
+        if m:
+            name, idx = m.group(1), int(m.group(2))
+            count = -1
+            for i, line in enumerate(self.lines):
+                if line.strip() == f"[[{name}]]":
+                    count += 1
+                    if count == idx:
+                        start, header = i, name
+                        break
+            rest = parts[1:]
+        else:
+            for k in range(len(parts), 0, -1):
+                h = "[" + ".".join(parts[:k]) + "]"
+                for i, line in enumerate(self.lines):
+                    if line.strip().startswith(h):
+                        start, header = i, h
+                        break
+                if header:
+                    rest = parts[k:]
+                    break
+            else:
+                rest = parts
+        if not rest:
+            return start + 1 if header else None
+        key = rest[-1]
+        for i in range(start + (1 if header else 0), len(self.lines)):
+            s = self.lines[i].strip()
+            if header and i > start and s.startswith("["):
+                break
+            if re.match(rf"{re.escape(key)}\s*=", s):
+                return i + 1
+        return start + 1 if header else None
+
+    def fail(self, keypath: str, msg: str) -> ConfigError:
+        line = self.line_of(keypath) if keypath else None
+        where = f"{self.path}" + (f":{line}" if line else "")
+        return ConfigError(f"{where}: {keypath + ': ' if keypath else ''}{msg}")
+
+    def table(self, obj: Any, keypath: str) -> dict:
+        if not isinstance(obj, dict):
+            raise self.fail(keypath, f"expected a table, got {type(obj).__name__}")
+        return obj
+
+    def unknown(self, obj: dict, allowed: set[str], keypath: str) -> None:
+        bad = sorted(set(obj) - allowed)
+        if bad:
+            sub = f"{keypath}.{bad[0]}" if keypath else bad[0]
+            raise self.fail(sub, f"unknown key {bad[0]!r}; allowed: {', '.join(sorted(allowed))}")
+
+    def get(self, obj: dict, key: str, typ: Any, keypath: str, default: Any = ..., check=None,
+            expect: str = "") -> Any:
+        kp = f"{keypath}.{key}" if keypath else key
+        if key not in obj:
+            if default is ...:
+                raise self.fail(keypath or key, f"missing required key {key!r}")
+            return default
+        v = obj[key]
+        ok = isinstance(v, typ) and not (isinstance(v, bool) and typ in (int, float, (int, float)))
+        if typ is float and isinstance(v, int) and not isinstance(v, bool):
+            v, ok = float(v), True
+        if not ok:
+            raise self.fail(kp, f"expected {expect or _tname(typ)}, got {v!r}")
+        if check is not None and not check(v):
+            raise self.fail(kp, f"expected {expect}, got {v!r}")
+        return v
+
+    def vec3(self, obj: dict, key: str, keypath: str, default: Any = ...) -> tuple[float, float, float]:
+        v = self.get(obj, key, list, keypath, default=default,
+                     check=lambda x: len(x) == 3 and all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in x),
+                     expect="three numbers")
+        t = tuple(float(a) for a in v)
+        if math.sqrt(sum(a * a for a in t)) < 1e-9:
+            raise self.fail(f"{keypath}.{key}", "must not be the zero vector")
+        return t  # type: ignore[return-value]
+
+
+def _tname(t: Any) -> str:
+    if isinstance(t, tuple):
+        return " or ".join(x.__name__ for x in t)
+    return {"int": "an integer", "float": "a number", "str": "a string", "list": "a list",
+            "bool": "true or false", "dict": "a table"}.get(t.__name__, t.__name__)
+
+
+_POS = lambda v: v > 0  # noqa: E731
+_NONNEG = lambda v: v >= 0  # noqa: E731
+
+
+def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
+    """Parse and validate ``experiments.toml`` (default: :func:`default_matrix_path`)."""
+    p = Path(path) if path is not None else default_matrix_path()
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"experiments file not found: {p}") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read {p}: {exc.strerror}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    r = _Reader(p, text)
+    r.unknown(raw, {"schema", "env", "rewards", "perturbations", "algorithms", "profiles", "experiment"}, "")
+    schema = r.get(raw, "schema", int, "")
+    if schema != 1:
+        raise r.fail("schema", f"unsupported schema {schema}; this capctl reads schema 1")
+
+    # rewards
+    rewards: dict[str, RewardWeights] = {}
+    rtab = r.table(r.get(raw, "rewards", dict, ""), "rewards")
+    rfields = {f.name for f in fields(RewardWeights)}
+    for name, tab in rtab.items():
+        kp = f"rewards.{name}"
+        tab = r.table(tab, kp)
+        r.unknown(tab, rfields, kp)
+        kw = {k: r.get(tab, k, float, kp, check=_NONNEG, expect="a number >= 0") for k in rfields if k in tab}
+        rewards[name] = RewardWeights(**kw)
+    if not rewards:
+        raise r.fail("rewards", "at least one reward preset is required")
+
+    # perturbations
+    perts: dict[str, PerturbationSpec] = {}
+    for name, tab in r.table(r.get(raw, "perturbations", dict, "", default={}), "perturbations").items():
+        kp = f"perturbations.{name}"
+        tab = r.table(tab, kp)
+        kind = r.get(tab, "kind", str, kp)
+        if kind not in PERTURBATION_KINDS:
+            raise r.fail(f"{kp}.kind", f"unknown perturbation kind {kind!r}; known: {', '.join(PERTURBATION_KINDS)}")
+        schema_k = PERTURBATION_KINDS[kind]
+        r.unknown(tab, {"kind", "description", *schema_k}, kp)
+        params = []
+        for key, (typ, required, check, expect) in schema_k.items():
+            v = r.get(tab, key, typ, kp, default=... if required else None, check=check, expect=expect)
+            if v is not None:
+                params.append((key, tuple(v) if isinstance(v, list) else (float(v) if typ == (int, float) else v)))
+        perts[name] = PerturbationSpec(name=name, kind=kind, params=tuple(params))
+
+    # env defaults
+    etab = r.table(r.get(raw, "env", dict, ""), "env")
+    envkeys = {"model", "frame_skip", "max_torque_nm", "antenna_axis", "target_direction", "max_rate_deg_s",
+               "max_episode_steps", "initial_rate_max_deg_s", "reward", "eval_seed", "eval_states"}
+    r.unknown(etab, envkeys, "env")
+    model = r.get(etab, "model", str, "env")
+    model_path = (p.parent / model).resolve()
+    if not model_path.exists():
+        raise r.fail("env.model", f"model file not found: {model_path}")
+    reward_name = r.get(etab, "reward", str, "env")
+    if reward_name not in rewards:
+        raise r.fail("env.reward", f"unknown reward preset {reward_name!r}; known: {', '.join(rewards)}")
+    env = EnvSpec(
+        model_path=model_path,
+        frame_skip=r.get(etab, "frame_skip", int, "env", check=_POS, expect="an integer > 0"),
+        max_torque_nm=r.get(etab, "max_torque_nm", float, "env", check=_POS, expect="a number > 0"),
+        antenna_axis=r.vec3(etab, "antenna_axis", "env"),
+        target_direction=r.vec3(etab, "target_direction", "env"),
+        max_rate_deg_s=r.get(etab, "max_rate_deg_s", float, "env", check=_POS, expect="a number > 0"),
+        max_episode_steps=r.get(etab, "max_episode_steps", int, "env", check=_POS, expect="an integer > 0"),
+        initial_rate_max_deg_s=r.get(etab, "initial_rate_max_deg_s", float, "env", check=_NONNEG,
+                                     expect="a number >= 0"),
+        reward_name=reward_name,
+        reward=rewards[reward_name],
+        eval_seed=r.get(etab, "eval_seed", int, "env", check=_NONNEG, expect="an integer >= 0"),
+        eval_states=r.get(etab, "eval_states", int, "env", check=_POS, expect="an integer > 0"),
+    )
+
+    # algorithms
+    algos: dict[str, AlgoSpec] = {}
+    afields = {f.name: f for f in fields(AlgoSpec) if f.name != "name"}
+    for name, tab in r.table(r.get(raw, "algorithms", dict, "", default={}), "algorithms").items():
+        kp = f"algorithms.{name}"
+        tab = r.table(tab, kp)
+        r.unknown(tab, set(afields), kp)
+        kw: dict[str, Any] = {}
+        for key, f in afields.items():
+            if key not in tab:
+                continue
+            if key == "kind":
+                kw[key] = r.get(tab, key, str, kp, check=lambda s: s in ("sac", "ddpg", "ppo"),
+                                expect='"sac", "ddpg" or "ppo"')
+            elif key == "net_arch":
+                kw[key] = tuple(r.get(tab, key, list, kp, check=lambda v: bool(v) and all(
+                    isinstance(a, int) and a > 0 for a in v), expect="a list of positive integers"))
+            elif f.type in ("int",):
+                kw[key] = r.get(tab, key, int, kp, check=_POS if key != "learning_starts" else _NONNEG,
+                                expect="a positive integer")
+            else:
+                kw[key] = r.get(tab, key, float, kp, check=_NONNEG, expect="a number >= 0")
+        for req in ("kind", "learning_rate_start", "learning_rate_end", "batch_size"):
+            if req not in kw:
+                raise r.fail(kp, f"missing required key {req!r}")
+        algos[name] = AlgoSpec(name=name, **kw)
+
+    # profiles
+    profiles: dict[str, ProfileSpec] = {}
+    pfields = {f.name for f in fields(ProfileSpec)} - {"name"}
+    for name, tab in r.table(r.get(raw, "profiles", dict, "", default={}), "profiles").items():
+        kp = f"profiles.{name}"
+        tab = r.table(tab, kp)
+        r.unknown(tab, pfields, kp)
+        kw = {}
+        if "description" in tab:
+            kw["description"] = r.get(tab, "description", str, kp)
+        for key in ("timesteps", "max_episode_steps", "learning_starts", "checkpoint_every"):
+            if key in tab:
+                kw[key] = r.get(tab, key, int, kp, check=_POS if key != "learning_starts" else _NONNEG,
+                                expect="a positive integer")
+        for key in ("timesteps_scale", "eval_horizon_s"):
+            if key in tab:
+                kw[key] = r.get(tab, key, float, kp, check=_POS, expect="a number > 0")
+        profiles[name] = ProfileSpec(name=name, **kw)
+
+    # experiments
+    exps: list[ExperimentSpec] = []
+    seen: set[str] = set()
+    elist = r.get(raw, "experiment", list, "")
+    for i, tab in enumerate(elist):
+        kp = f"experiment[{i}]"
+        tab = r.table(tab, kp)
+        r.unknown(tab, {"id", "description", "perturbations", "timesteps", "eval_horizon_s", "variants",
+                        "default_variant"}, kp)
+        eid = r.get(tab, "id", int, kp, check=_POS, expect="an integer > 0")
+        desc = r.get(tab, "description", str, kp)
+        base_perts = _pert_list(r, tab, "perturbations", kp, perts)
+        steps = r.get(tab, "timesteps", int, kp, check=_POS, expect="an integer > 0")
+        horizon = r.get(tab, "eval_horizon_s", float, kp, check=_POS, expect="a number > 0")
+        variants = r.table(r.get(tab, "variants", dict, kp, default={}), f"{kp}.variants")
+        default_variant = r.get(tab, "default_variant", str, kp, default="")
+        if variants and default_variant not in variants:
+            raise r.fail(f"{kp}.default_variant", f"must name one of the variants: {', '.join(variants)}")
+        entries = [(default_variant or "default", base_perts, True)] if not variants else [
+            (vn, tuple(base_perts) + _pert_list(r, {"v": vv}, "v", f"{kp}.variants.{vn}", perts),
+             vn == default_variant) for vn, vv in variants.items()]
+        for vname, plist, is_default in entries:
+            e = ExperimentSpec(id=eid, variant=vname, description=desc, perturbations=tuple(plist),
+                               timesteps=steps, eval_horizon_s=horizon, is_default_variant=is_default)
+            if e.key in seen:
+                raise r.fail(f"{kp}.id", f"duplicate experiment {e.key}")
+            seen.add(e.key)
+            exps.append(e)
+    return Matrix(path=p.resolve(), env=env, rewards=rewards, perturbations=perts, algorithms=algos,
+                  profiles=profiles, experiments=tuple(exps))
+
+
+def _pert_list(r: _Reader, tab: dict, key: str, kp: str, perts: Mapping[str, PerturbationSpec]) -> tuple[str, ...]:
+    v = r.get(tab, key, list, kp, check=lambda x: all(isinstance(a, str) for a in x), expect="a list of preset names")
+    for name in v:
+        if name not in perts:
+            raise r.fail(f"{kp}.{key}" if key != "v" else kp,
+                         f"unknown perturbation preset {name!r}; known: {', '.join(perts)}")
+    return tuple(v)

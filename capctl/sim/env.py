@@ -1,0 +1,130 @@
+"""``capctl/CapstoneAttitude-v0``: the CAPSTONE antenna-pointing task as a gymnasium env.
+
+An MJCF file (``models/capstone.xml``) plus this small env, after gymnasium's MuJoCo envs:
+
+* action: ``[-1, 1]^3``, scaled to +-0.1 N m body-frame torques, held for 10 physics steps
+  (agent step 0.1 s);
+* observation: what the satellite's sensors report (:data:`~capctl.sim.task.OBS_LAYOUT`), never
+  the truth;
+* reward: the paper's Eq. (reward) from the true state; every term is in ``info`` as
+  ``reward_<term>`` and they sum to the reward exactly;
+* termination when the true body rate exceeds 10 deg/s; truncation at ``max_episode_steps``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+from capctl.config import EnvSpec, load_matrix
+from capctl.errors import ConfigError
+from capctl.sim.task import OBS_DIM, AttitudeTask, StepResult, sample_initial_state
+
+__all__ = ["CapstoneAttitudeEnv", "make_env_spec"]
+
+DEFAULT_CAMERA = {"distance": 3.0, "elevation": -25.0, "azimuth": 135.0, "lookat": np.zeros(3)}
+
+
+def make_env_spec(experiment: int | str = 1, *, experiments_file: str | None = None,
+                  reward: str | None = None, perturbations: list[str] | None = None,
+                  **overrides: Any) -> EnvSpec:
+    """An :class:`EnvSpec` for an experiment of ``experiments.toml``, with keyword overrides.
+
+    ``perturbations`` replaces the experiment's presets by other preset names.
+    """
+    matrix = load_matrix(experiments_file)
+    spec = matrix.env_spec(experiment, reward=reward)
+    if perturbations is not None:
+        unknown = [p for p in perturbations if p not in matrix.perturbations]
+        if unknown:
+            raise ConfigError(f"unknown perturbation preset(s) {', '.join(map(repr, unknown))}; "
+                              f"known: {', '.join(matrix.perturbations)}")
+        overrides["perturbations"] = tuple(matrix.perturbations[p] for p in perturbations)
+    return spec.with_overrides(**overrides) if overrides else spec
+
+
+class CapstoneAttitudeEnv(MujocoEnv):
+    """CAPSTONE attitude control under unknown perturbations (see module docstring)."""
+
+    metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 10}
+
+    def __init__(self, experiment: int | str = 1, *, spec: EnvSpec | None = None,
+                 experiments_file: str | None = None, reward: str | None = None,
+                 perturbations: list[str] | None = None, render_mode: str | None = None,
+                 width: int = 480, height: int = 480, **overrides: Any) -> None:
+        if spec is None:
+            spec = make_env_spec(experiment, experiments_file=experiments_file, reward=reward,
+                                 perturbations=perturbations, **overrides)
+        elif overrides:
+            spec = spec.with_overrides(**overrides)
+        self.spec_ = spec
+        timestep = mujoco.MjModel.from_xml_path(str(spec.model_path)).opt.timestep
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (timestep * spec.frame_skip)))}
+        obs_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        super().__init__(str(spec.model_path), spec.frame_skip, observation_space=obs_space,
+                         render_mode=render_mode, width=width, height=height,
+                         default_camera_config=DEFAULT_CAMERA)
+        self.model.actuator_ctrlrange[:] = [-spec.max_torque_nm, spec.max_torque_nm]
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.task = AttitudeTask(spec, self.model, [self.data])
+        self._rngs = [self.np_random]
+        self._steps = 0
+
+    # gymnasium's MujocoEnv sets the action space from the actuators' ctrlrange; ours is [-1, 1].
+    def _set_action_space(self):
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        return self.action_space
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset; ``options={"initial_state": (quat_wxyz, rate_rad_s)}`` sets the state exactly."""
+        super(MujocoEnv, self).reset(seed=seed)  # seeds self.np_random (gymnasium.Env.reset)
+        self._rngs = [self.np_random]
+        options = options or {}
+        unknown = set(options) - {"initial_state"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s): {', '.join(sorted(unknown))}")
+        if "initial_state" in options:
+            q, w = (np.asarray(x, dtype=float) for x in options["initial_state"])
+        else:
+            q, w = sample_initial_state(self.np_random, math.radians(self.spec_.initial_rate_max_deg_s))
+        obs = self.task.reset(q[None], w[None], self._rngs)
+        self._steps = 0
+        q_t, w_t = self.task.true_state()
+        info = self._info(q_t[0], w_t[0], np.zeros(3), np.zeros(3), self.task.pointing_error(q_t)[0])
+        if self.render_mode == "human":
+            self.render()
+        return obs[0], info
+
+    def reset_model(self) -> np.ndarray:  # required by MujocoEnv; reset() above does the work
+        q, w = sample_initial_state(self.np_random, math.radians(self.spec_.initial_rate_max_deg_s))
+        return self.task.reset(q[None], w[None], self._rngs)[0]
+
+    def step(self, action):
+        r: StepResult = self.task.step(action, self._rngs)
+        self._steps += 1
+        info = self._info(r.quat[0], r.rate[0], r.torque_commanded[0], r.torque_applied[0], r.alpha[0])
+        for name, v in r.terms.items():
+            info[f"reward_{name}"] = float(v[0])
+        if self.render_mode == "human":
+            self.render()
+        truncated = self._steps >= self.spec_.max_episode_steps
+        return r.obs[0], float(r.reward[0]), bool(r.terminated[0]), truncated, info
+
+    def _info(self, q, w, m_cmd, m_app, alpha) -> dict[str, Any]:
+        q_meas, w_meas = self.task.last_measured
+        return {
+            "time_s": self._steps * self.task.dt,
+            "attitude_true": q.copy(),
+            "rate_true": w.copy(),
+            "attitude_perceived": q_meas[0].copy(),
+            "rate_measured": w_meas[0].copy(),
+            "torque_commanded": np.asarray(m_cmd, float).copy(),
+            "torque_applied": np.asarray(m_app, float).copy(),
+            "pointing_error_deg": float(np.degrees(alpha)),
+            "perturbation": {k: v[0].copy() for k, v in self.task.drawn.items()},
+        }

@@ -1,0 +1,162 @@
+"""The loop around the physics, for a batch of N satellites.
+
+:class:`AttitudeTask` is shared by the gymnasium env (N = 1) and the batched evaluator (N = 6):
+it applies the actuator perturbations to the commanded torque, steps MuJoCo, reads the true
+state, forms what the satellite's own sensors report, and computes the true pointing error,
+termination and reward terms. Named quantities come out; raw MuJoCo arrays stay in here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from capctl.config import EnvSpec
+from capctl.sim.perturbations import PerturbationStack
+from capctl.sim.quaternion import FixedVectorRotation, canonical, random_quaternion
+from capctl.sim.rewards import TERMS, PointingReward
+
+__all__ = ["AttitudeTask", "StepResult", "OBS_DIM", "OBS_LAYOUT", "load_model", "sample_initial_state",
+           "evaluation_initial_states", "evaluation_seeds"]
+
+OBS_DIM = 10
+#: The observation vector, in order (all from the perceived / measured state).
+OBS_LAYOUT = (
+    ("q_perceived", 4, "perceived attitude quaternion (w, x, y, z), w >= 0"),
+    ("rate_measured", 3, "measured body rate / max_rate (10 deg/s), body frame"),
+    ("target_body", 3, "unit target direction in the perceived body frame"),
+)
+
+
+def load_model(spec: EnvSpec) -> mujoco.MjModel:
+    """The MJCF model, with the actuator limit set from the spec."""
+    model = mujoco.MjModel.from_xml_path(str(spec.model_path))
+    model.actuator_ctrlrange[:] = [-spec.max_torque_nm, spec.max_torque_nm]
+    return model
+
+
+def sample_initial_state(rng: np.random.Generator, rate_max_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Attitude uniform on SO(3); body rate uniform per axis in [-rate_max, rate_max]."""
+    q = random_quaternion(rng)
+    w = rng.uniform(-rate_max_rad_s, rate_max_rad_s, size=3)
+    return q, w
+
+
+def evaluation_initial_states(spec: EnvSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed evaluation initial states (``eval_states`` of them, from ``eval_seed``).
+
+    They depend only on the seed, the count and the initial-rate range, so every experiment and
+    controller is evaluated from the same six states.
+    """
+    rng = np.random.default_rng(spec.eval_seed)
+    qs, ws = zip(*(sample_initial_state(rng, math.radians(spec.initial_rate_max_deg_s))
+                   for _ in range(spec.eval_states)))
+    return np.stack(qs), np.stack(ws)
+
+
+def evaluation_seeds(spec: EnvSpec) -> list[int]:
+    """The seed of each evaluation episode's perturbation RNG (state i: ``eval_seed + 1 + i``)."""
+    return [spec.eval_seed + 1 + i for i in range(spec.eval_states)]
+
+
+@dataclass
+class StepResult:
+    """One agent step of a batch: arrays with a leading axis of N."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    terms: dict[str, np.ndarray]
+    alpha: np.ndarray  # true pointing error, rad
+    quat: np.ndarray  # true attitude (w, x, y, z)
+    rate: np.ndarray  # true body rate, rad/s
+    torque_commanded: np.ndarray
+    torque_applied: np.ndarray
+
+
+class AttitudeTask:
+    """Perturbed sensing, actuation, reward and termination around N MuJoCo states."""
+
+    def __init__(self, spec: EnvSpec, model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) -> None:
+        self.spec = spec
+        self.model = model
+        self.datas = list(datas)
+        self.n = len(self.datas)
+        self.perturbations = PerturbationStack(
+            [p.build(agent_dt=model.opt.timestep * spec.frame_skip) for p in spec.perturbations]
+        )
+        self.reward_fn = PointingReward(spec.reward, spec.max_torque_nm)
+        self.antenna = np.asarray(spec.antenna_axis, float) / np.linalg.norm(spec.antenna_axis)
+        self.target = np.asarray(spec.target_direction, float) / np.linalg.norm(spec.target_direction)
+        self.max_rate = math.radians(spec.max_rate_deg_s)
+        self.dt = model.opt.timestep * spec.frame_skip
+        self._target_in_body = FixedVectorRotation(self.target, inverse=True)
+        ax = self.antenna
+        self._antenna_skew_t = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]]).T
+        self._alpha_prev = np.zeros(self.n)
+        self.drawn: dict[str, np.ndarray] = {}
+
+    # -- state access -------------------------------------------------------------------------
+    def true_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """True attitude (N, 4) and body rate (N, 3, rad/s)."""
+        q = np.array([d.qpos[3:7] for d in self.datas])
+        w = np.array([d.qvel[3:6] for d in self.datas])
+        return q, w
+
+    def set_state(self, quats: np.ndarray, rates: np.ndarray) -> None:
+        for d, q, w in zip(self.datas, quats, rates):
+            mujoco.mj_resetData(self.model, d)
+            d.qpos[3:7] = q / np.linalg.norm(q)
+            d.qvel[3:6] = w
+            mujoco.mj_forward(self.model, d)
+
+    def pointing_error(self, quats: np.ndarray) -> np.ndarray:
+        """True angle (rad) between the body antenna axis and the inertial target."""
+        t_b = self._target_in_body(quats)  # angle(R a, t) = angle(a, R^T t)
+        s = t_b @ self._antenna_skew_t  # a x t_b
+        return np.arctan2(np.sqrt((s * s).sum(axis=-1)), t_b @ self.antenna)
+
+    def observe(self, quats: np.ndarray, rates: np.ndarray, rngs) -> np.ndarray:
+        """The observation vector from the perceived state (see :data:`OBS_LAYOUT`)."""
+        q_meas = canonical(self.perturbations.measure_attitude(quats))
+        w_meas = self.perturbations.measure_rate(rates, rngs)
+        tgt_b = self._target_in_body(q_meas)
+        self._last_measured = (q_meas, w_meas)
+        return np.concatenate((q_meas, w_meas / self.max_rate, tgt_b), axis=-1).astype(np.float32)
+
+    @property
+    def last_measured(self) -> tuple[np.ndarray, np.ndarray]:
+        """The perceived attitude and measured rate behind the last observation."""
+        return self._last_measured
+
+    # -- episode --------------------------------------------------------------------------------
+    def reset(self, quats: np.ndarray, rates: np.ndarray, rngs) -> np.ndarray:
+        """Set the initial states, draw the episode's perturbation constants, observe."""
+        self.set_state(quats, rates)
+        self.drawn = self.perturbations.reset(rngs)
+        q, w = self.true_state()
+        self._alpha_prev = self.pointing_error(q)
+        return self.observe(q, w, rngs)
+
+    def step(self, actions: np.ndarray, rngs) -> StepResult:
+        """Hold the (perturbed) torque for ``frame_skip`` physics steps; observe and score."""
+        a = np.clip(np.asarray(actions, dtype=float).reshape(self.n, 3), -1.0, 1.0)
+        m_cmd = a * self.spec.max_torque_nm
+        m_app = self.perturbations.actuate(m_cmd, rngs)
+        for d, m in zip(self.datas, m_app):
+            d.ctrl[:] = m
+            mujoco.mj_step(self.model, d, nstep=self.spec.frame_skip)
+        q, w = self.true_state()
+        alpha = self.pointing_error(q)
+        terminated = (w * w).sum(axis=-1) > self.max_rate**2
+        terms = self.reward_fn.terms(alpha, self._alpha_prev, m_cmd, terminated)
+        reward = PointingReward.total(terms)
+        self._alpha_prev = alpha
+        obs = self.observe(q, w, rngs)
+        return StepResult(obs, reward, terminated, terms, alpha, q, w, m_cmd, m_app)
+
+
