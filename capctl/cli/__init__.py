@@ -1,0 +1,11 @@
+"""The ``capctl`` command line: a thin layer over the library.
+
+Each command parses options and calls the library; a :class:`~capctl.errors.CapctlError` becomes
+one line on stderr with exit code 2 (bad input) or 1 (failure), never a traceback.
+"""
+
+from __future__ import annotations
+
+from capctl.cli.app import app, main
+
+__all__ = ["app", "main"]
