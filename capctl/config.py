@@ -12,7 +12,7 @@ import os
 import re
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,8 @@ __all__ = [
     "Matrix",
     "load_matrix",
     "default_matrix_path",
+    "env_spec_to_dict",
+    "env_spec_from_dict",
     "PERTURBATION_KINDS",
 ]
 
@@ -178,6 +180,7 @@ class ProfileSpec:
     eval_horizon_s: float | None = None
     max_episode_steps: int | None = None
     learning_starts: int | None = None
+    buffer_size: int | None = None
     checkpoint_every: int = 100_000
 
     def budget(self, paper_timesteps: int) -> int:
@@ -262,6 +265,40 @@ class Matrix:
         if eval_horizon_s is not None:
             spec = replace(spec, eval_horizon_s=float(eval_horizon_s))
         return spec
+
+
+def env_spec_to_dict(spec: EnvSpec) -> dict[str, Any]:
+    """A JSON-able record of a resolved env (the model as file name + sha256, not a local path)."""
+    import hashlib
+
+    d = asdict(spec)
+    d["model_path"] = {"file": spec.model_path.name,
+                       "sha256": hashlib.sha256(spec.model_path.read_bytes()).hexdigest()}
+    d["antenna_axis"] = list(spec.antenna_axis)
+    d["target_direction"] = list(spec.target_direction)
+    d["perturbations"] = [{"name": p.name, "kind": p.kind, "params": {k: (list(v) if isinstance(v, tuple) else v)
+                                                                       for k, v in p.params}}
+                          for p in spec.perturbations]
+    return d
+
+
+def env_spec_from_dict(d: Mapping[str, Any], model_dir: Path | None = None) -> EnvSpec:
+    """Rebuild the :class:`EnvSpec` a run recorded (the model file must still match its sha256)."""
+    import hashlib
+
+    d = dict(d)
+    mp = d.pop("model_path")
+    path = (model_dir or REPO_ROOT / "models") / mp["file"]
+    if not path.exists() or hashlib.sha256(path.read_bytes()).hexdigest() != mp["sha256"]:
+        raise ConfigError(f"the model file {path} is missing or differs from the one this run used "
+                          f"(sha256 {mp['sha256'][:12]}...)")
+    perts = tuple(PerturbationSpec(name=p["name"], kind=p["kind"],
+                                   params=tuple((k, tuple(v) if isinstance(v, list) else v)
+                                                for k, v in p["params"].items()))
+                  for p in d.pop("perturbations"))
+    reward = RewardWeights(**d.pop("reward"))
+    return EnvSpec(model_path=path, perturbations=perts, reward=reward,
+                   antenna_axis=tuple(d.pop("antenna_axis")), target_direction=tuple(d.pop("target_direction")), **d)
 
 
 def _natural(s: str) -> tuple:
@@ -495,7 +532,7 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
         kw = {}
         if "description" in tab:
             kw["description"] = r.get(tab, "description", str, kp)
-        for key in ("timesteps", "max_episode_steps", "learning_starts", "checkpoint_every"):
+        for key in ("timesteps", "max_episode_steps", "learning_starts", "buffer_size", "checkpoint_every"):
             if key in tab:
                 kw[key] = r.get(tab, key, int, kp, check=_POS if key != "learning_starts" else _NONNEG,
                                 expect="a positive integer")

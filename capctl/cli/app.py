@@ -28,6 +28,7 @@ class State:
 
     experiments: Path | None = None
     results: Path = Path("results")
+    db: str | None = None
 
 
 state = State()
@@ -38,10 +39,14 @@ def _root(
     experiments: Annotated[Path | None, typer.Option("--experiments", "-f", envvar="CAPCTL_EXPERIMENTS",
                                                      help="experiments.toml to use (default ./experiments.toml)")] = None,
     results: Annotated[Path, typer.Option("--results", envvar="CAPCTL_RESULTS",
-                                          help="directory for artifacts and figures")] = Path("results"),
+                                          help="directory for the database, artifacts and figures")] = Path("results"),
+    db: Annotated[str | None, typer.Option("--db", envvar="CAPCTL_DB",
+                                           help="SQLAlchemy URL of the results database "
+                                                "(default sqlite:///<results>/capctl.db)")] = None,
 ) -> None:
     state.experiments = experiments
     state.results = results
+    state.db = db
 
 
 def matrix():
@@ -51,6 +56,42 @@ def matrix():
     return load_matrix(state.experiments)
 
 
+def store():
+    """The results database for this invocation (created on first use)."""
+    from capctl.store.db import Store, default_db_url
+
+    return Store(state.db or default_db_url(state.results), results_dir=state.results)
+
+
+def progress_bar(label: str):
+    """A rich progress bar with steps/s and ETA; returns (context manager, update(done, total))."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TaskProgressColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    class _Rate(TextColumn):
+        def render(self, task):
+            from rich.text import Text
+
+            speed = task.finished_speed or task.speed
+            return Text(f"{speed:,.0f} steps/s" if speed else "", style="cyan")
+
+    bar = Progress(TextColumn(f"[bold]{label}[/]"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
+                   _Rate(""), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=err_console)
+    task = bar.add_task(label, total=None)
+
+    def update(done: int, total: int) -> None:
+        bar.update(task, completed=done, total=total)
+
+    return bar, update
+
+
 def fail(exc: CapctlError) -> None:
     err_console.print(f"[bold red]Error:[/] {exc}", highlight=False)
     raise typer.Exit(code=exc.exit_code)
@@ -58,6 +99,8 @@ def fail(exc: CapctlError) -> None:
 
 from capctl.cli import evaluate as _evaluate  # noqa: E402,F401  (registers commands)
 from capctl.cli import experiments as _experiments  # noqa: E402,F401
+from capctl.cli import runs as _runs  # noqa: E402,F401
+from capctl.cli import train as _train  # noqa: E402,F401
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""``capctl evaluate``: metrics from the six initial states over T, a table and a figure."""
+"""``capctl evaluate``: metrics from the six initial states over T, stored, tabled and plotted."""
 
 from __future__ import annotations
 
@@ -6,10 +6,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from capctl.cli.app import app, console, fail, matrix, state
+from capctl.cli.app import app, console, fail, matrix, progress_bar, state, store
 from capctl.errors import CapctlError, UserError
 
 CONTROLLERS = ("pd",)
@@ -17,59 +16,73 @@ CONTROLLERS = ("pd",)
 
 @app.command("evaluate")
 def evaluate_cmd(
-    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id (e.g. 1, or 11:1e-3)")] = "1",
-    controller: Annotated[str, typer.Option("--controller", "-c", help="baseline controller: pd")] = "pd",
+    exp: Annotated[str | None, typer.Option("--exp", "-e", help="experiment id (e.g. 1, or 11:1e-3)")] = None,
+    controller: Annotated[str | None, typer.Option("--controller", "-c", help="baseline controller: pd")] = None,
+    run: Annotated[int | None, typer.Option("--run", "-r", help="id of a finished expert or learner run")] = None,
     horizon: Annotated[float | None, typer.Option("--horizon", help="override T (s)")] = None,
     profile: Annotated[str | None, typer.Option("--profile", "-p", help="profile (may shorten T)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="evaluate again even if stored")] = False,
     plot: Annotated[bool, typer.Option("--plot/--no-plot", help="write the alpha(t) figure")] = True,
 ) -> None:
-    """Evaluate a controller from the six fixed initial states over the experiment's T."""
+    """Evaluate a trained policy (deterministic) or a baseline controller from the six initial states."""
     try:
-        if controller not in CONTROLLERS:
+        if run is None and controller is None:
+            controller = "pd"
+        if controller is not None and controller not in CONTROLLERS:
             raise UserError(f"unknown controller {controller!r}; known: {', '.join(CONTROLLERS)}")
+        if run is not None and controller is not None:
+            raise UserError("give either --run or --controller, not both")
+        if run is None and exp is None:
+            exp = "1"
         if horizon is not None and horizon <= 0:
             raise UserError("--horizon must be > 0")
         m = matrix()
-        spec = m.env_spec(exp, profile=profile, eval_horizon_s=horizon)
-        e = m.experiment(exp)
-        from capctl.evaluation.runner import evaluate_controller
+        st = store()
+        from capctl import pipeline
 
-        with Progress(TextColumn("[bold]evaluating[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TextColumn("steps"), TimeRemainingColumn(), console=console, transient=True) as bar:
-            task = bar.add_task(f"exp {e.key} / {controller}", total=None)
+        bar, update = progress_bar("evaluating")
+        with bar:
+            out = pipeline.evaluate(st, m, exp=exp, controller=controller, run_id=run, profile=profile,
+                                    horizon_s=horizon, force=force, progress=update)
+        from capctl.store import repo
 
-            def progress(k: int, n: int) -> None:
-                bar.update(task, completed=k, total=n)
-
-            res = evaluate_controller(spec, controller, progress=progress)
+        ev = repo.get_run(st, out.run_id)
     except CapctlError as exc:
         fail(exc)
-    _print_result(res, f"Experiment {e.key} ({e.description}), controller {controller}, T = {spec.eval_horizon_s:g} s")
-    if plot:
+    title = (f"Experiment {ev.experiment.key} ({ev.experiment.description}), "
+             f"{'run ' + str(run) if run else controller}, T = {ev.config['horizon_s']:g} s")
+    print_rows(out.per_state, title)
+    if out.reused:
+        console.print(f"[dim]stored evaluation run {out.run_id} (identical config); --force to evaluate again[/]")
+    else:
+        console.print(f"evaluation run {out.run_id}: {out.result.n_steps:,} agent steps in {out.result.wall_s:.1f} s")
+    if plot and out.trace_path is not None:
+        import numpy as np
+
         from capctl.report.figures import plot_trace
 
-        stem = Path(state.results) / "figures" / f"{e.label}_{controller}_trace"
-        paths = plot_trace(res.time_s, res.alpha_deg, stem,
-                           title=f"Experiment {e.key}: {e.description} ({controller})")
+        with np.load(out.trace_path) as z:
+            t, a = z["time_s"], z["alpha_deg"]
+        label = f"run{run}" if run else controller
+        stem = Path(state.results) / "figures" / f"exp{ev.experiment.number:02d}_{label}_trace"
+        paths = plot_trace(t, a, stem, title=f"Experiment {ev.experiment.key}: {ev.experiment.description} ({label})")
         console.print(f"figure: {paths[0]}  ({paths[1].suffix[1:]} beside it)")
 
 
-def _print_result(res, title: str) -> None:
+def print_rows(rows, title: str) -> None:
+    import numpy as np
+
     t = Table(title=title)
-    t.add_column("initial state", justify="right")
-    t.add_column("alpha(0) deg", justify="right")
-    t.add_column("RMS deg", justify="right")
-    t.add_column("duty cycle", justify="right")
-    t.add_column("max deg", justify="right")
-    t.add_column("min deg", justify="right")
-    t.add_column("rate > limit at", justify="right")
-    for i, row in enumerate(res.per_state):
-        exceeded = res.rate_limit_exceeded_s[i]
-        t.add_row(str(i + 1), f"{res.alpha_deg[i, 0]:.1f}", f"{row['rms_deg']:.4f}", f"{row['duty_cycle']:.4f}",
-                  f"{row['max_deg']:.4f}", f"{row['min_deg']:.4f}", "-" if exceeded is None else f"{exceeded:.1f} s")
-    mean = res.mean
+    for col in ("initial state", "alpha(0) deg", "RMS deg", "duty cycle", "max deg", "min deg", "rate > limit at"):
+        t.add_column(col, justify="right")
+    for r in rows:
+        ex = r["rate_limit_exceeded_s"]
+        t.add_row(str(r["state_index"] + 1), f"{r['initial_error_deg']:.1f}", f"{r['rms_deg']:.4f}",
+                  f"{r['duty_cycle']:.4f}", f"{r['max_deg']:.4f}", f"{r['min_deg']:.4f}",
+                  "-" if ex is None else f"{ex:.1f} s")
     t.add_section()
-    t.add_row("mean", f"{res.alpha_deg[:, 0].mean():.1f}", f"{mean['rms_deg']:.4f}", f"{mean['duty_cycle']:.4f}",
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in ("initial_error_deg", "rms_deg", "duty_cycle",
+                                                                "max_deg", "min_deg")}
+    t.add_row("mean", f"{mean['initial_error_deg']:.1f}", f"{mean['rms_deg']:.4f}", f"{mean['duty_cycle']:.4f}",
               f"{mean['max_deg']:.4f}", f"{mean['min_deg']:.4f}", "", style="bold")
     console.print(t)
-    console.print(f"{res.n_steps:,} agent steps in {res.wall_s:.1f} s")

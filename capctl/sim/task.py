@@ -18,7 +18,7 @@ import numpy as np
 from capctl.config import EnvSpec
 from capctl.sim.perturbations import PerturbationStack
 from capctl.sim.quaternion import FixedVectorRotation, canonical, random_quaternion
-from capctl.sim.rewards import TERMS, PointingReward
+from capctl.sim.rewards import PointingReward
 
 __all__ = ["AttitudeTask", "StepResult", "OBS_DIM", "OBS_LAYOUT", "load_model", "sample_initial_state",
            "evaluation_initial_states", "evaluation_seeds"]

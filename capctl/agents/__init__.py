@@ -1,0 +1,1 @@
+"""SB3 / imitation agents. Hyperparameters become library keyword arguments here and only here."""

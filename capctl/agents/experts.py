@@ -1,0 +1,135 @@
+"""SAC (and, for the ablation, DDPG) experts with stable-baselines3 2.2.1.
+
+The paper's Appendix A: learning rate 1e-3 decaying linearly to 1e-4, batch 64, buffer 1e6,
+learning starts 1000, train frequency 1, one gradient step, MLP policy. This module knows SB3;
+it does not know the results database: progress, checkpoints and curves leave through the
+plain callables of :class:`TrainHooks`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import DDPG, PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.noise import NormalActionNoise
+
+from capctl.config import AlgoSpec, EnvSpec
+from capctl.sim.env import CapstoneAttitudeEnv
+
+__all__ = ["ALGORITHMS", "linear_schedule", "make_env", "build_model", "load_model", "TrainHooks", "train"]
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ddpg": DDPG, "ppo": PPO}
+LOSS_KEYS = ("train/actor_loss", "train/critic_loss", "train/ent_coef", "train/ent_coef_loss", "train/loss",
+             "train/policy_gradient_loss", "train/value_loss")
+
+
+def linear_schedule(start: float, end: float) -> Callable[[float], float]:
+    """SB3 schedule: ``start`` at progress_remaining = 1, ``end`` at 0 (paper: 1e-3 -> 1e-4)."""
+
+    def schedule(progress_remaining: float) -> float:
+        return end + (start - end) * progress_remaining
+
+    return schedule
+
+
+def make_env(spec: EnvSpec) -> Monitor:
+    """The training env: the task plus SB3's Monitor (episode reward and length in ``info``)."""
+    return Monitor(CapstoneAttitudeEnv(spec=spec))
+
+
+def _algo_kwargs(algo: AlgoSpec, *, buffer_size: int | None, learning_starts: int | None) -> dict[str, Any]:
+    kw: dict[str, Any] = {
+        "learning_rate": linear_schedule(algo.learning_rate_start, algo.learning_rate_end),
+        "batch_size": algo.batch_size,
+        "gamma": algo.gamma,
+        "policy_kwargs": {"net_arch": list(algo.net_arch)},
+    }
+    if algo.kind in ("sac", "ddpg"):
+        kw.update(buffer_size=buffer_size or algo.buffer_size,
+                  learning_starts=algo.learning_starts if learning_starts is None else learning_starts,
+                  train_freq=algo.train_freq, gradient_steps=algo.gradient_steps, tau=algo.tau)
+    else:
+        kw.update(n_steps=algo.n_steps, n_epochs=algo.n_epochs)
+    return kw
+
+
+def build_model(algo: AlgoSpec, env, seed: int, *, buffer_size: int | None = None,
+                learning_starts: int | None = None) -> BaseAlgorithm:
+    """A fresh SB3 model for the preset (one torch thread, CPU)."""
+    torch.set_num_threads(1)
+    kw = _algo_kwargs(algo, buffer_size=buffer_size, learning_starts=learning_starts)
+    if algo.kind == "ddpg":
+        kw["action_noise"] = NormalActionNoise(np.zeros(3), algo.action_noise_sigma * np.ones(3))
+    return ALGORITHMS[algo.kind]("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kw)
+
+
+def load_model(algo: AlgoSpec, path: Path, env=None) -> BaseAlgorithm:
+    """Load an SB3 zip (the caller has verified it against the database's sha256)."""
+    torch.set_num_threads(1)
+    sched = linear_schedule(algo.learning_rate_start, algo.learning_rate_end)
+    return ALGORITHMS[algo.kind].load(path, env=env, device="cpu",
+                                      custom_objects={"learning_rate": sched, "lr_schedule": sched})
+
+
+@dataclass
+class TrainHooks:
+    """Where training reports to. Every field is optional; all are cheap to call."""
+
+    on_progress: Callable[[int], None] | None = None  # every ~0.2 s: timesteps done
+    on_episode: Callable[[int, dict[str, float]], None] | None = None  # step, {metric: value}
+    on_checkpoint: Callable[[BaseAlgorithm, int], None] | None = None  # every checkpoint_every steps
+    on_heartbeat: Callable[[int], None] | None = None  # every heartbeat_s seconds
+    checkpoint_every: int = 0
+    heartbeat_s: float = 10.0
+    extra: dict = field(default_factory=dict)
+
+
+class _HooksCallback(BaseCallback):
+    def __init__(self, hooks: TrainHooks) -> None:
+        super().__init__()
+        self.h = hooks
+        self._t_progress = 0.0
+        self._t_beat = time.monotonic()
+
+    def _on_step(self) -> bool:
+        h = self.h
+        n = self.num_timesteps
+        if h.on_episode is not None:
+            for info in self.locals.get("infos", ()):
+                ep = info.get("episode")
+                if ep is not None:
+                    vals = {"train/episode_reward": float(ep["r"]), "train/episode_length": float(ep["l"])}
+                    logged = self.model.logger.name_to_value
+                    for k in LOSS_KEYS:
+                        if k in logged:
+                            vals[k] = float(logged[k])
+                    h.on_episode(n, vals)
+        if h.on_checkpoint is not None and h.checkpoint_every and n % h.checkpoint_every == 0:
+            h.on_checkpoint(self.model, n)
+        if h.on_progress is not None or h.on_heartbeat is not None:
+            now = time.monotonic()
+            if h.on_progress is not None and now - self._t_progress > 0.2:
+                self._t_progress = now
+                h.on_progress(n)
+            if h.on_heartbeat is not None and now - self._t_beat > h.heartbeat_s:
+                self._t_beat = now
+                h.on_heartbeat(n)
+        return True
+
+
+def train(model: BaseAlgorithm, total_timesteps: int, hooks: TrainHooks | None = None) -> BaseAlgorithm:
+    """Train up to ``total_timesteps`` in all (a resumed model continues its own count)."""
+    remaining = total_timesteps - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=_HooksCallback(hooks or TrainHooks()),
+                    reset_num_timesteps=model.num_timesteps == 0, log_interval=10**9, progress_bar=False)
+    return model

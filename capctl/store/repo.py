@@ -1,0 +1,236 @@
+"""Repository functions: the only SQL in capctl. Callers pass plain values and get rows back."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+from collections.abc import Iterable, Sequence
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import delete, func, select, update
+
+from capctl.errors import CapctlError, UserError
+from capctl.store.db import Store, utcnow
+from capctl.store.models import Artifact, EvalResult, Experiment, Metric, Run
+
+__all__ = [
+    "config_hash", "sha256_file", "ensure_experiment", "create_run", "finish_run", "end_run", "heartbeat",
+    "add_artifact", "verified_artifact_path", "add_metrics", "add_eval_results", "find_run", "get_run",
+    "list_runs", "mark_stale_runs", "latest_artifact", "metrics_of", "STALE_AFTER_S",
+]
+
+STALE_AFTER_S = 120.0
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of a resolved config."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def ensure_experiment(store: Store, key: str, number: int, variant: str, description: str,
+                      perturbations: Sequence[str]) -> int:
+    with store.session() as s:
+        row = s.scalar(select(Experiment).where(Experiment.key == key))
+        if row is None:
+            row = Experiment(key=key, number=number, variant=variant, description=description,
+                             perturbations=list(perturbations))
+            s.add(row)
+            s.flush()
+        else:
+            row.description, row.perturbations = description, list(perturbations)
+        return row.id
+
+
+def create_run(store: Store, *, name: str, kind: str, experiment_id: int, config: dict[str, Any],
+               versions: dict[str, str], git_commit: str | None, seed: int | None = None,
+               algo: str | None = None, reward: str | None = None, profile: str | None = None,
+               total_timesteps: int | None = None, parent_run_id: int | None = None) -> int:
+    now = utcnow()
+    with store.session() as s:
+        run = Run(name=name, kind=kind, experiment_id=experiment_id, parent_run_id=parent_run_id, status="running",
+                  algo=algo, reward=reward, profile=profile, seed=seed, total_timesteps=total_timesteps,
+                  timesteps_done=0, config=config, config_hash=config_hash(config), versions=versions,
+                  git_commit=git_commit, host=socket.gethostname(), pid=os.getpid(), started_at=now,
+                  heartbeat_at=now)
+        s.add(run)
+        s.flush()
+        return run.id
+
+
+def reopen_run(store: Store, run_id: int) -> None:
+    """Mark an interrupted run running again (``--resume``): same id, same curve."""
+    with store.session() as s:
+        s.execute(update(Run).where(Run.id == run_id).values(status="running", ended_at=None, error=None,
+                                                            heartbeat_at=utcnow(), pid=os.getpid(),
+                                                            host=socket.gethostname()))
+
+
+def heartbeat(store: Store, run_id: int, timesteps_done: int | None = None) -> None:
+    values: dict[str, Any] = {"heartbeat_at": utcnow()}
+    if timesteps_done is not None:
+        values["timesteps_done"] = timesteps_done
+    with store.session() as s:
+        s.execute(update(Run).where(Run.id == run_id).values(**values))
+
+
+def end_run(store: Store, run_id: int, status: str, error: str | None = None,
+            timesteps_done: int | None = None) -> None:
+    values: dict[str, Any] = {"status": status, "ended_at": utcnow(), "error": error, "heartbeat_at": utcnow()}
+    if timesteps_done is not None:
+        values["timesteps_done"] = timesteps_done
+    with store.session() as s:
+        s.execute(update(Run).where(Run.id == run_id).values(**values))
+
+
+def finish_run(store: Store, run_id: int, timesteps_done: int | None = None) -> None:
+    end_run(store, run_id, "finished", timesteps_done=timesteps_done)
+
+
+def add_artifact(store: Store, run_id: int, kind: str, path: str | os.PathLike[str], step: int | None = None,
+                 meta: dict | None = None) -> int:
+    """Record a file under the results directory (path stored relative to it) with its sha256."""
+    p = Path(path).resolve()
+    root = store.results_dir.resolve()
+    try:
+        rel = p.relative_to(root).as_posix()
+    except ValueError:
+        raise CapctlError(f"artifact {p} is not under the results directory {root}") from None
+    with store.session() as s:
+        old = s.scalar(select(Artifact).where(Artifact.run_id == run_id, Artifact.path == rel))
+        if old is not None:
+            s.delete(old)
+            s.flush()
+        a = Artifact(run_id=run_id, kind=kind, path=rel, sha256=sha256_file(p), size=p.stat().st_size, step=step,
+                     created_at=utcnow(), meta=meta)
+        s.add(a)
+        s.flush()
+        return a.id
+
+
+def remove_artifact(store: Store, artifact_id: int) -> None:
+    with store.session() as s:
+        s.execute(delete(Artifact).where(Artifact.id == artifact_id))
+
+
+def latest_artifact(store: Store, run_id: int, kind: str) -> Artifact | None:
+    with store.session() as s:
+        return s.scalar(select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)
+                        .order_by(Artifact.step.desc().nulls_last(), Artifact.id.desc()).limit(1))
+
+
+def artifacts_of(store: Store, run_id: int, kind: str | None = None) -> list[Artifact]:
+    with store.session() as s:
+        q = select(Artifact).where(Artifact.run_id == run_id)
+        if kind is not None:
+            q = q.where(Artifact.kind == kind)
+        return list(s.scalars(q.order_by(Artifact.step.desc().nulls_last(), Artifact.id.desc())))
+
+
+def verified_artifact_path(store: Store, artifact: Artifact) -> Path:
+    """The artifact's file, only if it still has the sha256 the database recorded.
+
+    SB3 zips and replay-buffer pickles can carry pickled code: capctl never loads a file the
+    database did not record, nor one that changed since.
+    """
+    p = store.results_dir / artifact.path
+    if not p.exists():
+        raise CapctlError(f"artifact {artifact.id} ({artifact.path}) is missing from {store.results_dir}")
+    digest = sha256_file(p)
+    if digest != artifact.sha256:
+        raise CapctlError(f"artifact {artifact.id} ({artifact.path}) changed since it was recorded "
+                          f"(sha256 {digest[:12]}... != {artifact.sha256[:12]}...): refusing to load it")
+    return p
+
+
+def add_metrics(store: Store, run_id: int, rows: Iterable[tuple[int, str, float]]) -> None:
+    rows = list(rows)
+    if not rows:
+        return
+    with store.session() as s:
+        s.execute(Metric.__table__.insert(), [{"run_id": run_id, "step": int(st), "name": n, "value": float(v)}
+                                              for st, n, v in rows])
+
+
+def metrics_of(store: Store, run_id: int, name: str | None = None) -> list[tuple[int, str, float]]:
+    with store.session() as s:
+        q = select(Metric.step, Metric.name, Metric.value).where(Metric.run_id == run_id)
+        if name is not None:
+            q = q.where(Metric.name == name)
+        return [tuple(r) for r in s.execute(q.order_by(Metric.name, Metric.step, Metric.id))]
+
+
+def metric_summary(store: Store, run_id: int) -> list[tuple[str, int, float]]:
+    """(name, count, last value) per metric name."""
+    with store.session() as s:
+        names = s.execute(select(Metric.name, func.count()).where(Metric.run_id == run_id).group_by(Metric.name))
+        out = []
+        for name, count in names:
+            last = s.scalar(select(Metric.value).where(Metric.run_id == run_id, Metric.name == name)
+                            .order_by(Metric.step.desc(), Metric.id.desc()).limit(1))
+            out.append((name, int(count), float(last)))
+        return out
+
+
+def add_eval_results(store: Store, run_id: int, rows: Sequence[dict[str, Any]]) -> None:
+    with store.session() as s:
+        for r in rows:
+            s.add(EvalResult(run_id=run_id, **r))
+
+
+def find_run(store: Store, config_hash_: str, kind: str, statuses: Sequence[str]) -> Run | None:
+    """The newest run of this kind and config in one of the given statuses."""
+    with store.session() as s:
+        return s.scalar(select(Run).where(Run.config_hash == config_hash_, Run.kind == kind,
+                                          Run.status.in_(list(statuses))).order_by(Run.id.desc()).limit(1))
+
+
+def get_run(store: Store, run_id: int) -> Run:
+    with store.session() as s:
+        run = s.get(Run, run_id)
+        if run is None:
+            raise UserError(f"run {run_id} is not in {store.url}")
+        # load what the caller will read once the session is closed
+        _ = run.experiment, list(run.artifacts), list(run.evaluations)
+        return run
+
+
+def list_runs(store: Store, kind: str | None = None, experiment_key: str | None = None) -> list[Run]:
+    with store.session() as s:
+        q = select(Run).join(Experiment)
+        if kind:
+            q = q.where(Run.kind == kind)
+        if experiment_key:
+            q = q.where(Experiment.key == experiment_key)
+        runs = list(s.scalars(q.order_by(Run.id)))
+        for r in runs:
+            _ = r.experiment
+        return runs
+
+
+def mark_stale_runs(store: Store, stale_after_s: float = STALE_AFTER_S) -> list[int]:
+    """Runs marked running whose heartbeat stopped (killed with -9, machine lost): mark them stale."""
+    cutoff = utcnow() - timedelta(seconds=stale_after_s)
+    with store.session() as s:
+        ids = list(s.scalars(select(Run.id).where(Run.status == "running", Run.heartbeat_at < cutoff)))
+        if ids:
+            s.execute(update(Run).where(Run.id.in_(ids)).values(
+                status="stale", error=f"no heartbeat for more than {stale_after_s:g} s (process died?)"))
+        return ids
+
+
+def delete_metrics_after(store: Store, run_id: int, step: int) -> None:
+    """Drop curve points past a checkpoint, so a resumed run's curve continues without duplicates."""
+    with store.session() as s:
+        s.execute(delete(Metric).where(Metric.run_id == run_id, Metric.step > step))
