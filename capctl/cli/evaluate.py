@@ -37,6 +37,10 @@ def evaluate_cmd(
         if horizon is not None and horizon <= 0:
             raise UserError("--horizon must be > 0")
         m = matrix()
+        if exp is not None:
+            m.experiment(exp)  # validate before anything is written
+        if profile is not None:
+            m.profile(profile)
         st = store()
         from capctl import pipeline
 

@@ -27,8 +27,10 @@ def expert_cmd(
     """Train one expert on an experiment of experiments.toml."""
     try:
         m = matrix()
-        st = store()
         from capctl import pipeline
+
+        pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps)  # validate before writing
+        st = store()
 
         bar, update = progress_bar(f"training exp {exp} / {algo}")
         with bar:

@@ -98,6 +98,7 @@ class AttitudeTask:
         ax = self.antenna
         self._antenna_skew_t = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]]).T
         self._alpha_prev = np.zeros(self.n)
+        self._cache: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
         self.drawn: dict[str, np.ndarray] = {}
 
     # -- state access -------------------------------------------------------------------------
@@ -117,14 +118,19 @@ class AttitudeTask:
     def pointing_error(self, quats: np.ndarray) -> np.ndarray:
         """True angle (rad) between the body antenna axis and the inertial target."""
         t_b = self._target_in_body(quats)  # angle(R a, t) = angle(a, R^T t)
+        self._cache = (quats, t_b)
         s = t_b @ self._antenna_skew_t  # a x t_b
         return np.arctan2(np.sqrt((s * s).sum(axis=-1)), t_b @ self.antenna)
 
     def observe(self, quats: np.ndarray, rates: np.ndarray, rngs) -> np.ndarray:
         """The observation vector from the perceived state (see :data:`OBS_LAYOUT`)."""
-        q_meas = canonical(self.perturbations.measure_attitude(quats))
+        q_att = self.perturbations.measure_attitude(quats)
         w_meas = self.perturbations.measure_rate(rates, rngs)
-        tgt_b = self._target_in_body(q_meas)
+        cached_q, cached_t = self._cache
+        # R(q)^T t is quadratic in q, so the sign of q does not matter; reuse the true-frame
+        # value when the attitude sensor is unperturbed (the same array came back)
+        tgt_b = cached_t if q_att is cached_q else self._target_in_body(q_att)
+        q_meas = canonical(q_att)
         self._last_measured = (q_meas, w_meas)
         return np.concatenate((q_meas, w_meas / self.max_rate, tgt_b), axis=-1).astype(np.float32)
 

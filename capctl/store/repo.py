@@ -219,15 +219,35 @@ def list_runs(store: Store, kind: str | None = None, experiment_key: str | None 
         return runs
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
 def mark_stale_runs(store: Store, stale_after_s: float = STALE_AFTER_S) -> list[int]:
-    """Runs marked running whose heartbeat stopped (killed with -9, machine lost): mark them stale."""
+    """Runs marked running that are not: mark them stale.
+
+    A run is stale when its heartbeat is older than ``stale_after_s`` (killed with -9, machine
+    lost), or at once when it ran on this host and its process no longer exists.
+    """
     cutoff = utcnow() - timedelta(seconds=stale_after_s)
+    host = socket.gethostname()
     with store.session() as s:
-        ids = list(s.scalars(select(Run.id).where(Run.status == "running", Run.heartbeat_at < cutoff)))
-        if ids:
-            s.execute(update(Run).where(Run.id.in_(ids)).values(
-                status="stale", error=f"no heartbeat for more than {stale_after_s:g} s (process died?)"))
-        return ids
+        running = list(s.execute(select(Run.id, Run.heartbeat_at, Run.host, Run.pid).where(Run.status == "running")))
+        stale = {}
+        for rid, beat, rhost, pid in running:
+            if beat is None or beat < cutoff:
+                stale[rid] = f"no heartbeat for more than {stale_after_s:g} s (process died?)"
+            elif rhost == host and pid is not None and pid != os.getpid() and not _pid_alive(pid):
+                stale[rid] = f"process {pid} on {host} is gone (killed?)"
+        for rid, why in stale.items():
+            s.execute(update(Run).where(Run.id == rid, Run.status == "running").values(status="stale", error=why))
+        return sorted(stale)
 
 
 def delete_metrics_after(store: Store, run_id: int, step: int) -> None:

@@ -1,0 +1,108 @@
+"""experiments.toml: the whole matrix parses, and bad files fail with one clear message."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from capctl.cli import app
+from capctl.config import load_matrix
+from capctl.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+TOML = ROOT / "experiments.toml"
+
+
+def test_matrix_has_the_papers_table_1():
+    m = load_matrix(TOML)
+    ids = sorted({e.id for e in m.experiments})
+    assert ids == list(range(1, 15))
+    # experiment 11 has the three drift levels as variants; the default one is "11"
+    keys = {e.key for e in m.experiments}
+    assert {"11", "11:1e-2", "11:1e-3"} <= keys
+    assert m.experiment("11:1e-4").key == "11"
+    sig = {e.variant: dict(m.env_spec(e.key).perturbations[0].params)["sigma_deg_s_sqrt_s"]
+           for e in m.experiments if e.id == 11}
+    assert sig == {"1e-2": 0.01, "1e-3": 0.001, "1e-4": 0.0001}
+    # the paper's budgets: 2M (exp 1, gyro), 4M (failures), 1M (exp 8); 45M in all
+    budget = {e.key: e.timesteps for e in m.experiments if e.is_default_variant}
+    assert budget["1"] == 2_000_000 and budget["8"] == 1_000_000 and budget["2"] == 4_000_000
+    assert sum(budget.values()) == 45_000_000
+    assert {e.eval_horizon_s for e in m.experiments} == {2500.0, 5000.0}
+
+
+def test_sac_preset_is_appendix_a():
+    a = load_matrix(TOML).algorithm("sac")
+    assert (a.learning_rate_start, a.learning_rate_end, a.batch_size, a.buffer_size, a.learning_starts,
+            a.train_freq, a.gradient_steps) == (1e-3, 1e-4, 64, 1_000_000, 1000, 1, 1)
+
+
+def test_profiles_scale_budgets():
+    m = load_matrix(TOML)
+    e = m.experiment(2)
+    assert m.profile("paper").budget(e.timesteps) == 4_000_000
+    assert m.profile("smoke").budget(e.timesteps) < 10_000
+    assert m.env_spec(2, profile="smoke").eval_horizon_s < e.eval_horizon_s
+
+
+def _broken(tmp_path: Path, old: str, new: str) -> Path:
+    text = TOML.read_text()
+    assert old in text, old
+    p = tmp_path / "experiments.toml"
+    p.write_text(text.replace(old, new, 1))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+    return p
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "pattern"),
+    [
+        ("frame_skip = 10", "frame_skip = 10\nframe_skp = 3", r"unknown key 'frame_skp'"),
+        ("frame_skip = 10", 'frame_skip = "ten"', r"env\.frame_skip: expected an integer"),
+        ('perturbations = ["x_fail"]', 'perturbations = ["x_fial"]', r"unknown perturbation preset 'x_fial'"),
+        ("sigma_deg_s = 0.1", "sigma_deg_s = -0.1", r"sigma_deg_s: expected a number >= 0"),
+        ("antenna_axis = [0.0, 1.0, 0.0]", "antenna_axis = [0.0, 0.0, 0.0]", r"zero vector"),
+        ('kind = "gyro_noise"', 'kind = "gyro_nois"', r"unknown perturbation kind 'gyro_nois'"),
+        ("schema = 1", "schema = [", r"invalid TOML"),
+    ],
+)
+def test_bad_file_one_clear_error(tmp_path, old, new, pattern):
+    p = _broken(tmp_path, old, new)
+    with pytest.raises(ConfigError, match=pattern) as info:
+        load_matrix(p)
+    assert str(p) in str(info.value)
+
+
+def test_error_names_the_line(tmp_path):
+    p = _broken(tmp_path, "frame_skip = 10", 'frame_skip = "ten"')
+    line = next(i for i, s in enumerate(p.read_text().splitlines(), 1) if s.startswith("frame_skip"))
+    with pytest.raises(ConfigError, match=rf"experiments\.toml:{line}:"):
+        load_matrix(p)
+
+
+def test_cli_bad_config_exit_2_and_nothing_written(tmp_path):
+    p = _broken(tmp_path, "frame_skip = 10", "frame_skip = 10\nbogus = 1")
+    results = tmp_path / "results"
+    r = CliRunner().invoke(app, ["--experiments", str(p), "--results", str(results),
+                                 "train", "expert", "--exp", "1", "--profile", "smoke"])
+    assert r.exit_code == 2, r.output
+    assert "Error:" in r.output and "bogus" in r.output
+    assert "Traceback" not in r.output
+    assert not results.exists()
+
+
+def test_cli_unknown_experiment_exit_2(tmp_path):
+    r = CliRunner().invoke(app, ["--results", str(tmp_path / "r"), "evaluate", "--exp", "99"])
+    assert r.exit_code == 2
+    assert re.search(r"experiment 99 is not in experiments\.toml", r.output)
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_experiments_table():
+    r = CliRunner().invoke(app, ["experiments"])
+    assert r.exit_code == 0, r.output
+    assert "x_fail" in r.output and "11:1e-2" in r.output

@@ -1,0 +1,147 @@
+"""End to end with the smoke profile: train, checkpoint, kill, resume, evaluate; rows in SQLite."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from capctl.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(tmp_path, *args):
+    r = CliRunner().invoke(app, ["--results", str(tmp_path / "results"), *args])
+    return r
+
+
+def _db(tmp_path):
+    con = sqlite3.connect(tmp_path / "results" / "capctl.db")
+    con.row_factory = sqlite3.Row
+    return con
+
+
+def _wait_for(pred, timeout=120.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def _checkpoints(tmp_path):
+    p = tmp_path / "results" / "capctl.db"
+    if not p.exists():
+        return 0
+    try:
+        con = sqlite3.connect(p, timeout=1)
+        n = con.execute("select count(*) from artifacts where kind='checkpoint'").fetchone()[0]
+        con.close()
+        return n
+    except sqlite3.OperationalError:
+        return 0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_train_kill_resume_evaluate(tmp_path, sig):
+    env = {**os.environ, "CAPCTL_RESULTS": str(tmp_path / "results"), "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "capctl", "train", "expert", "--exp", "1", "--profile", "smoke",
+           "--timesteps", "1200", "--seed", "3"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert _wait_for(lambda: _checkpoints(tmp_path) >= 1), "no checkpoint was recorded"
+        proc.send_signal(sig)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    con = _db(tmp_path)
+    run = con.execute("select * from runs").fetchone()
+    expected = "running" if sig == signal.SIGKILL else "interrupted"
+    assert run["status"] == expected
+    steps_before = [r[0] for r in con.execute(
+        "select step from metrics where run_id=? and name='train/episode_reward' order by step", (run["id"],))]
+    con.close()
+
+    # the list command notices that a killed run is not running any more
+    r = _cli(tmp_path, "runs")
+    assert r.exit_code == 0, r.output
+    if sig == signal.SIGKILL:
+        assert "stale" in r.output
+
+    r = _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "1200",
+             "--seed", "3", "--resume")
+    assert r.exit_code == 0, r.output
+    assert f"run {run['id']} finished" in r.output
+    con = _db(tmp_path)
+    rows = con.execute("select id, status, timesteps_done from runs where kind='expert'").fetchall()
+    assert [tuple(x) for x in rows] == [(run["id"], "finished", 1200)]  # same run id, no second run
+    steps = [r[0] for r in con.execute(
+        "select step from metrics where run_id=? and name='train/episode_reward' order by id", (run["id"],))]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)  # unbroken: monotone, no duplicates
+    assert steps[-1] <= 1200 and len(steps) >= 1
+    ckpt = con.execute("select max(step) from artifacts where run_id=? and kind='checkpoint'",
+                       (run["id"],)).fetchone()[0]
+    assert ckpt == 1200
+    assert set(steps_before) & set(steps) <= set(range(0, ckpt + 1))
+    kinds = {r[0] for r in con.execute("select kind from artifacts where run_id=?", (run["id"],))}
+    assert {"checkpoint", "replay_buffer", "model"} <= kinds
+    con.close()
+
+    # an identical finished config is not trained again
+    r = _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "1200", "--seed", "3")
+    assert r.exit_code == 0 and "already trained" in r.output
+
+    r = _cli(tmp_path, "evaluate", "--run", str(run["id"]), "--profile", "smoke")
+    assert r.exit_code == 0, r.output
+    con = _db(tmp_path)
+    ev = con.execute("select * from runs where kind='evaluation'").fetchone()
+    assert ev["parent_run_id"] == run["id"] and ev["status"] == "finished"
+    res = con.execute("select * from eval_results where run_id=? order by state_index", (ev["id"],)).fetchall()
+    assert [r["state_index"] for r in res] == list(range(6))
+    assert all(0.0 <= r["duty_cycle"] <= 1.0 and r["min_deg"] <= r["rms_deg"] <= r["max_deg"] for r in res)
+    trace = con.execute("select path from artifacts where run_id=? and kind='trace'", (ev["id"],)).fetchone()
+    assert (tmp_path / "results" / trace[0]).exists()
+    con.close()
+    assert list((tmp_path / "results" / "figures").glob("*.png"))
+
+
+def test_resume_without_interrupted_run_is_a_user_error(tmp_path):
+    r = _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke", "--resume")
+    assert r.exit_code == 2
+    assert "nothing to resume" in r.output
+
+
+def test_pd_evaluation_recorded_and_reused(tmp_path):
+    r = _cli(tmp_path, "evaluate", "--exp", "1", "--controller", "pd", "--horizon", "30")
+    assert r.exit_code == 0, r.output
+    r2 = _cli(tmp_path, "evaluate", "--exp", "1", "--controller", "pd", "--horizon", "30")
+    assert r2.exit_code == 0 and "stored evaluation run" in r2.output
+    con = _db(tmp_path)
+    assert con.execute("select count(*) from runs where kind='evaluation'").fetchone()[0] == 1
+    assert con.execute("select count(*) from eval_results").fetchone()[0] == 6
+    r = _cli(tmp_path, "runs", "show", "1")
+    assert r.exit_code == 0 and "duty" in r.output and "trace" in r.output
+
+
+def test_same_seed_same_result(tmp_path):
+    """Reproducible: two identical trainings (forced) give identical curves and models."""
+    args = ["train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "400", "--seed", "7"]
+    assert _cli(tmp_path, *args).exit_code == 0
+    assert _cli(tmp_path, *args, "--force").exit_code == 0
+    con = _db(tmp_path)
+    curves = [[tuple(x) for x in con.execute(
+        "select step, name, value from metrics where run_id=? order by id", (rid,))] for rid in (1, 2)]
+    assert curves[0] == curves[1] and curves[0]
+    cfg = con.execute("select config_hash, git_commit, versions from runs").fetchall()
+    assert cfg[0][0] == cfg[1][0] and "torch" in cfg[0][2]

@@ -1,0 +1,116 @@
+"""The results database: a real SQLite file in a temp dir."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+
+from capctl.errors import CapctlError, UserError
+from capctl.store import repo
+from capctl.store.db import Store
+from capctl.store.models import SCHEMA_VERSION
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = Store(f"sqlite:///{tmp_path / 'r.db'}", results_dir=tmp_path)
+    yield s
+    s.dispose()
+
+
+def _run(store, **kw):
+    eid = repo.ensure_experiment(store, "1", 1, "default", "baseline", [])
+    args = dict(name="t", kind="expert", experiment_id=eid, config={"a": 1}, versions={"x": "1"}, git_commit=None)
+    args.update(kw)
+    return repo.create_run(store, **args)
+
+
+def test_sqlite_wal_foreign_keys_and_schema_version(store, tmp_path):
+    with store.engine.connect() as c:
+        assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert c.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+    con = sqlite3.connect(tmp_path / "r.db")
+    assert con.execute("select version from schema_info").fetchone() == (SCHEMA_VERSION,)
+    con.close()
+
+
+def test_schema_version_is_checked(tmp_path):
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    Store(url, results_dir=tmp_path).dispose()
+    con = sqlite3.connect(tmp_path / "r.db")
+    con.execute("update schema_info set version = 999")
+    con.commit()
+    con.close()
+    with pytest.raises(UserError, match="schema version 999"):
+        Store(url, results_dir=tmp_path)
+
+
+def test_foreign_database_refused(tmp_path):
+    con = sqlite3.connect(tmp_path / "other.db")
+    con.execute("create table t (x)")
+    con.commit()
+    con.close()
+    with pytest.raises(UserError, match="not a capctl database"):
+        Store(f"sqlite:///{tmp_path / 'other.db'}", results_dir=tmp_path)
+
+
+def test_bad_url():
+    with pytest.raises(UserError, match="not a database URL"):
+        Store("no-such-scheme", results_dir=".")
+
+
+def test_run_lifecycle_and_metrics(store):
+    rid = _run(store)
+    repo.add_metrics(store, rid, [(10, "train/episode_reward", 1.5), (20, "train/episode_reward", 2.5)])
+    repo.finish_run(store, rid, 20)
+    run = repo.get_run(store, rid)
+    assert run.status == "finished" and run.ended_at is not None and run.timesteps_done == 20
+    assert repo.metrics_of(store, rid, "train/episode_reward") == [(10, "train/episode_reward", 1.5),
+                                                                    (20, "train/episode_reward", 2.5)]
+    assert repo.find_run(store, repo.config_hash({"a": 1}), "expert", ["finished"]).id == rid
+    assert repo.find_run(store, repo.config_hash({"a": 2}), "expert", ["finished"]) is None
+
+
+def test_artifact_sha256_is_checked_before_loading(store, tmp_path):
+    rid = _run(store)
+    f = tmp_path / "runs" / "m.zip"
+    f.parent.mkdir()
+    f.write_bytes(b"model")
+    aid = repo.add_artifact(store, rid, "model", f)
+    art = repo.latest_artifact(store, rid, "model")
+    assert art.id == aid and art.path == "runs/m.zip" and art.size == 5
+    assert repo.verified_artifact_path(store, art) == tmp_path / "runs" / "m.zip"
+    f.write_bytes(b"tampered")
+    with pytest.raises(CapctlError, match="changed since it was recorded"):
+        repo.verified_artifact_path(store, art)
+    f.unlink()
+    with pytest.raises(CapctlError, match="missing"):
+        repo.verified_artifact_path(store, art)
+    outside = tmp_path.parent / "outside.bin"
+    outside.write_bytes(b"x")
+    with pytest.raises(CapctlError, match="not under the results directory"):
+        repo.add_artifact(store, rid, "model", outside)
+
+
+def test_stale_runs_by_heartbeat_and_by_dead_pid(store):
+    import subprocess
+    import sys
+
+    old = _run(store)
+    repo.heartbeat(store, old)
+    assert repo.mark_stale_runs(store, stale_after_s=3600) == []
+    assert repo.mark_stale_runs(store, stale_after_s=0.0) == [old]
+    assert repo.get_run(store, old).status == "stale"
+    # a run whose process on this host is gone is stale at once
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    rid = _run(store)
+    from sqlalchemy import update
+
+    from capctl.store.models import Run
+
+    with store.session() as s:
+        s.execute(update(Run).where(Run.id == rid).values(pid=p.pid))
+    assert repo.mark_stale_runs(store) == [rid]
+    assert "is gone" in repo.get_run(store, rid).error
