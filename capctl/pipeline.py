@@ -255,9 +255,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         from capctl.agents import experts
 
         model = experts.load_model(_algo_from(src.config["algo"]), repo.verified_artifact_path(store, model_art))
-
-        def policy(obs: np.ndarray) -> np.ndarray:
-            return model.predict(obs, deterministic=True)[0]
+        policy = experts.policy_function(model)
     else:
         policy = make_controller(spec, controller).act
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)

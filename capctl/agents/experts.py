@@ -133,3 +133,21 @@ def train(model: BaseAlgorithm, total_timesteps: int, hooks: TrainHooks | None =
         model.learn(remaining, callback=_HooksCallback(hooks or TrainHooks()),
                     reset_num_timesteps=model.num_timesteps == 0, log_interval=10**9, progress_bar=False)
     return model
+
+
+def policy_function(model: BaseAlgorithm) -> Callable[[np.ndarray], np.ndarray]:
+    """A batched deterministic policy ``obs (N, 10) -> actions (N, 3)``.
+
+    The same actions as ``model.predict(obs, deterministic=True)`` (the action space is
+    ``[-1, 1]^3``, so SB3's unscaling is the identity), without its per-call preprocessing: one
+    forward pass for the whole batch of evaluation states.
+    """
+    policy = model.policy
+    policy.set_training_mode(False)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a = policy._predict(torch.as_tensor(np.asarray(obs, dtype=np.float32)), deterministic=True)
+        return np.clip(a.numpy(), -1.0, 1.0)
+
+    return act

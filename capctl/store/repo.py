@@ -254,3 +254,14 @@ def delete_metrics_after(store: Store, run_id: int, step: int) -> None:
     """Drop curve points past a checkpoint, so a resumed run's curve continues without duplicates."""
     with store.session() as s:
         s.execute(delete(Metric).where(Metric.run_id == run_id, Metric.step > step))
+
+
+def run_counts(store: Store) -> dict[str, dict[str, dict[str, int]]]:
+    """{experiment key: {kind: {status: count}}}."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    with store.session() as s:
+        q = (select(Experiment.key, Run.kind, Run.status, func.count()).join(Run)
+             .group_by(Experiment.key, Run.kind, Run.status))
+        for key, kind, status, n in s.execute(q):
+            out.setdefault(key, {}).setdefault(kind, {})[status] = int(n)
+    return out

@@ -1,0 +1,88 @@
+"""The same schema on a real PostgreSQL server (a throwaway cluster on a unix socket).
+
+Skipped, with the reason, where no PostgreSQL server binaries or psycopg are installed.
+"""
+
+from __future__ import annotations
+
+import os
+import pwd
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from capctl.store import repo
+from capctl.store.db import Store
+
+psycopg = pytest.importorskip("psycopg", reason="psycopg is not installed (pip install -e '.[test]')")
+
+
+def _pg_bin(name: str) -> str | None:
+    found = shutil.which(name)
+    if found:
+        return found
+    for d in sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True):
+        if (d / name).exists():
+            return str(d / name)
+    return None
+
+
+@pytest.fixture(scope="module")
+def pg_url():
+    initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
+    if not initdb or not pg_ctl:
+        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on this machine")
+    root = Path(tempfile.mkdtemp(prefix="capctl-pg-"))
+    data, sock = root / "data", root / "sock"
+    sock.mkdir()
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # initdb refuses to run as root: use the postgres (or nobody) account
+        try:
+            user = pwd.getpwnam("postgres")
+        except KeyError:
+            user = pwd.getpwnam("nobody")
+        os.chown(root, user.pw_uid, user.pw_gid)
+        os.chown(sock, user.pw_uid, user.pw_gid)
+        root.chmod(0o755)
+        prefix = ["runuser", "-u", user.pw_name, "--"]
+    run = lambda *a: subprocess.run([*prefix, *a], check=True, capture_output=True, text=True, timeout=120)  # noqa
+    try:
+        run(initdb, "-D", str(data), "-U", "capctl", "--auth=trust", "-E", "UTF8")
+        run(pg_ctl, "-D", str(data), "-w", "-l", str(root / "log"), "-o",
+            f"-k {sock} -c listen_addresses='' -c fsync=off", "start")
+    except (subprocess.CalledProcessError, FileNotFoundError) as exc:
+        shutil.rmtree(root, ignore_errors=True)
+        pytest.skip(f"could not start a PostgreSQL server: {getattr(exc, 'stderr', exc)}")
+    try:
+        yield f"postgresql+psycopg://capctl@/postgres?host={sock}"
+    finally:
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def test_schema_and_repository_on_postgres(pg_url, tmp_path):
+    s = Store(pg_url, results_dir=tmp_path)
+    try:
+        eid = repo.ensure_experiment(s, "1", 1, "default", "baseline", [])
+        rid = repo.create_run(s, name="t", kind="expert", experiment_id=eid, config={"k": [1, 2]},
+                              versions={"torch": "x"}, git_commit="abc", seed=0, total_timesteps=10)
+        repo.add_metrics(s, rid, [(1, "train/episode_reward", -1.0), (2, "train/episode_reward", 2.0)])
+        f = tmp_path / "a.bin"
+        f.write_bytes(b"abc")
+        repo.add_artifact(s, rid, "model", f, step=2)
+        repo.add_eval_results(s, rid, [{"state_index": i, "initial_error_deg": 1.0, "rms_deg": 1.0,
+                                        "duty_cycle": 1.0, "max_deg": 2.0, "min_deg": 0.5, "episode_return": 0.0,
+                                        "rate_limit_exceeded_s": None} for i in range(6)])
+        repo.finish_run(s, rid, 2)
+        assert repo.mark_stale_runs(s, stale_after_s=0) == []
+        r = repo.get_run(s, rid)
+        assert r.status == "finished" and r.config == {"k": [1, 2]} and len(r.evaluations) == 6
+        assert repo.metric_summary(s, rid) == [("train/episode_reward", 2, 2.0)]
+        assert repo.find_run(s, repo.config_hash({"k": [1, 2]}), "expert", ["finished"]).id == rid
+    finally:
+        s.dispose()
+    # reopening checks the recorded schema version
+    Store(pg_url, results_dir=tmp_path).dispose()
