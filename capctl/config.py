@@ -399,7 +399,8 @@ class _Reader:
 
     def vec3(self, obj: dict, key: str, keypath: str, default: Any = ...) -> tuple[float, float, float]:
         v = self.get(obj, key, list, keypath, default=default,
-                     check=lambda x: len(x) == 3 and all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in x),
+                     check=lambda x: len(x) == 3 and all(
+                         isinstance(a, (int, float)) and not isinstance(a, bool) for a in x),
                      expect="three numbers")
         t = tuple(float(a) for a in v)
         if math.sqrt(sum(a * a for a in t)) < 1e-9:

@@ -36,8 +36,9 @@ state = State()
 
 @app.callback()
 def _root(
-    experiments: Annotated[Path | None, typer.Option("--experiments", "-f", envvar="CAPCTL_EXPERIMENTS",
-                                                     help="experiments.toml to use (default ./experiments.toml)")] = None,
+    experiments: Annotated[Path | None, typer.Option(
+        "--experiments", "-f", envvar="CAPCTL_EXPERIMENTS",
+        help="experiments.toml to use (default ./experiments.toml)")] = None,
     results: Annotated[Path, typer.Option("--results", envvar="CAPCTL_RESULTS",
                                           help="directory for the database, artifacts and figures")] = Path("results"),
     db: Annotated[str | None, typer.Option("--db", envvar="CAPCTL_DB",
