@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import gymnasium
 import mujoco
 import numpy as np
 from gymnasium import spaces
@@ -53,15 +54,21 @@ class CapstoneAttitudeEnv(MujocoEnv):
 
     metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 10}
 
-    def __init__(self, experiment: int | str = 1, *, spec: EnvSpec | None = None,
+    def __init__(self, experiment: int | str | None = None, *, spec: EnvSpec | None = None,
                  experiments_file: str | None = None, reward: str | None = None,
                  perturbations: list[str] | None = None, render_mode: str | None = None,
                  width: int = 480, height: int = 480, **overrides: Any) -> None:
         if spec is None:
-            spec = make_env_spec(experiment, experiments_file=experiments_file, reward=reward,
-                                 perturbations=perturbations, **overrides)
-        elif overrides:
-            spec = spec.with_overrides(**overrides)
+            spec = make_env_spec(1 if experiment is None else experiment, experiments_file=experiments_file,
+                                 reward=reward, perturbations=perturbations, **overrides)
+        else:
+            named = {k: v for k, v in {"experiment": experiment, "experiments_file": experiments_file,
+                                       "reward": reward, "perturbations": perturbations}.items() if v is not None}
+            if named:
+                raise ConfigError(f"spec= is already resolved: pass {', '.join(named)} to make_env_spec instead, "
+                                  "or leave spec out")
+            if overrides:
+                spec = spec.with_overrides(**overrides)
         self.spec_ = spec
         timestep = mujoco.MjModel.from_xml_path(str(spec.model_path)).opt.timestep
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (timestep * spec.frame_skip)))}
@@ -82,7 +89,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset; ``options={"initial_state": (quat_wxyz, rate_rad_s)}`` sets the state exactly."""
-        super(MujocoEnv, self).reset(seed=seed)  # seeds self.np_random (gymnasium.Env.reset)
+        gymnasium.Env.reset(self, seed=seed)  # seeds self.np_random; draws nothing (not MujocoEnv's reset)
         self._rngs = [self.np_random]
         options = options or {}
         unknown = set(options) - {"initial_state"}

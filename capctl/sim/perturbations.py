@@ -199,8 +199,8 @@ class PerturbationStack(Perturbation):
 
     def reset(self, rngs):
         drawn: dict[str, np.ndarray] = {}
-        for p in self.items:
-            drawn.update(p.reset(rngs))
+        for p in self.items:  # keys are "<preset name>/<constant>": two of one kind stay apart
+            drawn.update({f"{p.name}/{k}": v for k, v in p.reset(rngs).items()})
         return drawn
 
     def measure_rate(self, rate, rngs):
