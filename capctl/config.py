@@ -33,6 +33,7 @@ __all__ = [
     "EnvSpec",
     "AlgoSpec",
     "ProfileSpec",
+    "ImitationSpec",
     "ExperimentSpec",
     "Matrix",
     "load_matrix",
@@ -164,6 +165,24 @@ class AlgoSpec:
     n_epochs: int = 10  # PPO epochs
 
 
+# --------------------------------------------------------------------------- imitation
+@dataclass(frozen=True)
+class ImitationSpec:
+    """GAIL and BC settings (imitation 1.0.1); the learner's RL hyperparameters are the expert's."""
+
+    rollout_episodes: int = 20
+    demo_batch_size: int = 256
+    gen_train_timesteps: int = 2000
+    gen_replay_buffer_capacity: int = 10000
+    n_disc_updates_per_round: int = 4
+    disc_learning_rate: float = 3e-4
+    reward_net_hidden: tuple[int, ...] = (32, 32)
+    bc_batch_size: int = 64
+    bc_epochs: int = 20
+    bc_learning_rate: float = 1e-3
+    bc_net_arch: tuple[int, ...] = (256, 256)
+
+
 # --------------------------------------------------------------------------- profiles
 @dataclass(frozen=True)
 class ProfileSpec:
@@ -182,6 +201,10 @@ class ProfileSpec:
     learning_starts: int | None = None
     buffer_size: int | None = None
     checkpoint_every: int = 100_000
+    rollout_episodes: int | None = None
+    gen_train_timesteps: int | None = None
+    demo_batch_size: int | None = None
+    bc_epochs: int | None = None
 
     def budget(self, paper_timesteps: int) -> int:
         if self.timesteps is not None:
@@ -222,6 +245,14 @@ class Matrix:
     algorithms: Mapping[str, AlgoSpec]
     profiles: Mapping[str, ProfileSpec]
     experiments: tuple[ExperimentSpec, ...]
+    imitation: ImitationSpec = field(default_factory=ImitationSpec)
+
+    def imitation_for(self, profile: str) -> ImitationSpec:
+        """The imitation settings with the profile's overrides applied."""
+        p = self.profile(profile)
+        kw = {k: getattr(p, k) for k in ("rollout_episodes", "gen_train_timesteps", "demo_batch_size", "bc_epochs")
+              if getattr(p, k) is not None}
+        return replace(self.imitation, **kw)
 
     def experiment(self, key: str | int) -> ExperimentSpec:
         """Look up ``"2"``, ``2`` or ``"11:1e-3"``; a clear error for anything else."""
@@ -433,7 +464,8 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
     r = _Reader(p, text)
-    r.unknown(raw, {"schema", "env", "rewards", "perturbations", "algorithms", "profiles", "experiment"}, "")
+    r.unknown(raw, {"schema", "env", "rewards", "perturbations", "algorithms", "profiles", "experiment",
+                    "imitation"}, "")
     schema = r.get(raw, "schema", int, "")
     if schema != 1:
         raise r.fail("schema", f"unsupported schema {schema}; this capctl reads schema 1")
@@ -533,7 +565,8 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
         kw = {}
         if "description" in tab:
             kw["description"] = r.get(tab, "description", str, kp)
-        for key in ("timesteps", "max_episode_steps", "learning_starts", "buffer_size", "checkpoint_every"):
+        for key in ("timesteps", "max_episode_steps", "learning_starts", "buffer_size", "checkpoint_every",
+                    "rollout_episodes", "gen_train_timesteps", "demo_batch_size", "bc_epochs"):
             if key in tab:
                 kw[key] = r.get(tab, key, int, kp, check=_POS if key != "learning_starts" else _NONNEG,
                                 expect="a positive integer")
@@ -541,6 +574,23 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
             if key in tab:
                 kw[key] = r.get(tab, key, float, kp, check=_POS, expect="a number > 0")
         profiles[name] = ProfileSpec(name=name, **kw)
+
+    # imitation
+    itab = r.table(r.get(raw, "imitation", dict, "", default={}), "imitation")
+    ifields = {f.name: f for f in fields(ImitationSpec)}
+    r.unknown(itab, set(ifields), "imitation")
+    ikw: dict[str, Any] = {}
+    for key, f in ifields.items():
+        if key not in itab:
+            continue
+        if f.type.startswith("tuple"):
+            ikw[key] = tuple(r.get(itab, key, list, "imitation", check=lambda v: bool(v) and all(
+                isinstance(a, int) and a > 0 for a in v), expect="a list of positive integers"))
+        elif f.type == "int":
+            ikw[key] = r.get(itab, key, int, "imitation", check=_POS, expect="an integer > 0")
+        else:
+            ikw[key] = r.get(itab, key, float, "imitation", check=_POS, expect="a number > 0")
+    imitation = ImitationSpec(**ikw)
 
     # experiments
     exps: list[ExperimentSpec] = []
@@ -571,7 +621,7 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
             seen.add(e.key)
             exps.append(e)
     return Matrix(path=p.resolve(), env=env, rewards=rewards, perturbations=perts, algorithms=algos,
-                  profiles=profiles, experiments=tuple(exps))
+                  profiles=profiles, experiments=tuple(exps), imitation=imitation)
 
 
 def _pert_list(r: _Reader, tab: dict, key: str, kp: str, perts: Mapping[str, PerturbationSpec]) -> tuple[str, ...]:

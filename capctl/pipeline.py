@@ -143,63 +143,80 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
                                     learning_starts=cfg["algo"]["learning_starts"])
         start = 0
     rdir = run_dir(store, run_id, f"{e.label}-{algo}")
-    buffer: list[tuple[int, str, float]] = []
-
-    def flush() -> None:
-        repo.add_metrics(store, run_id, buffer)
-        buffer.clear()
-
-    def on_episode(step: int, vals: dict[str, float]) -> None:
-        buffer.extend((step, k, v) for k, v in vals.items())
-        if len(buffer) > 200:
-            flush()
+    rec = RunRecorder(store, run_id)
 
     def on_checkpoint(model, step: int) -> None:
-        flush()
+        rec.flush()
         zp = rdir / f"checkpoint_{step:09d}.zip"
         model.save(zp)
         repo.add_artifact(store, run_id, "checkpoint", zp, step=step)
         if hasattr(model, "save_replay_buffer"):
-            # keep only the newest replay buffer on disk: it is the big one
-            for old in repo.artifacts_of(store, run_id, "replay_buffer"):
-                (store.results_dir / old.path).unlink(missing_ok=True)
-                repo.remove_artifact(store, old.id)
-            rp = rdir / f"replay_{step:09d}.pkl"
-            model.save_replay_buffer(rp)
-            repo.add_artifact(store, run_id, "replay_buffer", rp, step=step)
+            rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl", model.save_replay_buffer, step)
         repo.heartbeat(store, run_id, step)
 
     hooks = experts.TrainHooks(
         on_progress=(lambda n: progress(n, total)) if progress else None,
-        on_episode=on_episode, on_checkpoint=on_checkpoint,
+        on_episode=rec.metrics, on_checkpoint=on_checkpoint,
         on_heartbeat=lambda n: repo.heartbeat(store, run_id, n),
         checkpoint_every=cfg["checkpoint_every"])
     import time
 
     t0 = time.perf_counter()
-    try:
-        with _sigterm_as_interrupt():
-            experts.train(model, total, hooks)
-            flush()
-            final = rdir / "model.zip"
-            model.save(final)
-            repo.add_artifact(store, run_id, "model", final, step=int(model.num_timesteps))
-    except KeyboardInterrupt:
-        _safe_flush(flush)
-        repo.end_run(store, run_id, "interrupted", "interrupted (Ctrl-C or SIGTERM)", int(model.num_timesteps))
-        raise
-    except BaseException as exc:
-        _safe_flush(flush)
-        repo.end_run(store, run_id, "failed", "".join(traceback.format_exception_only(exc)).strip(),
-                     int(model.num_timesteps))
-        raise
-    finally:
-        env.close()
-    repo.finish_run(store, run_id, int(model.num_timesteps))
+    with rec.recording(lambda: int(model.num_timesteps)):
+        experts.train(model, total, hooks)
+        rec.flush()
+        final = rdir / "model.zip"
+        model.save(final)
+        repo.add_artifact(store, run_id, "model", final, step=int(model.num_timesteps))
+    env.close()
     if progress:
         progress(total, total)
     dt = time.perf_counter() - t0
     return TrainOutcome(run_id, "finished", total, (total - start) / dt if dt > 0 else None)
+
+
+class RunRecorder:
+    """Buffered learning-curve writes, heartbeats, and the run's status on the way out."""
+
+    def __init__(self, store: Store, run_id: int) -> None:
+        self.store, self.run_id = store, run_id
+        self._buf: list[tuple[int, str, float]] = []
+
+    def metrics(self, step: int, vals: dict[str, float]) -> None:
+        self._buf.extend((step, k, v) for k, v in vals.items())
+        if len(self._buf) > 200:
+            self.flush()
+
+    def flush(self) -> None:
+        repo.add_metrics(self.store, self.run_id, self._buf)
+        self._buf.clear()
+
+    def replace_artifact(self, kind: str, path: Path, save: Callable[[Path], None], step: int) -> None:
+        """Write a new artifact of this kind and drop the older ones (the big replay buffers)."""
+        for old in repo.artifacts_of(self.store, self.run_id, kind):
+            p = self.store.results_dir / old.path
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            repo.remove_artifact(self.store, old.id)
+        save(path)
+        repo.add_artifact(self.store, self.run_id, kind, path, step=step)
+
+    @contextmanager
+    def recording(self, steps_done: Callable[[], int]):
+        """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed."""
+        try:
+            with _sigterm_as_interrupt():
+                yield self
+        except KeyboardInterrupt:
+            _safe_flush(self.flush)
+            repo.end_run(self.store, self.run_id, "interrupted", "interrupted (Ctrl-C or SIGTERM)", steps_done())
+            raise
+        except BaseException as exc:
+            _safe_flush(self.flush)
+            repo.end_run(self.store, self.run_id, "failed", "".join(traceback.format_exception_only(exc)).strip(),
+                         steps_done())
+            raise
+        self.flush()
+        repo.finish_run(self.store, self.run_id, steps_done())
 
 
 def _safe_flush(flush: Callable[[], None]) -> None:
@@ -249,13 +266,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
             trace = next((a for a in run.artifacts if a.kind == "trace"), None)
             return EvalOutcome(done.id, None, True, rows, store.results_dir / trace.path if trace else None)
     if run_id is not None:
-        model_art = repo.latest_artifact(store, run_id, "model")
-        if model_art is None:
-            raise CapctlError(f"run {run_id} has no recorded model artifact")
-        from capctl.agents import experts
-
-        model = experts.load_model(_algo_from(src.config["algo"]), repo.verified_artifact_path(store, model_art))
-        policy = experts.policy_function(model)
+        policy = _load_policy(store, src)
     else:
         policy = make_controller(spec, controller).act
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
@@ -292,3 +303,243 @@ def _row_dict(r) -> dict[str, Any]:
 
 def remove_run_files(store: Store, run_id: int, name: str) -> None:
     shutil.rmtree(run_dir(store, run_id, name), ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------ rollouts
+def _latest_finished(store: Store, kind: str, exp_key: str, **where: Any):
+    runs = [r for r in repo.list_runs(store, kind=kind, experiment_key=exp_key) if r.status == "finished"
+            and all(getattr(r, k) == v for k, v in where.items())]
+    return runs[-1] if runs else None
+
+
+def _load_policy(store: Store, run) -> Callable[[np.ndarray], np.ndarray]:
+    """The batched deterministic policy of a finished expert or learner run (sha256-verified)."""
+    from capctl.agents import experts
+
+    if run.config.get("method") == "bc":
+        from capctl.agents import imitate
+        from capctl.config import ImitationSpec
+
+        art = repo.latest_artifact(store, run.id, "policy")
+        if art is None:
+            raise CapctlError(f"run {run.id} has no recorded policy artifact")
+        icfg = ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v)
+                                for k, v in run.config["imitation"].items()})
+        spec = env_spec_from_dict(run.config["env"])
+        policy = imitate.load_bc_policy(spec, icfg, repo.verified_artifact_path(store, art))
+
+        class _Wrap:  # policy_function wants an algorithm with .policy
+            pass
+
+        w = _Wrap()
+        w.policy = policy
+        return experts.policy_function(w)  # type: ignore[arg-type]
+    art = repo.latest_artifact(store, run.id, "model")
+    if art is None:
+        raise CapctlError(f"run {run.id} has no recorded model artifact")
+    return experts.policy_function(experts.load_model(_algo_from(run.config["algo"]),
+                                                      repo.verified_artifact_path(store, art)))
+
+
+def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None, episodes: int | None = None,
+            timesteps: int | None = None, seed: int = 0, force: bool = False) -> tuple[int, dict[str, Any], bool]:
+    """Roll out a finished expert (deterministically) into imitation's format; (run id, stats, reused)."""
+    from capctl.agents import imitate
+
+    e = matrix.experiment(exp)
+    if run_id is not None:
+        expert = repo.get_run(store, run_id)
+        if expert.kind != "expert" or expert.status != "finished":
+            raise UserError(f"run {run_id} is a {expert.status} {expert.kind} run, not a finished expert")
+        if expert.experiment.key != e.key:
+            raise UserError(f"run {run_id} is an expert of experiment {expert.experiment.key}, not {e.key}")
+    else:
+        expert = _latest_finished(store, "expert", e.key, algo="sac", reward="refined")
+        if expert is None:
+            raise UserError(f"no finished SAC expert for experiment {e.key}: train one with "
+                            f"`capctl train expert --exp {e.key}`")
+    if episodes is None and timesteps is None:
+        episodes = matrix.imitation_for(expert.profile or "quick").rollout_episodes
+    if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
+        raise UserError("--episodes and --timesteps must be > 0")
+    cfg = {"kind": "rollout", "experiment": e.key, "expert_run": expert.id, "episodes": episodes,
+           "timesteps": timesteps, "seed": seed, "deterministic": True, "env": expert.config["env"]}
+    h = repo.config_hash(cfg)
+    if not force:
+        done = repo.find_run(store, h, "rollout", ["finished"])
+        if done is not None:
+            art = repo.latest_artifact(store, done.id, "rollouts")
+            return done.id, dict(art.meta or {}), True
+    spec = env_spec_from_dict(expert.config["env"], matrix.env.model_path.parent)
+    policy = _load_policy(store, expert)
+    exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
+    rid = repo.create_run(store, name=f"{e.label}__rollout__expert{expert.id}__seed{seed}", kind="rollout",
+                          experiment_id=exp_id, config=cfg, versions=package_versions(), git_commit=git_commit(),
+                          seed=seed, algo=expert.algo, reward=expert.reward, profile=expert.profile,
+                          parent_run_id=expert.id)
+    rec = RunRecorder(store, rid)
+    with rec.recording(lambda: 0):
+        trajs, stats = imitate.generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
+        path = run_dir(store, rid, f"{e.label}-rollout") / "trajectories"
+        imitate.save_rollouts(trajs, path)
+        meta = dataclasses_asdict(stats)
+        repo.add_artifact(store, rid, "rollouts", path, meta=meta)
+        rec.metrics(0, {f"rollout/{k}": float(v) for k, v in meta.items()})
+        repo.heartbeat(store, rid, stats.transitions)
+    repo.end_run(store, rid, "finished", timesteps_done=stats.transitions)
+    return rid, meta, False
+
+
+def dataclasses_asdict(obj) -> dict[str, Any]:
+    return dict(asdict(obj))
+
+
+# ------------------------------------------------------------------------------------ learners
+def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learner: str, expert_buffer: int | None,
+                   seed: int, profile: str, timesteps: int | None, rollout_run: int | None):
+    """(config, rollout run) of a GAIL or BC learner."""
+    e = matrix.experiment(exp)
+    if method not in ("gail", "bc"):
+        raise UserError(f"unknown method {method!r}; known: gail, bc")
+    if learner not in ("sac", "ppo"):
+        raise UserError(f"unknown learner {learner!r}; known: sac, ppo")
+    if expert_buffer is not None and expert_buffer <= 0:
+        raise UserError("--expert-buffer must be > 0")
+    p = matrix.profile(profile)
+    if rollout_run is not None:
+        ro = repo.get_run(store, rollout_run)
+        if ro.kind != "rollout" or ro.status != "finished":
+            raise UserError(f"run {rollout_run} is a {ro.status} {ro.kind} run, not a finished rollout")
+    else:
+        ro = _latest_finished(store, "rollout", e.key)
+        if ro is None:
+            raise UserError(f"no expert rollouts for experiment {e.key}: make them with `capctl rollout --exp {e.key}` "
+                            f"(after `capctl train expert --exp {e.key}`)")
+    expert = repo.get_run(store, ro.parent_run_id)
+    algo_d = dict(expert.config["algo"]) if learner == "sac" else {**asdict(matrix.algorithm("ppo")),
+                                                                   "net_arch": list(matrix.algorithm("ppo").net_arch)}
+    if learner == "sac" and expert.algo != "sac":
+        algo_d = {**asdict(matrix.algorithm("sac")), "net_arch": list(matrix.algorithm("sac").net_arch)}
+    steps = timesteps if timesteps is not None else p.budget(e.timesteps)
+    if steps <= 0:
+        raise UserError("--timesteps must be > 0")
+    im = matrix.imitation_for(profile)
+    cfg = {"kind": "learner", "method": method, "learner": learner if method == "gail" else None,
+           "experiment": e.key, "rollout_run": ro.id, "expert_run": expert.id, "expert_buffer": expert_buffer,
+           "seed": seed, "profile": profile, "total_timesteps": steps if method == "gail" else None,
+           "algo": algo_d, "imitation": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(im).items()},
+           "env": expert.config["env"], "checkpoint_every": min(p.checkpoint_every, steps)}
+    return cfg, ro
+
+
+def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", learner: str = "sac",
+            expert_buffer: int | None = None, seed: int = 0, profile: str = "quick", timesteps: int | None = None,
+            rollout_run: int | None = None, resume: bool = False, force: bool = False,
+            progress: Progress | None = None) -> TrainOutcome:
+    """Train a GAIL (SAC or PPO generator) or BC learner from an experiment's expert rollouts."""
+    import torch
+
+    from capctl.agents import imitate as im
+    from capctl.config import ImitationSpec
+
+    cfg, ro = learner_config(store, matrix, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                             seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run)
+    e = matrix.experiment(exp)
+    h = repo.config_hash(cfg)
+    if not force and not resume:
+        done = repo.find_run(store, h, "learner", ["finished"])
+        if done is not None:
+            return TrainOutcome(done.id, "already-finished", cfg["total_timesteps"] or 0)
+    repo.mark_stale_runs(store)
+    spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
+    icfg = ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg["imitation"].items()})
+    demos = im.load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),
+                                expert_buffer, seed)
+    tag = f"{method}-{cfg['learner']}" if method == "gail" else "bc"
+    if resume:
+        prev = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"])
+        if prev is None:
+            raise UserError(f"nothing to resume: no interrupted {tag} learner of this config; run it without --resume")
+        run_id = prev.id
+        repo.reopen_run(store, run_id)
+    else:
+        exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
+        name = f"{e.label}__{tag}__buf{expert_buffer or 'all'}__seed{seed}__{profile}"
+        run_id = repo.create_run(store, name=name, kind="learner", experiment_id=exp_id, config=cfg,
+                                 versions=package_versions(), git_commit=git_commit(), seed=seed,
+                                 algo=cfg["learner"] or "bc", reward=spec.reward_name, profile=profile,
+                                 total_timesteps=cfg["total_timesteps"], parent_run_id=ro.id)
+    rdir = run_dir(store, run_id, f"{e.label}-{tag}")
+    rec = RunRecorder(store, run_id)
+    if method == "bc":
+        with rec.recording(lambda: 0):
+            policy = im.train_bc(spec, demos, icfg, seed=seed, log_dir=rdir / "log", on_epoch=rec.metrics)
+            path = rdir / "policy.pt"
+            im.save_bc_policy(policy, path)
+            repo.add_artifact(store, run_id, "policy", path, step=icfg.bc_epochs)
+        return TrainOutcome(run_id, "finished", 0)
+
+    total = cfg["total_timesteps"]
+    algo_spec = _algo_from(cfg["algo"])
+    g = im.build_gail(algo_spec, cfg["learner"], spec, demos, icfg, seed=seed, total_timesteps=total,
+                      log_dir=rdir / "log", buffer_size=algo_spec.buffer_size,
+                      learning_starts=algo_spec.learning_starts)
+    if resume:
+        ckpt = repo.latest_artifact(store, run_id, "checkpoint")
+        if ckpt is not None:
+            g.gen.set_parameters(str(repo.verified_artifact_path(store, ckpt)), exact_match=True, device="cpu")
+            g.gen.num_timesteps = int(ckpt.step)
+            disc = repo.latest_artifact(store, run_id, "discriminator")
+            state = torch.load(repo.verified_artifact_path(store, disc), weights_only=True)
+            g.trainer._reward_net.load_state_dict(state["reward_net"])
+            g.trainer._disc_opt.load_state_dict(state["disc_opt"])
+            rb = next((a for a in repo.artifacts_of(store, run_id, "replay_buffer") if a.step == ckpt.step), None)
+            if rb is not None:
+                from stable_baselines3.common.save_util import load_from_pkl
+
+                g.gen.replay_buffer.replay_buffer = load_from_pkl(repo.verified_artifact_path(store, rb))
+            repo.delete_metrics_after(store, run_id, int(ckpt.step))
+        else:
+            repo.delete_metrics_after(store, run_id, 0)
+
+    def checkpoint(step: int) -> None:
+        rec.flush()
+        zp = rdir / f"checkpoint_{step:09d}.zip"
+        g.gen.save(zp)
+        repo.add_artifact(store, run_id, "checkpoint", zp, step=step)
+        dp = rdir / f"discriminator_{step:09d}.pt"
+        torch.save({"reward_net": g.trainer._reward_net.state_dict(), "disc_opt": g.trainer._disc_opt.state_dict()},
+                   dp)
+        repo.add_artifact(store, run_id, "discriminator", dp, step=step)
+        if cfg["learner"] == "sac":
+            from stable_baselines3.common.save_util import save_to_pkl
+
+            rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl",
+                                 lambda p: save_to_pkl(p, g.gen.replay_buffer.replay_buffer), step)
+        repo.heartbeat(store, run_id, step)
+
+    per_round = g.trainer.gen_train_timesteps
+    if total < per_round:
+        raise UserError(f"--timesteps {total} is less than one GAIL round ({per_round} generator steps)")
+    every = cfg["checkpoint_every"]
+    import time
+
+    t0, start = time.perf_counter(), int(g.gen.num_timesteps)
+    with rec.recording(lambda: int(g.gen.num_timesteps)):
+        last_ckpt = start
+        while g.gen.num_timesteps + per_round <= total:
+            stats = g.round(rec.metrics)
+            n = int(g.gen.num_timesteps)
+            rec.metrics(n, stats)
+            repo.heartbeat(store, run_id, n)
+            if progress:
+                progress(n, total)
+            if n - last_ckpt >= every:
+                checkpoint(n)
+                last_ckpt = n
+        final = rdir / "model.zip"
+        g.gen.save(final)
+        repo.add_artifact(store, run_id, "model", final, step=int(g.gen.num_timesteps))
+    g.venv.close()
+    dt = time.perf_counter() - t0
+    return TrainOutcome(run_id, "finished", total, (g.gen.num_timesteps - start) / dt if dt > 0 else None)

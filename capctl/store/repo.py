@@ -32,11 +32,22 @@ def config_hash(config: dict[str, Any]) -> str:
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
+    """sha256 of a file; of a directory, over its files' relative paths and contents, in order."""
+    p = Path(path)
+    if p.is_dir():
+        h = hashlib.sha256()
+        for f in sorted(x for x in p.rglob("*") if x.is_file()):
+            h.update(f.relative_to(p).as_posix().encode() + b"\0" + sha256_file(f).encode())
+        return h.hexdigest()
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open(p, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def _size(p: Path) -> int:
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
 
 
 def ensure_experiment(store: Store, key: str, number: int, variant: str, description: str,
@@ -112,7 +123,7 @@ def add_artifact(store: Store, run_id: int, kind: str, path: str | os.PathLike[s
         if old is not None:
             s.delete(old)
             s.flush()
-        a = Artifact(run_id=run_id, kind=kind, path=rel, sha256=sha256_file(p), size=p.stat().st_size, step=step,
+        a = Artifact(run_id=run_id, kind=kind, path=rel, sha256=sha256_file(p), size=_size(p), step=step,
                      created_at=utcnow(), meta=meta)
         s.add(a)
         s.flush()

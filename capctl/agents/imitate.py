@@ -1,0 +1,290 @@
+"""Expert rollouts, GAIL learners (imitation 1.0.1's GAIL with SAC or PPO as generator) and BC.
+
+Two things imitation's ``AdversarialTrainer`` gets wrong for an off-policy generator, set here on
+purpose (see ``docs/imitation.md``):
+
+* ``gen_train_timesteps`` defaults to one environment step per round for off-policy algorithms;
+  we train the generator for ``gen_train_timesteps`` steps per round and let the discriminator
+  draw from the last ``gen_replay_buffer_capacity`` generator samples.
+* SAC's replay buffer keeps the reward that the discriminator gave at collection time; we wrap it
+  in ``ReplayBufferRewardWrapper`` so every sampled batch is relabeled with GAIL's *current*
+  processed reward (``gail.reward_train.predict_processed``).
+
+The generator's learning-rate schedule follows the learner's whole budget (SB3 would restart the
+linear decay at every ``learn`` call that GAIL makes per round).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from imitation.algorithms import bc as bc_algo
+from imitation.algorithms.adversarial.gail import GAIL
+from imitation.data import rollout as im_rollout
+from imitation.data import serialize
+from imitation.data.types import TrajectoryWithRew, Transitions
+from imitation.data.wrappers import RolloutInfoWrapper
+from imitation.policies.replay_buffer_wrapper import ReplayBufferRewardWrapper
+from imitation.rewards.reward_nets import BasicRewardNet
+from imitation.util import logger as im_logger
+from imitation.util.networks import RunningNorm
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from capctl.agents.experts import linear_schedule
+from capctl.config import AlgoSpec, EnvSpec, ImitationSpec
+from capctl.sim.env import CapstoneAttitudeEnv
+
+try:  # the datasets library prints a progress bar for every save; capctl has its own
+    import datasets
+
+    datasets.disable_progress_bars()
+except ImportError:  # pragma: no cover
+    pass
+
+__all__ = ["RolloutStats", "make_venv", "generate_rollouts", "save_rollouts", "load_transitions",
+           "GailLearner", "build_gail", "train_bc", "save_bc_policy", "load_bc_policy", "LearnerSAC", "LearnerPPO"]
+
+
+def make_venv(spec: EnvSpec, seed: int) -> DummyVecEnv:
+    """One env: task -> Monitor (true env reward per episode) -> RolloutInfoWrapper, vectorized."""
+    venv = DummyVecEnv([lambda: RolloutInfoWrapper(Monitor(CapstoneAttitudeEnv(spec=spec)))])
+    venv.seed(seed)
+    return venv
+
+
+# ------------------------------------------------------------------------------------ rollouts
+@dataclass(frozen=True)
+class RolloutStats:
+    episodes: int
+    transitions: int
+    mean_return: float
+    mean_length: float
+    mean_duty_cycle: float  # fraction of steps with the true pointing error <= 10 deg
+
+
+def generate_rollouts(policy: Callable[[np.ndarray], np.ndarray], spec: EnvSpec, *, seed: int,
+                      episodes: int | None = None, timesteps: int | None = None
+                      ) -> tuple[list[TrajectoryWithRew], RolloutStats]:
+    """Roll out a (deterministic) policy with imitation's ``rollout``; stats from the true state."""
+    venv = make_venv(spec, seed)
+    try:
+        trajs = im_rollout.rollout(
+            lambda obs, state, episode_start: (policy(obs), None), venv,
+            im_rollout.make_sample_until(min_timesteps=timesteps, min_episodes=episodes),
+            rng=np.random.default_rng(seed), unwrap=True, exclude_infos=False, verbose=False)
+    finally:
+        venv.close()
+    if episodes is not None and timesteps is None:
+        trajs = trajs[:episodes]
+    in_beam = [np.mean([i["pointing_error_deg"] <= 10.0 for i in t.infos]) for t in trajs]
+    stats = RolloutStats(episodes=len(trajs), transitions=int(sum(len(t) for t in trajs)),
+                         mean_return=float(np.mean([t.rews.sum() for t in trajs])),
+                         mean_length=float(np.mean([len(t) for t in trajs])),
+                         mean_duty_cycle=float(np.mean(in_beam)))
+    return [dataclasses.replace(t, infos=None) for t in trajs], stats
+
+
+def save_rollouts(trajs: Sequence[TrajectoryWithRew], path: Path) -> None:
+    """imitation's own format (``imitation.data.serialize``: a HuggingFace dataset directory)."""
+    serialize.save(path, trajs)
+
+
+def load_transitions(path: Path, expert_buffer: int | None = None, seed: int = 0) -> Transitions:
+    """The demonstrations as transitions; ``expert_buffer`` keeps that many, drawn at random."""
+    trans = im_rollout.flatten_trajectories(serialize.load(path))
+    if expert_buffer is not None and expert_buffer < len(trans):
+        idx = np.sort(np.random.default_rng(seed).choice(len(trans), size=expert_buffer, replace=False))
+        trans = subset(trans, idx)
+    return trans
+
+
+def subset(trans: Transitions, idx: np.ndarray) -> Transitions:
+    """The transitions at ``idx`` (imitation's ``Transitions`` takes only ints and slices)."""
+    return Transitions(obs=trans.obs[idx], acts=trans.acts[idx], infos=trans.infos[idx],
+                       next_obs=trans.next_obs[idx], dones=trans.dones[idx])
+
+
+# ------------------------------------------------------------------------------------ GAIL
+class _GlobalProgress:
+    """SB3's progress (and so its LR schedule) measured against the learner's whole budget."""
+
+    global_total_timesteps: int = 0
+
+    def _update_current_progress_remaining(self, num_timesteps: int, total_timesteps: int) -> None:
+        total = self.global_total_timesteps or total_timesteps
+        super()._update_current_progress_remaining(num_timesteps, total)  # type: ignore[misc]
+
+
+    def _excluded_save_params(self) -> list[str]:
+        # the relabeling wrapper holds the live discriminator: keep it out of the zip, which then
+        # loads as an ordinary SB3 model (SAC.load / PPO.load)
+        return [*super()._excluded_save_params(), "replay_buffer_class", "replay_buffer_kwargs",  # type: ignore
+                "global_total_timesteps"]
+
+
+class LearnerSAC(_GlobalProgress, SAC):
+    """SB3 SAC whose schedule spans all GAIL rounds; saves ordinary SAC zips."""
+
+
+class LearnerPPO(_GlobalProgress, PPO):
+    """SB3 PPO whose schedule spans all GAIL rounds; saves ordinary PPO zips."""
+
+
+class _TrueRewardCallback(BaseCallback):
+    """Reports the true env reward (the refined reward, via Monitor) of each learner episode."""
+
+    def __init__(self, on_episode: Callable[[int, dict[str, float]], None] | None) -> None:
+        super().__init__()
+        self.on_episode = on_episode
+
+    def _on_step(self) -> bool:
+        if self.on_episode is not None:
+            for info in self.locals.get("infos", ()):
+                ep = info.get("episode")
+                if ep is not None:
+                    self.on_episode(self.num_timesteps, {"train/true_episode_reward": float(ep["r"]),
+                                                         "train/episode_length": float(ep["l"])})
+        return True
+
+
+@dataclass
+class GailLearner:
+    """A GAIL trainer, its generator and env; ``round()`` is one generator + discriminator round."""
+
+    trainer: GAIL
+    gen: SAC | PPO
+    venv: DummyVecEnv
+    cfg: ImitationSpec
+    reward_fn_holder: dict
+
+    def round(self, on_episode=None) -> dict[str, float]:
+        """Generator for ``gen_train_timesteps`` steps, then the discriminator updates; its stats."""
+        cb = _TrueRewardCallback(on_episode)
+        callbacks = [cb] if self.trainer.gen_callback is None else [self.trainer.gen_callback, cb]
+        with self.trainer.logger.accumulate_means("gen"):
+            self.gen.learn(total_timesteps=self.trainer.gen_train_timesteps, reset_num_timesteps=False,
+                           callback=callbacks)
+            self.trainer._global_step += 1
+        gen_trajs, ep_lens = self.trainer.venv_buffering.pop_trajectories()
+        self.trainer._check_fixed_horizon(ep_lens)
+        if gen_trajs:
+            self.trainer._gen_replay_buffer.store(im_rollout.flatten_trajectories_with_rew(gen_trajs))
+        stats: dict[str, list[float]] = {}
+        for _ in range(self.trainer.n_disc_updates_per_round):
+            from imitation.util import networks
+
+            with networks.training(self.trainer.reward_train):
+                for k, v in self.trainer.train_disc().items():
+                    stats.setdefault(k, []).append(float(v))
+        return {f"disc/{k}": float(np.mean(v)) for k, v in stats.items()}
+
+    def reward(self, obs, acts, next_obs, dones) -> np.ndarray:
+        """GAIL's current processed reward (what SAC's sampled batches are relabeled with)."""
+        return self.trainer.reward_train.predict_processed(obs, acts, next_obs, dones)
+
+
+def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, cfg: ImitationSpec, *,
+               seed: int, total_timesteps: int, log_dir: Path, buffer_size: int | None = None,
+               learning_starts: int | None = None) -> GailLearner:
+    """imitation's GAIL around an SB3 generator with the expert's hyperparameters."""
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    np.random.seed(seed)  # imitation's buffers draw from numpy's global generator
+    venv = make_venv(spec, seed)
+    sched = linear_schedule(algo.learning_rate_start, algo.learning_rate_end)
+    holder: dict[str, Any] = {}
+
+    def relabel(state, action, next_state, done):
+        return holder["fn"](state, action, next_state, done)
+
+    common = dict(learning_rate=sched, batch_size=algo.batch_size, gamma=algo.gamma, seed=seed, device="cpu",
+                  verbose=0, policy_kwargs={"net_arch": list(algo.net_arch)})
+    if learner == "sac":
+        gen: SAC | PPO = LearnerSAC(
+            "MlpPolicy", venv, buffer_size=buffer_size or algo.buffer_size,
+            learning_starts=algo.learning_starts if learning_starts is None else learning_starts,
+            train_freq=algo.train_freq, gradient_steps=algo.gradient_steps, tau=algo.tau,
+            replay_buffer_class=ReplayBufferRewardWrapper,
+            replay_buffer_kwargs={"replay_buffer_class": ReplayBuffer, "reward_fn": relabel}, **common)
+        gen_steps = cfg.gen_train_timesteps
+    elif learner == "ppo":
+        gen = LearnerPPO("MlpPolicy", venv, n_steps=algo.n_steps, n_epochs=algo.n_epochs, **common)
+        gen_steps = max(cfg.gen_train_timesteps // algo.n_steps, 1) * algo.n_steps
+    else:
+        raise ValueError(f"unknown learner {learner!r}")
+    gen.global_total_timesteps = total_timesteps
+    reward_net = BasicRewardNet(venv.observation_space, venv.action_space, hid_sizes=cfg.reward_net_hidden,
+                                normalize_input_layer=RunningNorm)
+    logger = im_logger.configure(str(log_dir), format_strs=["csv"])
+    trainer = GAIL(demonstrations=demos, demo_batch_size=min(cfg.demo_batch_size, len(demos)), venv=venv,
+                   gen_algo=gen, reward_net=reward_net, n_disc_updates_per_round=cfg.n_disc_updates_per_round,
+                   gen_train_timesteps=gen_steps, gen_replay_buffer_capacity=cfg.gen_replay_buffer_capacity,
+                   disc_opt_kwargs={"lr": cfg.disc_learning_rate}, custom_logger=logger, log_dir=str(log_dir),
+                   allow_variable_horizon=True)
+    holder["fn"] = trainer.reward_train.predict_processed
+    return GailLearner(trainer, gen, venv, cfg, holder)
+
+
+# ------------------------------------------------------------------------------------ BC
+def bc_policy(spec: EnvSpec, cfg: ImitationSpec) -> ActorCriticPolicy:
+    """The BC policy network (an SB3 ActorCriticPolicy), untrained."""
+    env = CapstoneAttitudeEnv(spec=spec)
+    try:
+        return ActorCriticPolicy(env.observation_space, env.action_space,
+                                 lr_schedule=lambda _: cfg.bc_learning_rate, net_arch=list(cfg.bc_net_arch))
+    finally:
+        env.close()
+
+
+def save_bc_policy(policy: ActorCriticPolicy, path: Path) -> None:
+    """Weights only (a plain tensor file: loading it runs no pickled code)."""
+    torch.save(policy.state_dict(), path)
+
+
+def load_bc_policy(spec: EnvSpec, cfg: ImitationSpec, path: Path) -> ActorCriticPolicy:
+    policy = bc_policy(spec, cfg)
+    policy.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
+    return policy
+
+
+def train_bc(spec: EnvSpec, demos: Transitions, cfg: ImitationSpec, *, seed: int, log_dir: Path,
+             on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> ActorCriticPolicy:
+    """imitation's behaviour cloning from the same demonstrations (the paper's foil, measured)."""
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    policy = bc_policy(spec, cfg)
+    logger = im_logger.configure(str(log_dir), format_strs=["csv"])
+    trainer = bc_algo.BC(observation_space=policy.observation_space, action_space=policy.action_space,
+                         demonstrations=demos, rng=np.random.default_rng(seed), policy=policy,
+                         batch_size=min(cfg.bc_batch_size, len(demos)), custom_logger=logger)
+    epoch = [0]
+    t0 = time.perf_counter()
+    probe = subset(demos, np.random.default_rng(seed).choice(len(demos), size=min(len(demos), 2048),
+                                                               replace=False))
+    obs_t = torch.as_tensor(np.array(probe.obs, dtype=np.float32))
+    acts_t = torch.as_tensor(np.array(probe.acts, dtype=np.float32))
+
+    def end_epoch() -> None:
+        epoch[0] += 1
+        if on_epoch is not None:
+            with torch.no_grad():
+                m = trainer.loss_calculator(trainer.policy, obs_t, acts_t)
+            on_epoch(epoch[0], {"bc/loss": float(m.loss), "bc/neglogp": float(m.neglogp),
+                                "bc/entropy": float(m.entropy) if m.entropy is not None else float("nan"),
+                                "bc/wall_s": time.perf_counter() - t0})
+
+    trainer.train(n_epochs=cfg.bc_epochs, on_epoch_end=end_epoch, progress_bar=False, log_interval=10**9)
+    return trainer.policy
