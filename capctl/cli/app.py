@@ -94,12 +94,13 @@ def progress_bar(label: str):
 
 
 def fail(exc: CapctlError) -> None:
-    err_console.print(f"[bold red]Error:[/] {exc}", highlight=False)
+    err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=exc.exit_code)
 
 
 from capctl.cli import evaluate as _evaluate  # noqa: E402,F401  (registers commands)
 from capctl.cli import experiments as _experiments  # noqa: E402,F401
+from capctl.cli import imitation as _imitation  # noqa: E402,F401
 from capctl.cli import runs as _runs  # noqa: E402,F401
 from capctl.cli import train as _train  # noqa: E402,F401
 
@@ -110,5 +111,5 @@ def main() -> None:
     try:
         app()
     except CapctlError as exc:  # raised outside a command body
-        err_console.print(f"[bold red]Error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
         sys.exit(exc.exit_code)

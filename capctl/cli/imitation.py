@@ -1,0 +1,90 @@
+"""``capctl rollout`` and ``capctl imitate``: expert demonstrations and GAIL / BC learners."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from capctl.cli.app import app, console, err_console, fail, matrix, progress_bar, store
+from capctl.errors import CapctlError, UserError
+
+
+@app.command("rollout")
+def rollout_cmd(
+    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id")],
+    run: Annotated[int | None, typer.Option("--run", "-r", help="expert run id (default: newest finished SAC "
+                                                                   "expert of the experiment)")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", help="episodes to record")] = None,
+    timesteps: Annotated[int | None, typer.Option("--timesteps", help="transitions to record (at least)")] = None,
+    seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
+    force: Annotated[bool, typer.Option("--force", help="roll out again even if stored")] = False,
+) -> None:
+    """Roll out a trained expert (deterministic) into imitation's trajectory format."""
+    try:
+        if episodes is not None and timesteps is not None:
+            raise UserError("give --episodes or --timesteps, not both")
+        m = matrix()
+        m.experiment(exp)
+        st = store()
+        from capctl import pipeline
+
+        with console.status("rolling out the expert"):
+            rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
+                                                  timesteps=timesteps, seed=seed, force=force)
+    except CapctlError as exc:
+        fail(exc)
+    what = "stored rollout run" if reused else "rollout run"
+    console.print(f"{what} {rid}: {stats['episodes']} episodes, {stats['transitions']:,} transitions, "
+                  f"mean return {stats['mean_return']:.1f}, mean length {stats['mean_length']:.0f} steps, "
+                  f"mean duty cycle {stats['mean_duty_cycle']:.3f}")
+    console.print(f"next: capctl imitate --exp {exp}")
+
+
+@app.command("imitate")
+def imitate_cmd(
+    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id")],
+    method: Annotated[str, typer.Option("--method", help="gail (the paper) | bc (behaviour cloning)")] = "gail",
+    learner: Annotated[str, typer.Option("--learner", help="GAIL generator: sac (the paper) | ppo (ablation)")
+                       ] = "sac",
+    expert_buffer: Annotated[int | None, typer.Option(
+        "--expert-buffer", help="expert transitions the discriminator draws from (default: all)")] = None,
+    seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
+    profile: Annotated[str, typer.Option("--profile", "-p", help="budget profile: paper | quick | smoke")] = "quick",
+    timesteps: Annotated[int | None, typer.Option("--timesteps", help="override the profile's budget")] = None,
+    rollout: Annotated[int | None, typer.Option("--rollout", help="rollout run id (default: newest)")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="continue the interrupted run of this config")] = False,
+    force: Annotated[bool, typer.Option("--force", help="train again even if an identical run finished")] = False,
+    evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the learner afterwards")
+                        ] = True,
+) -> None:
+    """Train a learner that imitates the experiment's expert rollouts, then evaluate it."""
+    try:
+        m = matrix()
+        m.experiment(exp)
+        m.profile(profile)
+        st = store()
+        from capctl import pipeline
+
+        pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                                seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout)  # validate
+        bar, update = progress_bar(f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else ""))
+        with bar:
+            out = pipeline.imitate(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                                   seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
+                                   resume=resume, force=force, progress=update)
+    except CapctlError as exc:
+        fail(exc)
+    except KeyboardInterrupt:
+        err_console.print("interrupted: the run is marked interrupted; continue it with --resume")
+        raise typer.Exit(code=130) from None
+    if out.status == "already-finished":
+        console.print(f"learner run {out.run_id} already trained this exact config; nothing to do (--force)")
+    else:
+        rate = f" at {out.steps_per_s:,.0f} steps/s" if out.steps_per_s else ""
+        console.print(f"learner run {out.run_id} finished{rate}")
+    if evaluate:
+        from capctl.cli.evaluate import evaluate_cmd
+
+        evaluate_cmd(exp=None, controller=None, run=out.run_id, horizon=None, profile=profile, force=False,
+                     plot=True)

@@ -1,0 +1,136 @@
+"""Rollouts, GAIL (SAC and PPO generators), BC and the expert-buffer ablation, with the smoke profile."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from capctl.agents import imitate
+from capctl.cli import app
+from capctl.config import load_matrix
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """A results directory with a smoke expert and its rollouts, made through the CLI."""
+    d = tmp_path_factory.mktemp("imitation") / "results"
+    r = _cli(d, "train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "0")
+    assert r.exit_code == 0, r.output
+    r = _cli(d, "rollout", "--exp", "1", "--episodes", "3")
+    assert r.exit_code == 0, r.output
+    assert "3 episodes" in r.output
+    return d
+
+
+def _cli(results, *args):
+    return CliRunner().invoke(app, ["--results", str(results), *args])
+
+
+def _db(results):
+    con = sqlite3.connect(results / "capctl.db")
+    con.row_factory = sqlite3.Row
+    return con
+
+
+def test_rollout_recorded_in_imitations_format(results):
+    from imitation.data import serialize
+
+    con = _db(results)
+    ro = con.execute("select * from runs where kind='rollout'").fetchone()
+    expert = con.execute("select * from runs where kind='expert'").fetchone()
+    assert ro["status"] == "finished" and ro["parent_run_id"] == expert["id"]
+    art = con.execute("select * from artifacts where run_id=? and kind='rollouts'", (ro["id"],)).fetchone()
+    trajs = serialize.load(results / art["path"])
+    assert len(trajs) == 3
+    import json
+
+    meta = json.loads(art["meta"])
+    assert meta["episodes"] == 3 and meta["transitions"] == sum(len(t) for t in trajs)
+    assert meta["mean_return"] == pytest.approx(np.mean([t.rews.sum() for t in trajs]))
+    assert 0.0 <= meta["mean_duty_cycle"] <= 1.0
+    names = {r[0] for r in con.execute("select name from metrics where run_id=?", (ro["id"],))}
+    assert {"rollout/episodes", "rollout/transitions", "rollout/mean_return", "rollout/mean_duty_cycle"} <= names
+    # the same rollout again is not redone
+    r = _cli(results, "rollout", "--exp", "1", "--episodes", "3")
+    assert r.exit_code == 0 and "stored rollout run" in r.output
+
+
+@pytest.mark.parametrize(("args", "algo"), [
+    (["--learner", "sac"], "sac"),
+    (["--learner", "ppo", "--timesteps", "2048"], "ppo"),
+    (["--learner", "sac", "--expert-buffer", "16"], "sac"),
+    (["--method", "bc"], "bc"),
+])
+def test_learner_trains_evaluates_and_is_recorded(results, args, algo):
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", *args)
+    assert r.exit_code == 0, r.output
+    con = _db(results)
+    run = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
+    assert run["status"] == "finished" and run["algo"] == algo
+    kinds = {x[0] for x in con.execute("select kind from artifacts where run_id=?", (run["id"],))}
+    names = {x[0] for x in con.execute("select distinct name from metrics where run_id=?", (run["id"],))}
+    if algo == "bc":
+        assert "policy" in kinds and {"bc/loss", "bc/neglogp"} <= names
+    else:
+        assert "model" in kinds
+        assert {"train/true_episode_reward", "disc/disc_loss", "disc/disc_acc"} <= names
+    if "--expert-buffer" in args:
+        n = con.execute("select value from metrics where run_id=? and name='disc/n_expert'", (run["id"],)).fetchone()
+        assert n[0] == 16  # the discriminator draws from the 16 kept transitions
+    ev = con.execute("select * from runs where kind='evaluation' and parent_run_id=?", (run["id"],)).fetchone()
+    assert ev["status"] == "finished"
+    assert con.execute("select count(*) from eval_results where run_id=?", (ev["id"],)).fetchone()[0] == 6
+
+
+def test_learner_model_is_an_ordinary_sb3_zip(results):
+    from stable_baselines3 import SAC
+
+    con = _db(results)
+    run = con.execute("select id from runs where kind='learner' and algo='sac' order by id").fetchone()
+    art = con.execute("select path from artifacts where run_id=? and kind='model'", (run[0],)).fetchone()
+    model = SAC.load(results / art[0], device="cpu")
+    assert model.predict(np.zeros(10, np.float32), deterministic=True)[0].shape == (3,)
+
+
+def test_imitate_without_rollouts_says_which_command(tmp_path):
+    r = _cli(tmp_path / "r", "imitate", "--exp", "2", "--profile", "smoke")
+    assert r.exit_code == 2
+    assert "capctl rollout --exp 2" in r.output
+
+
+def test_relabeling_changes_the_rewards_sac_trains_on(results):
+    """SAC's sampled rewards follow the discriminator of now, not the one at collection time."""
+    m = load_matrix()
+    spec = m.env_spec("1", profile="smoke")
+    con = _db(results)
+    art = con.execute("select path from artifacts where kind='rollouts'").fetchone()
+    demos = imitate.load_transitions(results / art[0])
+    g = imitate.build_gail(m.algorithm("sac"), "sac", spec, demos, m.imitation_for("smoke"), seed=0,
+                           total_timesteps=400, log_dir=results / "tmp-log", buffer_size=2000, learning_starts=100)
+    g.round()
+    buf = g.gen.replay_buffer
+    assert isinstance(buf, imitate.ReplayBufferRewardWrapper)
+    inner = buf.replay_buffer
+    n = inner.pos
+    stored = inner.rewards[:n, 0].copy()  # what the reward wrapper gave at collection time
+    torch.manual_seed(0)
+    np.random.seed(0)
+    before = buf.sample(256).rewards.numpy().ravel()
+    # the same indices again, after the discriminator changes
+    with torch.no_grad():
+        for p in g.trainer._reward_net.parameters():
+            p.add_(torch.randn_like(p))
+    np.random.seed(0)
+    after = buf.sample(256).rewards.numpy().ravel()
+    assert not np.allclose(before, after), "sampled rewards did not follow the discriminator"
+    # and they are GAIL's processed reward of the current discriminator, not the stored ones
+    np.random.seed(0)
+    s = inner.sample(256)
+    expect = g.reward(s.observations.numpy(), s.actions.numpy(), s.next_observations.numpy(),
+                      s.dones.numpy().ravel())
+    np.testing.assert_allclose(after, expect, rtol=1e-5, atol=1e-6)
+    assert np.isfinite(stored).all()
