@@ -49,6 +49,12 @@ def make_env_spec(experiment: int | str = 1, *, experiments_file: str | None = N
     return spec.with_overrides(**overrides) if overrides else spec
 
 
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a)
+    a.flags.writeable = False
+    return a
+
+
 class CapstoneAttitudeEnv(MujocoEnv):
     """CAPSTONE attitude control under unknown perturbations (see module docstring)."""
 
@@ -81,6 +87,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
         self.task = AttitudeTask(spec, self.model, [self.data])
         self._rngs = [self.np_random]
         self._steps = 0
+        self._perturbation_info: dict[str, np.ndarray] = {}
 
     # gymnasium's MujocoEnv sets the action space from the actuators' ctrlrange; ours is [-1, 1].
     def _set_action_space(self):
@@ -101,6 +108,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
             q, w = sample_initial_state(self.np_random, math.radians(self.spec_.initial_rate_max_deg_s))
         obs = self.task.reset(q[None], w[None], self._rngs)
         self._steps = 0
+        self._perturbation_info = {k: _readonly(v[0]) for k, v in self.task.drawn.items()}
         q_t, w_t = self.task.true_state()
         info = self._info(q_t[0], w_t[0], np.zeros(3), np.zeros(3), self.task.pointing_error(q_t)[0])
         if self.render_mode == "human":
@@ -123,15 +131,17 @@ class CapstoneAttitudeEnv(MujocoEnv):
         return r.obs[0], float(r.reward[0]), bool(r.terminated[0]), truncated, info
 
     def _info(self, q, w, m_cmd, m_app, alpha) -> dict[str, Any]:
+        # every array here is made fresh by the task each step, so no copies are needed; the
+        # episode's perturbation constants are one read-only dict per episode
         q_meas, w_meas = self.task.last_measured
         return {
             "time_s": self._steps * self.task.dt,
-            "attitude_true": q.copy(),
-            "rate_true": w.copy(),
-            "attitude_perceived": q_meas[0].copy(),
-            "rate_measured": w_meas[0].copy(),
-            "torque_commanded": np.asarray(m_cmd, float).copy(),
-            "torque_applied": np.asarray(m_app, float).copy(),
-            "pointing_error_deg": float(np.degrees(alpha)),
-            "perturbation": {k: v[0].copy() for k, v in self.task.drawn.items()},
+            "attitude_true": q,
+            "rate_true": w,
+            "attitude_perceived": q_meas[0],
+            "rate_measured": w_meas[0],
+            "torque_commanded": m_cmd,
+            "torque_applied": m_app,
+            "pointing_error_deg": math.degrees(alpha),
+            "perturbation": self._perturbation_info,
         }

@@ -108,8 +108,7 @@ def random_quaternion(rng: np.random.Generator) -> np.ndarray:
 def canonical(q: np.ndarray) -> np.ndarray:
     """The representative of ``+-q`` with ``w >= 0`` (both describe the same rotation)."""
     q = np.asarray(q, dtype=float)
-    sign = np.where(q[..., :1] < 0.0, -1.0, 1.0)
-    return q * sign
+    return q * np.copysign(1.0, q[..., :1])
 
 
 def _rotation_quadratic_forms() -> np.ndarray:

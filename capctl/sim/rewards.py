@@ -59,12 +59,13 @@ class PointingReward:
     ) -> dict[str, np.ndarray]:
         """Each term for a batch; ``alpha`` in rad, torques (N, 3) in N m."""
         w = self.w
+        # bool * float: the indicator terms without np.where (the env's hot path)
         return {
-            "attitude": w.attitude * np.exp(-alpha / w.attitude_scale_rad),
-            "control": -w.control * np.sqrt((torque_commanded * torque_commanded).sum(axis=-1)) / self._m_max_norm,
-            "worse": np.where(alpha > alpha_prev, -w.worse, 0.0),
-            "stay": np.where(alpha <= self._stay_rad, w.stay, 0.0),
-            "out_of_bound": np.where(terminated, -w.out_of_bound, 0.0),
+            "attitude": w.attitude * np.exp(alpha * (-1.0 / w.attitude_scale_rad)),
+            "control": (-w.control / self._m_max_norm) * np.sqrt((torque_commanded * torque_commanded).sum(axis=-1)),
+            "worse": (alpha > alpha_prev) * -w.worse,
+            "stay": (alpha <= self._stay_rad) * w.stay,
+            "out_of_bound": np.asarray(terminated, dtype=bool) * -w.out_of_bound,
         }
 
     @staticmethod

@@ -150,7 +150,7 @@ class AttitudeTask:
 
     def step(self, actions: np.ndarray, rngs) -> StepResult:
         """Hold the (perturbed) torque for ``frame_skip`` physics steps; observe and score."""
-        a = np.clip(np.asarray(actions, dtype=float).reshape(self.n, 3), -1.0, 1.0)
+        a = np.minimum(np.maximum(np.asarray(actions, dtype=float).reshape(self.n, 3), -1.0), 1.0)
         m_cmd = a * self.spec.max_torque_nm
         m_app = self.perturbations.actuate(m_cmd, rngs)
         for d, m in zip(self.datas, m_app):
