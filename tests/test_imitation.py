@@ -134,3 +134,8 @@ def test_relabeling_changes_the_rewards_sac_trains_on(results):
                       s.dones.numpy().ravel())
     np.testing.assert_allclose(after, expect, rtol=1e-5, atol=1e-6)
     assert np.isfinite(stored).all()
+    # the lean reward function is imitation's predict_processed, bit for bit
+    fast = g.reward_fn_holder["fn"](s.observations.numpy(), s.actions.numpy(), s.next_observations.numpy(),
+                                    s.dones.numpy().ravel())
+    np.testing.assert_array_equal(fast, expect)
+    assert not g.trainer.reward_train.training  # kept in eval mode between discriminator updates

@@ -8,7 +8,7 @@ purpose (see ``docs/imitation.md``):
   draw from the last ``gen_replay_buffer_capacity`` generator samples.
 * SAC's replay buffer keeps the reward that the discriminator gave at collection time; we wrap it
   in ``ReplayBufferRewardWrapper`` so every sampled batch is relabeled with GAIL's *current*
-  processed reward (``gail.reward_train.predict_processed``).
+  processed reward (``gail.reward_train.predict_processed``, via :class:`ProcessedReward`).
 
 The generator's learning-rate schedule follows the learner's whole budget (SB3 would restart the
 linear decay at every ``learn`` call that GAIL makes per round).
@@ -159,6 +159,27 @@ class _TrueRewardCallback(BaseCallback):
         return True
 
 
+class ProcessedReward:
+    """GAIL's processed reward, exactly ``reward_train.predict_processed``, minus its mode switching.
+
+    imitation's ``predict_th`` switches the whole reward net to eval mode and back on every call
+    (a recursive ``Module.train``), which costs more than the net itself at SAC's batch of 64.
+    capctl keeps the reward net in eval mode between discriminator updates (imitation's
+    ``networks.training`` context restores that mode after each update), so the switch is not
+    needed; when the net is found in training mode this falls back to ``predict_processed``.
+    """
+
+    def __init__(self, reward_train) -> None:
+        self.net = reward_train
+
+    def __call__(self, state, action, next_state, done) -> np.ndarray:
+        if self.net.training:
+            return self.net.predict_processed(state, action, next_state, done)
+        s, a, ns, d = self.net.preprocess(state, action, next_state, done)
+        with torch.no_grad():
+            return self.net(s, a, ns, d).cpu().numpy()
+
+
 @dataclass
 class GailLearner:
     """A GAIL trainer, its generator and env; ``round()`` is one generator + discriminator round."""
@@ -233,7 +254,10 @@ def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, 
                    gen_train_timesteps=gen_steps, gen_replay_buffer_capacity=cfg.gen_replay_buffer_capacity,
                    disc_opt_kwargs={"lr": cfg.disc_learning_rate}, custom_logger=logger, log_dir=str(log_dir),
                    allow_variable_horizon=True)
-    holder["fn"] = trainer.reward_train.predict_processed
+    trainer.reward_train.eval()  # eval between discriminator updates (see ProcessedReward)
+    fast = ProcessedReward(trainer.reward_train)
+    holder["fn"] = fast  # relabels every SAC batch
+    trainer.venv_wrapped.reward_fn = fast  # the reward at collection time: the same function
     return GailLearner(trainer, gen, venv, cfg, holder)
 
 

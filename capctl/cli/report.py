@@ -1,0 +1,313 @@
+"""``capctl report`` and ``capctl plot``: the paper's tables and figures from the results database.
+
+Reports only read the database (and the sha256-checked trace artifacts); they never train or
+evaluate and never import torch or MuJoCo. A row or panel whose runs are missing is not printed:
+the missing runs are listed with the commands that make them.
+"""
+
+from __future__ import annotations
+
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capctl.cli.app import app, console, err_console, fail, matrix, state, store
+from capctl.errors import CapctlError, UserError
+
+plot_app = typer.Typer(help="Figures: alpha(t) traces and learning curves.", no_args_is_help=True)
+app.add_typer(plot_app, name="plot")
+
+
+def _exps(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    keys = [t.strip() for t in text.split(",") if t.strip()]
+    if not keys:
+        raise UserError("--exp needs at least one experiment id (e.g. 1 or 2,3,4)")
+    return keys
+
+
+def _same_options_hint() -> str:
+    opts = []
+    if state.results != Path("results"):
+        opts.append(f"--results {state.results}")
+    if state.db:
+        opts.append("--db URL")
+    if state.experiments:
+        opts.append(f"--experiments {state.experiments}")
+    return f" (give them the same {' '.join(opts)} as this command)" if opts else ""
+
+
+def print_missing(missing, *, to_stderr: bool = False) -> None:
+    """The missing runs as a list, each with the commands that make it."""
+    if not missing:
+        return
+    from rich.markup import escape
+
+    con = err_console if to_stderr else console
+    con.print(f"[bold yellow]Missing runs ({len(missing)})[/]: run these, then report again"
+              f"{escape(_same_options_hint())}", highlight=False, soft_wrap=True)
+    for m in missing:
+        con.print(escape(f"  - experiment {m.exp}, {m.row}: {m.reason}"), highlight=False, soft_wrap=True)
+        for c in m.commands:
+            con.print(f"      [cyan]{escape(c)}[/]", highlight=False, soft_wrap=True)
+
+
+def _emit(df, fmt: str, out: Path | None) -> None:
+    from capctl.report import tables
+
+    text = tables.render(df, fmt)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+        console.print(f"wrote {out} ({len(df)} rows, {fmt})", highlight=False, soft_wrap=True)
+        print_missing(df.attrs.get("missing", []))
+        return
+    if fmt == "rich":
+        console.print(tables.rich_table(df))
+        for note in df.attrs.get("notes", []):
+            console.print(f"[dim]{note}[/]", highlight=False)
+        print_missing(df.attrs.get("missing", []))
+        return
+    sys.stdout.write(text)
+    sys.stdout.flush()
+    if fmt == "csv":  # stdout stays parseable: the missing list goes to stderr
+        print_missing(df.attrs.get("missing", []), to_stderr=True)
+
+
+@app.command("report")
+def report_cmd(
+    table: Annotated[int | None, typer.Option("--table", "-t", help="the paper's table: 1 (perturbation matrix) "
+                                                                    "or 2-6 (learner vs expert)")] = None,
+    paper: Annotated[bool, typer.Option("--paper", help="the published value and the difference beside each "
+                                                        "measured one (tables 2-6)")] = False,
+    fmt: Annotated[str, typer.Option("--format", "-F", help="rich | markdown | latex | csv")] = "rich",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="write to this file (with --all: directory)")
+                   ] = None,
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="only runs of this profile (default: "
+                                                                        "that of the newest evaluation)")] = None,
+    baseline: Annotated[bool, typer.Option("--baseline", help="PD controller vs expert vs learner, "
+                                                              "every experiment")] = False,
+    ablation: Annotated[str | None, typer.Option("--ablation", help="algo | reward | learner | expert-buffer")
+                        ] = None,
+    all_: Annotated[bool, typer.Option("--all", help="every table (markdown and csv), every figure the database "
+                                                     "supports and an index.md, under --out DIR")] = False,
+    exp: Annotated[str | None, typer.Option("--exp", "-e", help="experiments for --baseline / --ablation "
+                                                                "(e.g. 2,3,4; default: the paper's)")] = None,
+) -> None:
+    """The paper's tables (and every figure, with --all) from the results database."""
+    from capctl.report import tables
+
+    try:
+        chosen = [name for name, on in (("--table", table is not None), ("--baseline", baseline),
+                                        ("--ablation", ablation is not None), ("--all", all_)) if on]
+        if len(chosen) != 1:
+            raise UserError("give one of --table N, --baseline, --ablation KIND or --all"
+                            + (f" (not {' and '.join(chosen)})" if chosen else ""))
+        if fmt not in tables.FORMATS:
+            raise UserError(f"unknown format {fmt!r}; known: {', '.join(tables.FORMATS)}")
+        if paper and (table is None or table == 1):
+            raise UserError("--paper goes with --table 2 to 6 (the published learner and expert values)")
+        if exp is not None and table is not None:
+            raise UserError("--exp goes with --baseline or --ablation; the paper's tables have their experiments")
+        if ablation is not None and ablation not in tables.ABLATIONS:
+            raise UserError(f"unknown ablation {ablation!r}; known: {', '.join(tables.ABLATIONS)}")
+        if table is not None:
+            tables.check_table(table)
+        m = matrix()
+        if profile is not None:
+            m.profile(profile)
+        exps = _exps(exp)
+        if exps:
+            for k in exps:
+                m.experiment(k)
+        if table == 1:
+            df = tables.table1(m)
+        else:
+            st = store()
+            if all_:
+                outdir = out if out is not None else Path(state.results) / "report"
+                index = write_all(st, m, outdir, profile)
+                console.print(f"wrote {index} (tables under {outdir / 'tables'}, figures under "
+                              f"{outdir / 'figures'})", highlight=False, soft_wrap=True)
+                return
+            if table is not None:
+                df = tables.paper_table(st, m, table, profile=profile, paper=paper)
+            elif baseline:
+                df = tables.baseline_table(st, m, profile=profile, exps=exps)
+            else:
+                df = tables.ablation_table(st, m, ablation, profile=profile, exps=exps)
+    except CapctlError as exc:
+        fail(exc)
+    if df.empty:
+        from rich.markup import escape
+
+        console.print(f"[bold]{escape(df.attrs.get('title', ''))}[/]: no row yet.", highlight=False, soft_wrap=True)
+        print_missing(df.attrs.get("missing", []))
+        raise typer.Exit(code=1)
+    _emit(df, fmt, out)
+
+
+# ------------------------------------------------------------------------------------ report --all
+def write_all(st, m, outdir: Path, profile: str | None) -> Path:
+    """Every table (markdown + csv), every figure the database supports, and ``outdir/index.md``."""
+    from capctl import __version__
+    from capctl.report import plots, tables
+
+    cat = tables.Catalog(st, m)
+    prof, how = tables.resolve_profile(cat, profile)
+    tdir, fdir = outdir / "tables", outdir / "figures"
+    tdir.mkdir(parents=True, exist_ok=True)
+    fdir.mkdir(parents=True, exist_ok=True)
+
+    frames = [tables.table1(m)] + [tables.paper_table(cat, m, n, profile=prof, paper=True)
+                                   for n in sorted(tables.PAPER_TABLES)]
+    frames.append(tables.baseline_table(cat, m, profile=prof))
+    frames += [tables.ablation_table(cat, m, kind, profile=prof) for kind in tables.ABLATIONS]
+
+    lines = ["# capctl report", "",
+             f"Database `{st.url}`, experiments `{m.path.name}`, {how}; capctl {__version__}, "
+             f"written {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}.", "",
+             "Every number is a mean over the six evaluation initial states (RMS, max, min in deg; duty cycle = "
+             "fraction of T within 10 deg). Tables 2-6 print the paper's value and the difference "
+             "(measured - paper) beside each measured one.", "", "## Tables", ""]
+    eval_ids: list[int] = []
+    for df in frames:
+        name = df.attrs["name"]
+        (tdir / f"{name}.md").write_text(tables.render(df, "markdown"), encoding="utf-8")
+        (tdir / f"{name}.csv").write_text(tables.render(df, "csv"), encoding="utf-8")
+        lines += [f"### {df.attrs['title']}", "", tables.render(df, "markdown").split("\n", 2)[2].rstrip(), "",
+                  f"[csv](tables/{name}.csv) · [markdown](tables/{name}.md)", ""]
+        if "evals" in df.columns:
+            for cell in df["evals"]:
+                eval_ids += [int(x) for x in str(cell).split() if x.isdigit()]
+
+    figures: list[tuple[str, plots.Figure]] = []
+    skipped: list[str] = []
+    for eid in dict.fromkeys(eval_ids):
+        try:
+            figures.append(("Evaluations: alpha(t) from the six initial states", plots.trace_figure(cat, m, eid, fdir)))
+        except CapctlError as exc:
+            skipped.append(f"trace of evaluation run {eid}: {exc}")
+    for group in plots.GROUPS:
+        for role in plots.ROLES:
+            try:
+                figures.append(("Experiment groups", plots.group_figure(cat, m, group, role, prof, fdir)))
+            except tables.NothingToReport:
+                skipped.append(f"group {group} ({role}): no evaluated run of any of its experiments")
+    curve_sets: list[tuple[str | None, list[str]]] = [(None, list(tables.LEARNER_EXPERIMENTS))]
+    curve_sets += [(kind, list(tables.ABLATIONS[kind][0])) for kind in ("algo", "learner", "expert-buffer")]
+    for abl, keys in curve_sets:
+        try:
+            figures.append(("Learning curves", plots.curves_figure(cat, m, keys, prof, abl, out_dir=fdir)))
+        except tables.NothingToReport:
+            skipped.append(f"curves ({abl or 'learner vs expert'}): no finished run with a learning curve")
+
+    lines += ["## Figures", ""]
+    section = None
+    for sec, fig in figures:
+        if sec != section:
+            lines += [f"### {sec}", ""]
+            section = sec
+        png = fig.paths[0].relative_to(outdir).as_posix()
+        pdf = fig.paths[1].relative_to(outdir).as_posix() if len(fig.paths) > 1 else None
+        lines += [f"![{fig.title}]({png})", "", f"_{fig.title}_" + (f" ([pdf]({pdf}))" if pdf else ""), ""]
+        for mi in fig.missing:
+            cmds = ", then ".join(f"`{c}`" for c in mi.commands)
+            lines.append(f"- not drawn: experiment {mi.exp}, {mi.row}: {mi.reason}" + (f": {cmds}" if cmds else ""))
+        if fig.missing:
+            lines.append("")
+    if not figures:
+        lines += ["_No figure yet: no evaluated run in this profile._", ""]
+    if skipped:
+        lines += ["### Figures not drawn", ""] + [f"- {s}" for s in skipped] + [""]
+    index = outdir / "index.md"
+    index.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
+    return index
+
+
+# ------------------------------------------------------------------------------------ capctl plot
+def _figure_out(out: Path | None) -> Path:
+    return out if out is not None else Path(state.results) / "figures"
+
+
+def _print_figure(fig) -> None:
+    console.print(f"figure: {fig.paths[0]}  ({', '.join(p.suffix[1:] for p in fig.paths[1:])} beside it)",
+                  highlight=False, soft_wrap=True)
+    if fig.missing:
+        console.print("[dim]panels or lines not drawn:[/]")
+        print_missing(fig.missing)
+
+
+@plot_app.command("trace")
+def plot_trace_cmd(
+    run: Annotated[int | None, typer.Option("--run", "-r", help="an evaluation run, or an expert / learner run "
+                                                                "(its newest evaluation)")] = None,
+    exp_group: Annotated[str | None, typer.Option("--exp-group", "-g", help="single-failure | failure-misalignment "
+                                                                            "| two-failures | gyro | gyro-drift")
+                         ] = None,
+    role: Annotated[str, typer.Option("--role", help="with --exp-group: expert | learner | pd")] = "expert",
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="with --exp-group: runs of this profile")
+                       ] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
+) -> None:
+    """alpha(t) from the six initial states: one evaluation, or one panel per experiment of a group."""
+    from capctl.report import plots, tables
+
+    try:
+        if (run is None) == (exp_group is None):
+            raise UserError("give either --run ID or --exp-group NAME")
+        if exp_group is not None and exp_group not in plots.GROUPS:
+            raise UserError(f"unknown experiment group {exp_group!r}; known: {', '.join(plots.GROUPS)}")
+        if role not in plots.ROLES:
+            raise UserError(f"unknown role {role!r}; known: {', '.join(plots.ROLES)}")
+        m = matrix()
+        if profile is not None:
+            m.profile(profile)
+        st = store()
+        if run is not None:
+            fig = plots.trace_figure(st, m, run, _figure_out(out))
+        else:
+            fig = plots.group_figure(st, m, exp_group, role, profile, _figure_out(out))
+    except tables.NothingToReport as exc:
+        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
+        print_missing(exc.missing)
+        raise typer.Exit(code=1) from None
+    except CapctlError as exc:
+        fail(exc)
+    _print_figure(fig)
+
+
+@plot_app.command("curves")
+def plot_curves_cmd(
+    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id(s): 1, or 1,2,3 (one panel each)")],
+    ablation: Annotated[str | None, typer.Option("--ablation", help="algo (SAC vs DDPG expert) | learner (GAIL-SAC "
+                                                                    "vs GAIL-PPO) | expert-buffer")] = None,
+    window: Annotated[int, typer.Option("--window", help="rolling mean over this many episodes")] = 20,
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="runs of this profile")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
+) -> None:
+    """Mean episode reward over timesteps: learner (true reward) vs expert, or an ablation."""
+    from capctl.report import plots, tables
+
+    try:
+        keys = _exps(exp)
+        if ablation is not None and ablation not in plots.CURVE_ABLATIONS and ablation != "reward":
+            raise UserError(f"unknown ablation {ablation!r}; known: algo, learner, expert-buffer")
+        m = matrix()
+        for k in keys:
+            m.experiment(k)
+        if profile is not None:
+            m.profile(profile)
+        st = store()
+        fig = plots.curves_figure(st, m, keys, profile, ablation, window, _figure_out(out))
+    except tables.NothingToReport as exc:
+        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
+        print_missing(exc.missing)
+        raise typer.Exit(code=1) from None
+    except CapctlError as exc:
+        fail(exc)
+    _print_figure(fig)

@@ -1,0 +1,357 @@
+"""capctl report / capctl plot on one smoke database built through the CLI.
+
+The database: a SAC expert of experiment 1 (smoke profile), its rollouts, a GAIL-SAC learner
+(evaluated by ``imitate``), the expert's evaluation and PD evaluations of experiments 1 and 2.
+Expected numbers are computed from ``eval_results`` with sqlite3 directly, not through capctl.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+import shutil
+import sqlite3
+import subprocess
+import sys
+import textwrap
+import tomllib
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from capctl.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_T2 = {"learner": (13.7349, 0.9331, 116.3232, 1.1510), "expert": (10.6214, 0.9824, 110.3312, 0.8788)}
+METRICS = ("RMS", "duty cycle", "max", "min")
+COLUMNS = {"RMS": "rms_deg", "duty cycle": "duty_cycle", "max": "max_deg", "min": "min_deg"}
+
+
+def _cli(results: Path, *args: str):
+    return CliRunner().invoke(app, ["--results", str(results), *args])
+
+
+def _ok(r):
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def _db(results: Path) -> sqlite3.Connection:
+    con = sqlite3.connect(results / "capctl.db")
+    con.row_factory = sqlite3.Row
+    return con
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("report") / "results"
+    _ok(_cli(d, "train", "expert", "--exp", "1", "--profile", "smoke"))
+    _ok(_cli(d, "rollout", "--exp", "1"))
+    _ok(_cli(d, "imitate", "--exp", "1", "--profile", "smoke"))  # trains the GAIL-SAC learner and evaluates it
+    con = _db(d)
+    expert = con.execute("select id from runs where kind='expert'").fetchone()[0]
+    con.close()
+    _ok(_cli(d, "evaluate", "--run", str(expert), "--no-plot"))
+    _ok(_cli(d, "evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot"))
+    _ok(_cli(d, "evaluate", "--exp", "2", "--controller", "pd", "--profile", "smoke", "--no-plot"))
+    return d
+
+
+@pytest.fixture(scope="module")
+def ids(results) -> dict[str, int]:
+    con = _db(results)
+    q = lambda sql: con.execute(sql).fetchone()[0]
+    out = {"expert": q("select id from runs where kind='expert'"),
+           "learner": q("select id from runs where kind='learner'")}
+    out["expert_eval"] = q(f"select id from runs where kind='evaluation' and parent_run_id={out['expert']}")
+    out["learner_eval"] = q(f"select id from runs where kind='evaluation' and parent_run_id={out['learner']}")
+    out["pd1_eval"] = q("select r.id from runs r join experiments e on r.experiment_id=e.id "
+                        "where r.kind='evaluation' and r.parent_run_id is null and e.key='1'")
+    con.close()
+    return out
+
+
+def _expected(results: Path, eval_ids: list[int]) -> dict[str, float]:
+    """The mean over seeds of each evaluation's mean over its initial states, straight from sqlite."""
+    con = _db(results)
+    per = [con.execute("select avg(rms_deg), avg(duty_cycle), avg(max_deg), avg(min_deg), count(*) "
+                       "from eval_results where run_id=?", (i,)).fetchone() for i in eval_ids]
+    con.close()
+    assert all(p[4] == 6 for p in per)
+    return {m: sum(p[k] for p in per) / len(per) for k, m in enumerate(METRICS)}
+
+
+def _csv(r) -> pd.DataFrame:
+    return pd.read_csv(io.StringIO(r.stdout), dtype={"exp": str, "runs": str, "evals": str})
+
+
+# ------------------------------------------------------------------------------------ tables
+def test_table2_csv_numbers_come_from_eval_results(results, ids):
+    df = _csv(_ok(_cli(results, "report", "--table", "2", "--format", "csv")))
+    assert list(df["row"]) == ["learner", "expert"] and list(df["exp"]) == ["1", "1"]
+    assert list(df.columns[:6]) == ["exp", "row", *METRICS]
+    for role in ("learner", "expert"):
+        row = df[df["row"] == role].iloc[0]
+        assert int(row["evals"]) == ids[f"{role}_eval"] and int(row["runs"]) == ids[role]
+        assert row["n_seeds"] == 1 and row["T (s)"] == 20.0
+        for m, v in _expected(results, [ids[f"{role}_eval"]]).items():
+            assert row[m] == pytest.approx(v, rel=1e-12, abs=1e-12)
+
+
+def test_table2_with_paper_values_and_differences(results):
+    df = _csv(_ok(_cli(results, "report", "--table", "2", "--paper", "--format", "csv")))
+    cols = list(df.columns)
+    for m in METRICS:
+        assert cols.index(f"{m} paper") == cols.index(m) + 1 and cols.index(f"{m} diff") == cols.index(m) + 2
+    for role, published in PAPER_T2.items():
+        row = df[df["row"] == role].iloc[0]
+        for m, p in zip(METRICS, published):
+            assert row[f"{m} paper"] == pytest.approx(p)
+            assert row[f"{m} diff"] == pytest.approx(row[m] - p)
+    md = _ok(_cli(results, "report", "--table", "2", "--paper", "--format", "markdown")).stdout
+    assert "13.7349" in md and "0.9331" in md and "116.3232" in md and "1.1510" in md
+    learner = next(line for line in md.splitlines() if line.startswith("| 1 | learner |"))
+    cells = [c.strip() for c in learner.strip("|").split("|")]
+    assert cells[3] == "13.7349" and cells[4] == f"{float(cells[2]) - 13.7349:+.4f}"
+    rich = _ok(_cli(results, "report", "--table", "2", "--paper")).stdout
+    assert "Table 2" in rich and "13.7349" in rich and "10.6214" in rich and "measured - paper" in rich
+
+
+def test_every_format_parses(results):
+    md = _ok(_cli(results, "report", "--table", "2", "--format", "markdown")).stdout.splitlines()
+    header = next(i for i, line in enumerate(md) if line.startswith("| exp | row | RMS |"))
+    assert re.fullmatch(r"\|( -{3}:? \|)+", md[header + 1])
+    body = [line for line in md[header + 2:] if line.startswith("|")]
+    assert len(body) == 2
+    tex = _ok(_cli(results, "report", "--table", "2", "--format", "latex")).stdout
+    assert tex.count(r"\begin{tabular}") == 1 and tex.count(r"\end{tabular}") == 1
+    inner = tex.split(r"\begin{tabular}")[1].split(r"\end{tabular}")[0]
+    rows = [line for line in inner.splitlines() if line.rstrip().endswith(r"\\")]
+    assert len(rows) == 1 + 2  # header + learner + expert
+    assert all(line.count("&") == rows[0].count("&") for line in rows)
+    assert r"\caption{Table 2" in tex and "n\\_seeds" in tex
+    out = results.parent / "t2.tex"
+    r = _ok(_cli(results, "report", "--table", "2", "--format", "latex", "--out", str(out)))
+    assert out.read_text() == tex and "wrote" in r.output
+    t1 = _csv(_ok(_cli(results, "report", "--table", "1", "--format", "csv")))
+    from capctl.config import load_matrix
+
+    assert list(t1["exp"]) == [e.key for e in load_matrix(ROOT / "experiments.toml").experiments]
+    assert "x_fail" in t1.set_index("exp").loc["2", "perturbations"]
+
+
+def test_default_profile_is_the_newest_evaluations(results):
+    r = _ok(_cli(results, "report", "--table", "2"))
+    assert "profile smoke" in r.stdout and "newest finished evaluation" in r.stdout
+    r = _cli(results, "report", "--table", "2", "--profile", "quick")
+    assert r.exit_code == 1  # nothing of the quick profile: no row, the missing list instead
+    assert "capctl train expert --exp 1 --profile quick" in r.stdout
+
+
+def test_table3_names_the_missing_runs_and_commands(results):
+    r = _cli(results, "report", "--table", "3")
+    assert r.exit_code == 1, r.output  # no row printed
+    out = r.stdout
+    assert "capctl train expert --exp 8 --profile smoke" in out
+    assert "capctl rollout --exp 8" in out and "capctl imitate --exp 8 --profile smoke" in out
+    assert "experiment 8, expert" in out and "experiment 8, learner" in out
+    from capctl.config import load_matrix
+    from capctl.report import tables
+    from capctl.store.db import Store
+
+    df = tables.paper_table(Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results),
+                            load_matrix(ROOT / "experiments.toml"), 3)
+    assert df.empty and {(m.exp, m.row) for m in df.attrs["missing"]} == {("8", "learner"), ("8", "expert")}
+
+
+def test_missing_evaluation_and_several_seeds(results, tmp_path, ids):
+    """A second seed without an evaluation is named with its command; evaluated, it makes mean and std."""
+    d = tmp_path / "results"
+    shutil.copytree(results, d)
+    _ok(_cli(d, "train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "1"))
+    con = _db(d)
+    seed1 = con.execute("select id from runs where kind='expert' and seed=1").fetchone()[0]
+    con.close()
+    r = _ok(_cli(d, "report", "--table", "2"))
+    assert f"capctl evaluate --run {seed1}" in r.stdout and f"run {seed1} (seed 1)" in r.stdout
+    _ok(_cli(d, "evaluate", "--run", str(seed1), "--no-plot"))
+    df = _csv(_ok(_cli(d, "report", "--table", "2", "--format", "csv")))
+    row = df[df["row"] == "expert"].iloc[0]
+    con = _db(d)
+    ev1 = con.execute("select id from runs where kind='evaluation' and parent_run_id=?", (seed1,)).fetchone()[0]
+    per = [[con.execute(f"select avg({COLUMNS[m]}) from eval_results where run_id=?", (e,)).fetchone()[0]
+            for m in METRICS] for e in (ids["expert_eval"], ev1)]
+    con.close()
+    assert row["n_seeds"] == 2 and row["runs"] == f"{ids['expert']} {seed1}"
+    for k, m in enumerate(METRICS):
+        a, b = per[0][k], per[1][k]
+        assert row[m] == pytest.approx((a + b) / 2)
+        assert row[f"{m} std"] == pytest.approx(abs(a - b) / math.sqrt(2))  # sample std of two values
+    assert df[df["row"] == "learner"].iloc[0]["n_seeds"] == 1
+    assert "±" in _ok(_cli(d, "report", "--table", "2", "--format", "markdown")).stdout
+
+
+def test_baseline_and_ablations(results, ids):
+    df = _csv(_ok(_cli(results, "report", "--baseline", "--format", "csv")))
+    assert [tuple(x) for x in df[["exp", "row"]].values] == [("1", "PD"), ("1", "expert"), ("1", "learner"),
+                                                             ("2", "PD")]
+    pd1 = df[(df["exp"] == "1") & (df["row"] == "PD")].iloc[0]
+    for m, v in _expected(results, [ids["pd1_eval"]]).items():
+        assert pd1[m] == pytest.approx(v)
+    r = _ok(_cli(results, "report", "--baseline", "--exp", "2"))
+    assert "capctl train expert --exp 2 --profile smoke" in r.stdout
+
+    r = _ok(_cli(results, "report", "--ablation", "learner", "--format", "markdown"))
+    assert "| 1 | GAIL-SAC |" in r.stdout
+    assert "capctl imitate --exp 1 --learner ppo --timesteps 2048 --profile smoke" in r.stdout
+    r = _ok(_cli(results, "report", "--ablation", "expert-buffer", "--format", "markdown"))
+    assert "| 1 | all expert transitions |" in r.stdout and "--expert-buffer" in r.stdout
+    r = _ok(_cli(results, "report", "--ablation", "reward", "--format", "markdown"))
+    assert "| 1 | refined reward |" in r.stdout
+    assert "capctl train expert --exp 1 --reward previous --profile smoke" in r.stdout
+    r = _cli(results, "report", "--ablation", "algo")
+    assert r.exit_code == 1 and "capctl train expert --exp 2 --algo ddpg --profile smoke" in r.stdout
+
+
+def test_bad_input_is_one_line_and_exit_2(results):
+    for args, needle in [(["report", "--table", "7"], "no table 7"),
+                         (["report", "--ablation", "nope"], "unknown ablation"),
+                         (["report"], "give one of"),
+                         (["report", "--table", "2", "--baseline"], "give one of"),
+                         (["report", "--table", "2", "--format", "html"], "unknown format"),
+                         (["report", "--table", "2", "--profile", "nope"], "profile 'nope'"),
+                         (["report", "--table", "1", "--paper"], "--paper"),
+                         (["plot", "trace", "--run", "9999"], "run 9999 is not in"),
+                         (["plot", "trace", "--exp-group", "nope"], "unknown experiment group"),
+                         (["plot", "curves", "--exp", "99"], "experiment 99"),
+                         (["plot", "curves", "--exp", "1", "--ablation", "reward"], "different reward")]:
+        r = _cli(results, *args)
+        assert r.exit_code == 2, (args, r.output)
+        assert needle in r.output and "Traceback" not in r.output, (args, r.output)
+
+
+# ------------------------------------------------------------------------------------ figures
+def _png(path: Path) -> None:
+    assert path.exists() and path.stat().st_size > 1000
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert path.with_suffix(".pdf").exists() and path.with_suffix(".pdf").stat().st_size > 1000
+
+
+def _figure_path(output: str) -> Path:
+    return Path(re.search(r"figure: (\S+\.png)", output.replace("\n", "")).group(1))
+
+
+def test_trace_figures(results, ids, tmp_path):
+    r = _ok(_cli(results, "plot", "trace", "--run", str(ids["learner_eval"]), "--out", str(tmp_path)))
+    p = _figure_path(r.stdout)
+    assert p.parent == tmp_path and p.name == f"exp01_run{ids['learner']}_trace.png"
+    _png(p)
+    r = _ok(_cli(results, "plot", "trace", "--run", str(ids["expert"])))  # an expert run: its evaluation
+    p = _figure_path(r.stdout)
+    assert p.parent == results / "figures"
+    _png(p)
+    r = _ok(_cli(results, "plot", "trace", "--exp-group", "single-failure", "--role", "pd", "--out", str(tmp_path)))
+    _png(_figure_path(r.stdout))
+    assert "capctl evaluate --exp 3 --controller pd --profile smoke" in r.stdout
+    r = _cli(results, "plot", "trace", "--exp-group", "two-failures")
+    assert r.exit_code == 1 and "capctl train expert --exp 12 --profile smoke" in r.stdout
+
+
+def test_trace_with_a_changed_artifact_is_refused(results, ids, tmp_path):
+    d = tmp_path / "results"
+    shutil.copytree(results, d)
+    con = _db(d)
+    path = con.execute("select path from artifacts where run_id=? and kind='trace'", (ids["expert_eval"],)).fetchone()
+    con.close()
+    with open(d / path[0], "ab") as f:
+        f.write(b"\0")
+    r = _cli(d, "plot", "trace", "--run", str(ids["expert_eval"]))
+    assert r.exit_code == 1 and "changed since it was recorded" in r.output
+
+
+def test_curves(results, tmp_path, ids):
+    r = _ok(_cli(results, "plot", "curves", "--exp", "1", "--out", str(tmp_path), "--window", "5"))
+    _png(_figure_path(r.stdout))
+    r = _ok(_cli(results, "plot", "curves", "--exp", "1", "--ablation", "algo", "--out", str(tmp_path)))
+    _png(_figure_path(r.stdout))
+    assert "capctl train expert --exp 1 --algo ddpg --profile smoke" in r.stdout
+    from capctl.config import load_matrix
+    from capctl.report import plots
+    from capctl.store.db import Store
+
+    fig = plots.curves_figure(Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results),
+                              load_matrix(ROOT / "experiments.toml"), ["1"], out_dir=tmp_path)
+    assert fig.missing == [] and all(p.exists() for p in fig.paths)
+    r = _cli(results, "plot", "curves", "--exp", "8")
+    assert r.exit_code == 1 and "capctl train expert --exp 8 --profile smoke" in r.stdout
+
+
+def test_report_all_writes_an_index_of_existing_files(results, tmp_path):
+    out = tmp_path / "report"
+    _ok(_cli(results, "report", "--all", "--out", str(out)))
+    index = (out / "index.md").read_text()
+    links = re.findall(r"\]\(([^)]+)\)", index)
+    assert links and all((out / link).is_file() for link in links), [x for x in links if not (out / x).is_file()]
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", index)
+    assert len(images) >= 4  # expert, learner and PD traces, the learning curves, ...
+    for img in images:
+        _png(out / img)
+    for name in ["table1", "table2", "table3", "table4", "table5", "table6", "baseline", "ablation-algo",
+                 "ablation-reward", "ablation-learner", "ablation-expert-buffer"]:
+        assert (out / "tables" / f"{name}.md").is_file() and (out / "tables" / f"{name}.csv").is_file()
+        assert f"tables/{name}.csv" in index
+    assert "| 1 | learner |" in index and "13.7349" in index  # Table 2 inline, with the paper's values
+    assert "Missing runs" in index and "`capctl train expert --exp 8 --profile smoke`" in index
+    t2 = pd.read_csv(out / "tables" / "table2.csv")
+    assert len(t2) == 2 and "RMS paper" in t2.columns
+    assert len(pd.read_csv(out / "tables" / "table1.csv")) >= 14
+
+
+def test_paper_toml_is_the_papers_tables():
+    from capctl.report import tables
+
+    raw = tomllib.loads((ROOT / "capctl" / "report" / "paper.toml").read_text())
+    assert raw["source"]["title"] == "Imitation Learning for Satellite Attitude Control under Unknown Perturbations"
+    assert raw["source"]["authors"] == ["Zhizhuo Zhang", "Hao Peng", "Xiaoli Bai"]
+    assert {int(k): tuple(v["experiments"]) for k, v in raw["tables"].items()} == tables.PAPER_TABLES
+    keys = {(r["table"], r["exp"], r["role"]) for r in raw["row"]}
+    assert keys == {(n, e, role) for n, exps in tables.PAPER_TABLES.items() for e in exps
+                    for role in ("learner", "expert")}
+    vals = tables.paper_values()["rows"]
+    assert vals[(2, "1", "learner")] == dict(zip(METRICS, PAPER_T2["learner"]))
+    assert vals[(6, "11", "expert")] == {"RMS": 10.9631, "duty cycle": 0.9732, "max": 106.5313, "min": 0.6092}
+
+
+def test_reports_import_neither_torch_nor_mujoco(results, ids, tmp_path):
+    script = textwrap.dedent(f"""
+        import json, sys
+        from pathlib import Path
+        from capctl.config import load_matrix
+        from capctl.store.db import Store
+        from capctl.report import plots, tables
+        from capctl.cli.report import write_all
+        res = Path({str(results)!r})
+        st = Store(f"sqlite:///{{res / 'capctl.db'}}", results_dir=res, create=False)
+        m = load_matrix(Path({str(ROOT / 'experiments.toml')!r}))
+        frames = [tables.paper_table(st, m, n, paper=True) for n in (2, 3, 4, 5, 6)]
+        frames += [tables.table1(m), tables.baseline_table(st, m)]
+        frames += [tables.ablation_table(st, m, k) for k in tables.ABLATIONS]
+        texts = [tables.render(df, f) for df in frames for f in tables.FORMATS]
+        out = Path({str(tmp_path)!r})
+        plots.trace_figure(st, m, {ids['learner_eval']}, out)
+        plots.curves_figure(st, m, ["1"], out_dir=out)
+        plots.group_figure(st, m, "single-failure", "pd", out_dir=out)
+        write_all(st, m, out / "all", None)
+        bad = [k for k in ("torch", "mujoco", "stable_baselines3", "imitation", "capctl.pipeline",
+                           "capctl.agents", "capctl.sim.env", "capctl.sim.task", "capctl.evaluation.batch")
+               if k in sys.modules]
+        print(json.dumps({{"bad": bad, "n": len(texts)}}))
+    """)
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert got["bad"] == [] and got["n"] == 11 * 4
