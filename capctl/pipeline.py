@@ -97,19 +97,25 @@ def _algo_from(cfg: dict[str, Any]):
 
 
 def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
-                 seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool = False,
+                 seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool | str = False,
                  force: bool = False, progress: Progress | None = None) -> TrainOutcome:
-    """Train (or resume) one expert; record the run, checkpoints, curve and final model."""
+    """Train (or resume) one expert; record the run, checkpoints, curve and final model.
+
+    ``resume=True`` continues the newest interrupted run of this config (an error if there is none);
+    ``resume="auto"`` does so when there is one and starts afresh otherwise.
+    """
     cfg = expert_config(matrix, exp, algo, reward, seed, profile, timesteps)
     h = repo.config_hash(cfg)
     e = matrix.experiment(exp)
     total = cfg["total_timesteps"]
-    if not force and not resume:
+    if not force and resume is not True:
         done = repo.find_run(store, h, "expert", ["finished"])
         if done is not None:
             return TrainOutcome(done.id, "already-finished", total)
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
     repo.mark_stale_runs(store)
+    if resume == "auto":  # the queue: resume an interrupted run of this config if there is one
+        resume = repo.find_run(store, h, "expert", ["interrupted", "failed", "stale"]) is not None
     from capctl.agents import experts
 
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
@@ -266,14 +272,14 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
             trace = next((a for a in run.artifacts if a.kind == "trace"), None)
             return EvalOutcome(done.id, None, True, rows, store.results_dir / trace.path if trace else None)
     if run_id is not None:
-        policy = _load_policy(store, src)
+        policy = _load_policy(store, src, matrix.env.model_path.parent)
     else:
         policy = make_controller(spec, controller).act
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
     eval_id = repo.create_run(store, name=f"{e.label}__eval__{label}", kind="evaluation", experiment_id=exp_id,
                               config=cfg, versions=package_versions(), git_commit=git_commit(),
                               parent_run_id=run_id, algo=controller or src.algo,
-                              reward=spec.reward_name, profile=profile)
+                              reward=spec.reward_name, profile=src.profile if run_id is not None else profile)
     try:
         with _sigterm_as_interrupt():
             res = evaluate_policy(spec, policy, progress=progress)
@@ -312,7 +318,7 @@ def _latest_finished(store: Store, kind: str, exp_key: str, **where: Any):
     return runs[-1] if runs else None
 
 
-def _load_policy(store: Store, run) -> Callable[[np.ndarray], np.ndarray]:
+def _load_policy(store: Store, run, model_dir: Path | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """The batched deterministic policy of a finished expert or learner run (sha256-verified)."""
     from capctl.agents import experts
 
@@ -325,7 +331,7 @@ def _load_policy(store: Store, run) -> Callable[[np.ndarray], np.ndarray]:
             raise CapctlError(f"run {run.id} has no recorded policy artifact")
         icfg = ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v)
                                 for k, v in run.config["imitation"].items()})
-        spec = env_spec_from_dict(run.config["env"])
+        spec = env_spec_from_dict(run.config["env"], model_dir)
         policy = imitate.load_bc_policy(spec, icfg, repo.verified_artifact_path(store, art))
 
         class _Wrap:  # policy_function wants an algorithm with .policy
@@ -367,11 +373,11 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
     h = repo.config_hash(cfg)
     if not force:
         done = repo.find_run(store, h, "rollout", ["finished"])
-        if done is not None:
-            art = repo.latest_artifact(store, done.id, "rollouts")
+        art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
+        if done is not None and art is not None:
             return done.id, dict(art.meta or {}), True
     spec = env_spec_from_dict(expert.config["env"], matrix.env.model_path.parent)
-    policy = _load_policy(store, expert)
+    policy = _load_policy(store, expert, matrix.env.model_path.parent)
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
     rid = repo.create_run(store, name=f"{e.label}__rollout__expert{expert.id}__seed{seed}", kind="rollout",
                           experiment_id=exp_id, config=cfg, versions=package_versions(), git_commit=git_commit(),
@@ -411,10 +417,11 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         if ro.kind != "rollout" or ro.status != "finished":
             raise UserError(f"run {rollout_run} is a {ro.status} {ro.kind} run, not a finished rollout")
     else:
-        ro = _latest_finished(store, "rollout", e.key)
+        ro = _latest_finished(store, "rollout", e.key, profile=profile)
         if ro is None:
-            raise UserError(f"no expert rollouts for experiment {e.key}: make them with `capctl rollout --exp {e.key}` "
-                            f"(after `capctl train expert --exp {e.key}`)")
+            raise UserError(f"no expert rollouts of a {profile}-profile expert for experiment {e.key}: make them "
+                            f"with `capctl train expert --exp {e.key} --profile {profile}` then "
+                            f"`capctl rollout --exp {e.key}` (or name other rollouts with --rollout ID)")
     expert = repo.get_run(store, ro.parent_run_id)
     algo_d = dict(expert.config["algo"]) if learner == "sac" else {**asdict(matrix.algorithm("ppo")),
                                                                    "net_arch": list(matrix.algorithm("ppo").net_arch)}
@@ -434,7 +441,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
 
 def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", learner: str = "sac",
             expert_buffer: int | None = None, seed: int = 0, profile: str = "quick", timesteps: int | None = None,
-            rollout_run: int | None = None, resume: bool = False, force: bool = False,
+            rollout_run: int | None = None, resume: bool | str = False, force: bool = False,
             progress: Progress | None = None) -> TrainOutcome:
     """Train a GAIL (SAC or PPO generator) or BC learner from an experiment's expert rollouts."""
     import torch
@@ -446,11 +453,13 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
                              seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run)
     e = matrix.experiment(exp)
     h = repo.config_hash(cfg)
-    if not force and not resume:
+    if not force and resume is not True:
         done = repo.find_run(store, h, "learner", ["finished"])
         if done is not None:
             return TrainOutcome(done.id, "already-finished", cfg["total_timesteps"] or 0)
     repo.mark_stale_runs(store)
+    if resume == "auto":
+        resume = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"]) is not None
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
     icfg = ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg["imitation"].items()})
     demos = im.load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),

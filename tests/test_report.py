@@ -355,3 +355,56 @@ def test_reports_import_neither_torch_nor_mujoco(results, ids, tmp_path):
     assert p.returncode == 0, p.stderr
     got = json.loads(p.stdout.strip().splitlines()[-1])
     assert got["bad"] == [] and got["n"] == 11 * 4
+
+
+def test_missing_commands_follow_the_pipeline(tmp_path):
+    """Synthetic rows (no training): what each kind of gap says to run."""
+    from capctl.config import load_matrix
+    from capctl.report import tables
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    m = load_matrix(ROOT / "experiments.toml")
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+
+    def run(kind, exp, status="finished", parent=None, seed=0, **cfg):
+        e = m.experiment(exp)
+        eid = repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
+        config = {"kind": kind, "env": {"eval_horizon_s": 20.0}, "algo": {"kind": "sac"}, "reward": "refined", **cfg}
+        rid = repo.create_run(st, name=f"{kind}{exp}", kind=kind, experiment_id=eid, config=config, versions={},
+                              git_commit=None, seed=seed, algo="sac", reward="refined", profile="smoke",
+                              parent_run_id=parent)
+        repo.end_run(st, rid, status)
+        return rid
+
+    broken = run("expert", "2", status="interrupted")
+    unevaluated = run("expert", "3")
+    with_rollout = run("expert", "4")
+    ro = run("rollout", "4", parent=with_rollout)
+    learner = run("learner", "4", parent=ro, method="gail", learner="sac", expert_buffer=None,
+                  expert_run=with_rollout)
+    df = tables.paper_table(st, m, 4, profile="smoke")
+    assert df.empty
+    got = {(x.exp, x.row): x.commands for x in df.attrs["missing"]}
+    assert got[("2", "expert")] == ("capctl train expert --exp 2 --profile smoke --resume",
+                                    f"capctl evaluate --run {broken}")
+    assert got[("3", "expert")] == (f"capctl evaluate --run {unevaluated}",)
+    assert got[("3", "learner")] == ("capctl rollout --exp 3", "capctl imitate --exp 3 --profile smoke")
+    assert got[("4", "learner")] == (f"capctl evaluate --run {learner}",)
+    assert got[("4", "expert")] == (f"capctl evaluate --run {with_rollout}",)
+    assert got[("2", "learner")][0] == "capctl train expert --exp 2 --profile smoke"
+    # an evaluation at another T does not count (and says which T it has)
+    ev = run("evaluation", "3", parent=unevaluated, horizon_s=2500.0)
+    repo.add_eval_results(st, ev, [{"state_index": i, "initial_error_deg": 1.0, "rms_deg": 1.0, "duty_cycle": 1.0,
+                                    "max_deg": 1.0, "min_deg": 1.0, "episode_return": 0.0} for i in range(6)])
+    miss = next(x for x in tables.paper_table(st, m, 4, profile="smoke").attrs["missing"]
+                if (x.exp, x.row) == ("3", "expert"))
+    assert "at its T = 20 s" in miss.reason and "only at T = 2500 s" in miss.reason
+    ev20 = run("evaluation", "3", parent=unevaluated, horizon_s=20.0)
+    repo.add_eval_results(st, ev20, [{"state_index": i, "initial_error_deg": 1.0, "rms_deg": 2.0 + i,
+                                      "duty_cycle": 0.5, "max_deg": 9.0, "min_deg": 0.5, "episode_return": 0.0}
+                                     for i in range(6)])
+    df = tables.paper_table(st, m, 4, profile="smoke", paper=True)
+    row = df.iloc[0]
+    assert (row["exp"], row["row"], row["RMS"], row["evals"]) == ("3", "expert", 4.5, str(ev20))
+    assert row["RMS paper"] == 6.6081 and row["RMS diff"] == pytest.approx(4.5 - 6.6081)

@@ -64,11 +64,13 @@ def evaluate_cmd(
         import numpy as np
 
         from capctl.report.figures import plot_trace
+        from capctl.store import repo
 
-        with np.load(out.trace_path) as z:
+        art = next(a for a in ev.artifacts if a.kind == "trace")
+        with np.load(repo.verified_artifact_path(st, art)) as z:
             t, a = z["time_s"], z["alpha_deg"]
         label = f"run{run}" if run else controller
-        stem = Path(state.results) / "figures" / f"exp{ev.experiment.number:02d}_{label}_trace"
+        stem = Path(state.results) / "figures" / f"{m.experiment(ev.experiment.key).label}_{label}_trace"
         paths = plot_trace(t, a, stem, title=f"Experiment {ev.experiment.key}: {ev.experiment.description} ({label})")
         console.print(f"figure: {paths[0]}  ({paths[1].suffix[1:]} beside it)")
 

@@ -164,8 +164,8 @@ def group_figure(store: Store | Catalog, matrix: Matrix, group: str, role: str =
     if not panels:
         raise NothingToReport(f"nothing to plot for group {group} ({label}, profile {prof})", missing)
     plt = _pyplot()
-    nrows, ncols = _grid(len(panels))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 3.6 * nrows), dpi=110, squeeze=False)
+    nrows, ncols = len(panels), 1  # stacked, as the paper's subfigures (a), (b), (c)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(8.0, 0.6 + 3.0 * nrows), dpi=110, squeeze=False)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
     for ax, (key, ev, t, alpha) in zip(axes.flat, panels):

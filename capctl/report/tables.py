@@ -163,7 +163,8 @@ class Catalog:
         for ev in sorted((r for r in self.runs if r.kind == "evaluation" and r.status == "finished"),
                          key=lambda r: -r.id):
             parent = self.by_id.get(ev.parent_run_id) if ev.parent_run_id is not None else None
-            prof = ev.profile or (parent.profile if parent else None)
+            # the evaluated run's profile (an evaluation's own column records only its --profile flag)
+            prof = (parent.profile if parent else None) or ev.profile
             if prof:
                 return prof, ev.id
         return DEFAULT_PROFILE, None
@@ -299,6 +300,10 @@ class Catalog:
         rollout = self.newest_finished("rollout", exp)
         if rollout is not None and rollout.parent_run_id == expert.id:
             return Missing(exp, role.label, f"no finished {desc}", (imitate,))
+        own = self.newest_finished("rollout", exp, lambda r: r.parent_run_id == expert.id)
+        if own is not None:  # imitate takes the newest rollout by default, which is another expert's
+            return Missing(exp, role.label, f"no finished {desc}",
+                           (imitate.replace(" --profile ", f" --rollout {own.id} --profile "),))
         newest = self.newest_finished("expert", exp, sac_refined)
         ro = f"capctl rollout --exp {exp}" + ("" if newest is not None and newest.id == expert.id
                                                else f" --run {expert.id}")
