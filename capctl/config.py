@@ -181,6 +181,7 @@ class ImitationSpec:
     bc_epochs: int = 20
     bc_learning_rate: float = 1e-3
     bc_net_arch: tuple[int, ...] = (256, 256)
+    ablation_expert_buffer: int = 2000
 
 
 # --------------------------------------------------------------------------- profiles

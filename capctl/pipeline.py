@@ -96,6 +96,40 @@ def _algo_from(cfg: dict[str, Any]):
     return AlgoSpec(**d)
 
 
+def _resume_expert(store: Store, run_id: int, algo_spec, env, progress_note: Callable[[str], None]):
+    """The newest checkpoint that still verifies (model + its replay buffer), else (None, 0).
+
+    A checkpoint whose file is missing or changed is never loaded: capctl says so and falls back to
+    the previous one, or to a fresh start; the curve is cut back to the checkpoint used.
+    """
+    from capctl.agents import experts
+
+    for ckpt in repo.artifacts_of(store, run_id, "checkpoint"):  # newest first
+        try:
+            path = repo.verified_artifact_path(store, ckpt)
+        except CapctlError as exc:
+            progress_note(f"skipping checkpoint at step {ckpt.step}: {exc}")
+            continue
+        model = experts.load_model(algo_spec, path, env=env)
+        rb = next((a for a in repo.artifacts_of(store, run_id, "replay_buffer") if a.step == ckpt.step), None)
+        try:
+            if rb is None:
+                raise CapctlError("its replay buffer was not kept")
+            model.load_replay_buffer(repo.verified_artifact_path(store, rb))
+        except CapctlError as exc:
+            progress_note(f"checkpoint at step {ckpt.step} resumes with an empty replay buffer: {exc}")
+        return model, int(ckpt.step)
+    progress_note(f"run {run_id}: no usable checkpoint, restarting from scratch")
+    return None, 0
+
+
+def warn(msg: str) -> None:
+    """A note for the user on stderr (the pipeline's only output of its own)."""
+    import sys
+
+    print(f"capctl: {msg}", file=sys.stderr)
+
+
 def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
                  seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool | str = False,
                  force: bool = False, progress: Progress | None = None) -> TrainOutcome:
@@ -127,17 +161,10 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
             raise UserError(f"nothing to resume: no interrupted run of this config ({e.label}, {algo}, seed {seed}, "
                             f"profile {profile}); run it without --resume")
         run_id = prev.id
-        ckpt = repo.latest_artifact(store, run_id, "checkpoint")
-        if ckpt is None:
+        model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn)
+        if model is None:
             model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
                                         learning_starts=cfg["algo"]["learning_starts"])
-            start = 0
-        else:
-            model = experts.load_model(algo_spec, repo.verified_artifact_path(store, ckpt), env=env)
-            rb = next((a for a in repo.artifacts_of(store, run_id, "replay_buffer") if a.step == ckpt.step), None)
-            if rb is not None:
-                model.load_replay_buffer(repo.verified_artifact_path(store, rb))
-            start = int(ckpt.step)
         repo.delete_metrics_after(store, run_id, start)
         repo.reopen_run(store, run_id)
     else:

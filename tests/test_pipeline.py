@@ -145,3 +145,33 @@ def test_same_seed_same_result(tmp_path):
     assert curves[0] == curves[1] and curves[0]
     cfg = con.execute("select config_hash, git_commit, versions from runs").fetchall()
     assert cfg[0][0] == cfg[1][0] and "torch" in cfg[0][2]
+
+
+def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(tmp_path):
+    env = {**os.environ, "CAPCTL_RESULTS": str(tmp_path / "results"), "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "capctl", "train", "expert", "--exp", "1", "--profile", "smoke",
+           "--timesteps", "1500", "--seed", "4"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert _wait_for(lambda: _checkpoints(tmp_path) >= 2), "fewer than two checkpoints were recorded"
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    con = _db(tmp_path)
+    ck = con.execute("select step, path from artifacts where kind='checkpoint' order by step").fetchall()
+    con.close()
+    newest = tmp_path / "results" / ck[-1]["path"]
+    with open(newest, "ab") as f:
+        f.write(b"corrupted")
+    r = subprocess.run(cmd + ["--resume"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"skipping checkpoint at step {ck[-1]['step']}" in r.stderr and "changed since it was recorded" in r.stderr
+    con = _db(tmp_path)
+    run = con.execute("select status, timesteps_done from runs where kind='expert'").fetchone()
+    assert tuple(run) == ("finished", 1500)
+    steps = [x[0] for x in con.execute("select step from metrics where name='train/episode_reward' order by id")]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))
+    con.close()

@@ -114,3 +114,29 @@ def test_stale_runs_by_heartbeat_and_by_dead_pid(store):
         s.execute(update(Run).where(Run.id == rid).values(pid=p.pid))
     assert repo.mark_stale_runs(store) == [rid]
     assert "is gone" in repo.get_run(store, rid).error
+
+
+def test_schema_1_is_migrated_to_2(tmp_path):
+    """A database made before the queue existed gains its tables and keeps its rows."""
+    import sqlalchemy as sa
+
+    from capctl.store.models import Base, Job, JobDep
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    engine = sa.create_engine(url)
+    old_tables = [t for t in Base.metadata.sorted_tables if t.name not in (Job.__tablename__, JobDep.__tablename__)]
+    Base.metadata.create_all(engine, tables=old_tables)
+    with engine.begin() as c:
+        c.execute(sa.text("insert into schema_info (id, version, created_at, capctl_version) "
+                          "values (1, 1, '2026-01-01 00:00:00', '0.1.0')"))
+        c.execute(sa.text("insert into experiments (key, number, variant, description, perturbations) "
+                          "values ('1', 1, 'default', 'baseline', '[]')"))
+    engine.dispose()
+    s = Store(url, results_dir=tmp_path)
+    try:
+        with s.engine.connect() as c:
+            assert c.execute(sa.text("select version from schema_info")).scalar() == SCHEMA_VERSION
+            assert c.execute(sa.text("select count(*) from experiments")).scalar() == 1
+            assert c.execute(sa.text("select count(*) from jobs")).scalar() == 0
+    finally:
+        s.dispose()

@@ -101,6 +101,7 @@ def fail(exc: CapctlError) -> None:
 from capctl.cli import evaluate as _evaluate  # noqa: E402,F401  (registers commands)
 from capctl.cli import experiments as _experiments  # noqa: E402,F401
 from capctl.cli import imitation as _imitation  # noqa: E402,F401
+from capctl.cli import queue as _queue  # noqa: E402,F401
 from capctl.cli import report as _report  # noqa: E402,F401
 from capctl.cli import runs as _runs  # noqa: E402,F401
 from capctl.cli import train as _train  # noqa: E402,F401

@@ -8,7 +8,7 @@ from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import create_engine, event, inspect, select
+from sqlalchemy import create_engine, event, inspect, select, update
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -73,10 +73,22 @@ class Store:
             return
         with self.session() as s:
             info = s.scalar(select(SchemaInfo).where(SchemaInfo.id == 1))
+        if info is not None and info.version in MIGRATIONS and info.version < SCHEMA_VERSION:
+            self._migrate(info.version)
+            with self.session() as s:
+                info = s.scalar(select(SchemaInfo).where(SchemaInfo.id == 1))
         if info is None or info.version != SCHEMA_VERSION:
             found = None if info is None else info.version
             raise UserError(f"{self.url} has schema version {found}; this capctl needs {SCHEMA_VERSION} "
                             "(see docs/results-db.md for migrating)")
+
+    def _migrate(self, version: int) -> None:
+        """Bring an older schema up to date, one recorded step at a time, in one transaction each."""
+        while version < SCHEMA_VERSION:
+            MIGRATIONS[version](self.engine)
+            version += 1
+            with self.session() as s:
+                s.execute(update(SchemaInfo).where(SchemaInfo.id == 1).values(version=version))
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -92,6 +104,17 @@ class Store:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+def _v1_to_v2(engine: Engine) -> None:
+    """Schema 2 adds the queue's tables (jobs, job_deps); nothing else changes."""
+    from capctl.store.models import Job, JobDep
+
+    Base.metadata.create_all(engine, tables=[Job.__table__, JobDep.__table__])
+
+
+#: version -> the step that upgrades a database of that version to the next one
+MIGRATIONS = {1: _v1_to_v2}
 
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:

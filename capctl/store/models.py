@@ -11,7 +11,7 @@ from datetime import datetime
 from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 1: runs, artifacts, metrics, evaluations; 2: + jobs, job_deps (the queue)
 
 RUN_KINDS = ("expert", "rollout", "learner", "evaluation")
 RUN_STATUSES = ("running", "finished", "failed", "interrupted", "stale")
@@ -121,3 +121,37 @@ class EvalResult(Base):
     episode_return: Mapped[float] = mapped_column(Float, nullable=False)
     rate_limit_exceeded_s: Mapped[float | None] = mapped_column(Float)
     run: Mapped[Run] = relationship(back_populates="evaluations")
+
+
+JOB_STAGES = ("expert", "rollout", "imitate", "evaluate")
+JOB_STATUSES = ("queued", "running", "done", "failed")
+
+
+class Job(Base):
+    """A unit of the queue: one pipeline call with its arguments, and what became of it."""
+
+    __tablename__ = "jobs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    key: Mapped[str] = mapped_column(String(64), unique=True, nullable=False)  # sha256 of stage + spec
+    stage: Mapped[str] = mapped_column(String(16), nullable=False, index=True)
+    experiment: Mapped[str] = mapped_column(String(32), nullable=False)
+    label: Mapped[str] = mapped_column(String(200), nullable=False)
+    spec: Mapped[dict] = mapped_column(JSON, nullable=False)
+    status: Mapped[str] = mapped_column(String(16), nullable=False, index=True)
+    attempts: Mapped[int] = mapped_column(Integer, default=0, nullable=False)
+    max_attempts: Mapped[int] = mapped_column(Integer, default=3, nullable=False)
+    worker: Mapped[str | None] = mapped_column(String(255))
+    claimed_at: Mapped[datetime | None] = mapped_column(DateTime)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    created_at: Mapped[datetime] = mapped_column(DateTime, nullable=False)
+    error: Mapped[str | None] = mapped_column(Text)
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id"))
+
+
+class JobDep(Base):
+    """``job_id`` may start only when ``depends_on`` is done."""
+
+    __tablename__ = "job_deps"
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), primary_key=True)
+    depends_on: Mapped[int] = mapped_column(ForeignKey("jobs.id"), primary_key=True)

@@ -1,0 +1,352 @@
+"""The job queue: the experiment matrix expanded into dependent jobs in the results database.
+
+A job is one pipeline call (train an expert, roll it out, train a learner, evaluate a run) with its
+arguments. Jobs depend on jobs: a rollout on its expert, a learner on its rollout, an evaluation on
+what it evaluates. Workers claim ready jobs atomically (``UPDATE ... WHERE status = 'queued'``,
+one row or none, on SQLite and PostgreSQL alike), heartbeat while they run, and record the run id
+or the error. A job whose worker died (no heartbeat for ``stale_after_s``) goes back to the queue
+and resumes from its last checkpoint; a failing job is retried up to ``max_attempts`` times; its
+dependents wait, and ``blocked()`` says why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy.orm import aliased
+
+from capctl.config import Matrix
+from capctl.errors import UserError
+from capctl.store import repo
+from capctl.store.db import Store, utcnow
+from capctl.store.models import Job, JobDep
+
+__all__ = ["STAGES", "ABLATIONS", "expand", "add_job", "claim", "run_job", "work", "status_counts", "blocked",
+           "parse_experiments", "JOB_STALE_AFTER_S"]
+
+STAGES = ("expert", "rollout", "imitate", "evaluate")
+ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
+JOB_STALE_AFTER_S = 120.0
+LEARNER_EXPERIMENTS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 11)  # the paper's GAIL section: not 9, 12, 13, 14
+ABLATED_EXPERTS = (2, 3, 4, 5, 6, 7, 8, 9, 10)  # Appendix C: single failures, 8, with misalignment, gyro
+
+
+def _key(stage: str, spec: dict[str, Any], deps: Sequence[int]) -> str:
+    blob = json.dumps({"stage": stage, "spec": spec, "deps": sorted(deps)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def add_job(store: Store, stage: str, experiment: str, label: str, spec: dict[str, Any],
+            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None) -> tuple[int, bool]:
+    """Queue a job (or find the identical one); ``(id, created)``. ``done_run`` adds it as done."""
+    key = _key(stage, spec, deps)
+    with store.session() as s:
+        old = s.scalar(select(Job.id).where(Job.key == key))
+        if old is not None:
+            return old, False
+        now = utcnow()
+        job = Job(key=key, stage=stage, experiment=experiment, label=label, spec=spec, max_attempts=max_attempts,
+                  status="done" if done_run else "queued", run_id=done_run, created_at=now,
+                  finished_at=now if done_run else None)
+        s.add(job)
+        s.flush()
+        for d in deps:
+            s.add(JobDep(job_id=job.id, depends_on=d))
+        return job.id, True
+
+
+def parse_experiments(matrix: Matrix, text: str) -> list[str]:
+    """``all``, ``1-14``, ``1,3,11:1e-2``: experiment keys of the matrix."""
+    if text.strip() == "all":
+        return [e.key for e in matrix.experiments if e.is_default_variant]
+    keys: list[str] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part and ":" not in part:
+            lo, hi = part.split("-", 1)
+            if not (lo.isdigit() and hi.isdigit()) or int(lo) > int(hi):
+                raise UserError(f"bad experiment range {part!r} (e.g. 1-14)")
+            keys += [matrix.experiment(i).key for i in range(int(lo), int(hi) + 1)]
+        elif part:
+            keys.append(matrix.experiment(part).key)
+    return list(dict.fromkeys(keys))
+
+
+@dataclass(frozen=True)
+class Expansion:
+    jobs: list[int]
+    created: int
+
+
+def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
+           ablations: Sequence[str] = (), seeds: Sequence[int] = (0,), profile: str = "quick",
+           baseline: bool = True, max_attempts: int = 3) -> Expansion:
+    """Queue the pipeline for these experiments (idempotent: queuing twice adds nothing)."""
+    from capctl import pipeline
+
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise UserError(f"unknown stage(s) {', '.join(bad)}; known: {', '.join(STAGES)}")
+    bad = [a for a in ablations if a not in ABLATIONS]
+    if bad:
+        raise UserError(f"unknown ablation(s) {', '.join(bad)}; known: {', '.join(ABLATIONS)}")
+    matrix.profile(profile)
+    ids: list[int] = []
+    created = 0
+
+    def add(*a, **k) -> int:
+        nonlocal created
+        jid, new = add_job(store, *a, max_attempts=max_attempts, **k)
+        ids.append(jid)
+        created += new
+        return jid
+
+    def evaluate(target: int, key: str, label: str) -> None:
+        if "evaluate" in stages:
+            add("evaluate", key, f"evaluate {label}", {"exp": key, "profile": profile, "of": "dependency"},
+                deps=[target])
+
+    for key in experiments:
+        e = matrix.experiment(key)
+        if baseline and "evaluate" in stages:
+            add("evaluate", e.key, f"evaluate pd exp {e.key}", {"exp": e.key, "profile": profile, "controller": "pd"})
+        for seed in seeds:
+            variants = [("sac", None)]
+            if "algo" in ablations and e.id in ABLATED_EXPERTS:
+                variants.append(("ddpg", None))
+            if "reward" in ablations and e.id in ABLATED_EXPERTS:
+                variants.append(("sac", "previous"))
+            for algo, reward in variants:
+                if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
+                    continue
+                spec = {"exp": e.key, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
+                cfg = pipeline.expert_config(matrix, e.key, algo, reward, seed, profile, None)
+                done = repo.find_run(store, repo.config_hash(cfg), "expert", ["finished"])
+                label = f"expert {algo}{'/' + reward if reward else ''} exp {e.key} seed {seed}"
+                ex = add("expert", e.key, label, spec, done_run=done.id if done else None)
+                evaluate(ex, e.key, label)
+                if algo != "sac" or reward is not None or e.id not in LEARNER_EXPERIMENTS:
+                    continue
+                if not ({"rollout", "imitate"} & set(stages)):
+                    continue
+                ro = add("rollout", e.key, f"rollout exp {e.key} seed {seed}", {"exp": e.key, "seed": seed}, deps=[ex])
+                if "imitate" not in stages:
+                    continue
+                learners = [("sac", None)]
+                if "learner" in ablations:
+                    learners.append(("ppo", None))
+                if "expert-buffer" in ablations:
+                    learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
+                for learner, buf in learners:
+                    lspec = {"exp": e.key, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
+                             "profile": profile}
+                    llabel = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {e.key} seed {seed}"
+                    lj = add("imitate", e.key, llabel, lspec, deps=[ro])
+                    evaluate(lj, e.key, llabel)
+    return Expansion(ids, created)
+
+
+# ------------------------------------------------------------------------------------ claiming
+def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[int]:
+    """Running jobs whose worker stopped heartbeating go back to the queue (or fail, out of attempts)."""
+    cutoff = utcnow() - timedelta(seconds=stale_after_s)
+    with store.session() as s:
+        rows = list(s.execute(select(Job.id, Job.attempts, Job.max_attempts, Job.worker)
+                              .where(Job.status == "running", Job.heartbeat_at < cutoff)))
+        for jid, attempts, maxa, worker in rows:
+            status = "queued" if attempts < maxa else "failed"
+            s.execute(update(Job).where(Job.id == jid, Job.status == "running").values(
+                status=status, worker=None,
+                error=f"worker {worker} stopped heartbeating (attempt {attempts} of {maxa})"))
+        return [r[0] for r in rows]
+
+
+def _ready_query():
+    dep = aliased(Job)
+    not_done = exists().where(JobDep.job_id == Job.id, JobDep.depends_on == dep.id, dep.status != "done")
+    return select(Job.id).where(Job.status == "queued", ~not_done).order_by(Job.id)
+
+
+def claim(store: Store, worker: str, stale_after_s: float = JOB_STALE_AFTER_S,
+          stages: Iterable[str] | None = None) -> Job | None:
+    """Atomically take the oldest ready job: at most one worker gets each."""
+    requeue_stale(store, stale_after_s)
+    q = _ready_query()
+    if stages is not None:
+        q = q.where(Job.stage.in_(list(stages)))
+    with store.session() as s:
+        candidates = list(s.scalars(q.limit(20)))
+    for jid in candidates:
+        now = utcnow()
+        with store.session() as s:
+            got = s.execute(update(Job).where(Job.id == jid, Job.status == "queued").values(
+                status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
+            if got.rowcount == 1:
+                return s.get(Job, jid)
+    return None
+
+
+def job_heartbeat(store: Store, job_id: int) -> None:
+    with store.session() as s:
+        s.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(heartbeat_at=utcnow()))
+
+
+def finish(store: Store, job_id: int, run_id: int | None) -> None:
+    with store.session() as s:
+        s.execute(update(Job).where(Job.id == job_id).values(status="done", run_id=run_id, finished_at=utcnow(),
+                                                             error=None))
+
+
+def fail(store: Store, job_id: int, error: str) -> str:
+    """Record a failure: back to the queue while attempts remain, else failed. The new status."""
+    with store.session() as s:
+        job = s.get(Job, job_id)
+        status = "queued" if job.attempts < job.max_attempts else "failed"
+        job.status, job.error, job.worker = status, error, None
+        if status == "failed":
+            job.finished_at = utcnow()
+        return status
+
+
+# ------------------------------------------------------------------------------------ running
+def _dep_run(store: Store, job: Job) -> int:
+    with store.session() as s:
+        runs = list(s.scalars(select(Job.run_id).join(JobDep, JobDep.depends_on == Job.id)
+                              .where(JobDep.job_id == job.id)))
+    if len(runs) != 1 or runs[0] is None:
+        raise RuntimeError(f"job {job.id} needs exactly one finished dependency, found {runs}")
+    return runs[0]
+
+
+def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
+    """Execute one job through the pipeline; the run id it produced."""
+    from capctl import pipeline
+
+    sp = job.spec
+    if job.stage == "expert":
+        return pipeline.train_expert(store, matrix, exp=sp["exp"], algo=sp["algo"], reward=sp["reward"],
+                                     seed=sp["seed"], profile=sp["profile"], resume="auto").run_id
+    if job.stage == "rollout":
+        return pipeline.rollout(store, matrix, exp=sp["exp"], run_id=_dep_run(store, job), seed=sp["seed"])[0]
+    if job.stage == "imitate":
+        return pipeline.imitate(store, matrix, exp=sp["exp"], method=sp["method"], learner=sp["learner"],
+                                expert_buffer=sp["expert_buffer"], seed=sp["seed"], profile=sp["profile"],
+                                rollout_run=_dep_run(store, job), resume="auto").run_id
+    if job.stage == "evaluate":
+        if sp.get("controller"):
+            return pipeline.evaluate(store, matrix, exp=sp["exp"], controller=sp["controller"],
+                                     profile=sp["profile"], horizon_s=sp.get("horizon_s")).run_id
+        return pipeline.evaluate(store, matrix, run_id=_dep_run(store, job), profile=sp["profile"]).run_id
+    raise RuntimeError(f"unknown stage {job.stage!r}")
+
+
+class _Beat(threading.Thread):
+    def __init__(self, store: Store, job_id: int, every_s: float) -> None:
+        super().__init__(daemon=True)
+        self.store, self.job_id, self.every_s = store, job_id, every_s
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.every_s):
+            try:
+                job_heartbeat(self.store, self.job_id)
+            except Exception:  # a missed beat is not fatal; the next one may land
+                pass
+
+
+def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after_s: float = JOB_STALE_AFTER_S,
+         heartbeat_s: float = 10.0, poll_s: float = 1.0, until_idle: bool = True,
+         on_event: Callable[[str, Job, str], None] | None = None) -> int:
+    """A worker: claim and run ready jobs until none is left (and none is running); jobs done."""
+    import torch
+
+    torch.set_num_threads(1)
+    worker = worker or f"{socket.gethostname()}:{os.getpid()}"
+    n = 0
+    while True:
+        job = claim(store, worker, stale_after_s)
+        if job is None:
+            if not until_idle:
+                time.sleep(poll_s)
+                continue
+            busy = sum(c.get("running", 0) for c in status_counts(store).values())
+            if busy == 0 or not any_ready_later(store):
+                return n  # nothing running that could unlock the rest: done (or blocked by failures)
+            time.sleep(poll_s)  # dependencies still running in other workers
+            continue
+        beat = _Beat(store, job.id, heartbeat_s)
+        beat.start()
+        if on_event:
+            on_event("start", job, "")
+        try:
+            run_id = run_job(store, matrix, job)
+        except Exception as exc:
+            beat.stop.set()
+            status = fail(store, job.id, "".join(traceback.format_exception_only(exc)).strip())
+            if on_event:
+                on_event("retry" if status == "queued" else "failed", job, str(exc))
+            continue
+        finally:
+            beat.stop.set()
+        finish(store, job.id, run_id)
+        n += 1
+        if on_event:
+            on_event("done", job, f"run {run_id}")
+
+
+def any_ready_later(store: Store) -> bool:
+    """Whether a queued job could still become ready (none of its dependencies failed)."""
+    return bool(set(queued_ids(store)) - set(blocked(store)))
+
+
+def queued_ids(store: Store) -> list[int]:
+    with store.session() as s:
+        return list(s.scalars(select(Job.id).where(Job.status == "queued")))
+
+
+def status_counts(store: Store) -> dict[str, dict[str, int]]:
+    """{stage: {status: count}}."""
+    out: dict[str, dict[str, int]] = {st: {} for st in STAGES}
+    with store.session() as s:
+        for stage, status, n in s.execute(select(Job.stage, Job.status, func.count()).group_by(Job.stage, Job.status)):
+            out.setdefault(stage, {})[status] = int(n)
+    return out
+
+
+def blocked(store: Store) -> dict[int, str]:
+    """Queued jobs that cannot start because a dependency failed: {job id: why}."""
+    dep = aliased(Job)
+    with store.session() as s:
+        rows = s.execute(select(Job.id, dep.id, dep.label, dep.error).join(JobDep, JobDep.job_id == Job.id)
+                         .join(dep, and_(dep.id == JobDep.depends_on, dep.status == "failed"))
+                         .where(Job.status == "queued"))
+        out: dict[int, str] = {}
+        for jid, did, dlabel, derr in rows:
+            out[jid] = f"waits for job {did} ({dlabel}), which failed: {derr}"
+    # transitively: a job waiting on a blocked job is blocked too
+    changed = True
+    while changed:
+        changed = False
+        with store.session() as s:
+            for jid, did in s.execute(select(JobDep.job_id, JobDep.depends_on).join(Job, Job.id == JobDep.job_id)
+                                      .where(Job.status == "queued")):
+                if did in out and jid not in out:
+                    out[jid] = f"waits for job {did}, which is blocked"
+                    changed = True
+    return out
+
+
+def jobs(store: Store) -> list[Job]:
+    with store.session() as s:
+        return list(s.scalars(select(Job).order_by(Job.id)))

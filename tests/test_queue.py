@@ -1,0 +1,145 @@
+"""The queue: dependent jobs, atomic claims by parallel workers, crash recovery, retries."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from capctl import queue
+from capctl.cli import app
+from capctl.config import load_matrix
+from capctl.store import repo
+from capctl.store.db import Store
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def results(tmp_path):
+    return tmp_path / "results"
+
+
+@pytest.fixture
+def store(results):
+    s = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    yield s
+    s.dispose()
+
+
+def _worker(results, name, stale_after=120.0):
+    env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "capctl", "worker", "--name", name, "--stale-after",
+                             str(stale_after)], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def test_expansion_has_dependencies_and_is_idempotent(store):
+    m = load_matrix()
+    out = queue.expand(store, m, experiments=["1", "2"], profile="smoke", ablations=["algo", "learner"])
+    again = queue.expand(store, m, experiments=["1", "2"], profile="smoke", ablations=["algo", "learner"])
+    assert again.created == 0 and sorted(set(again.jobs)) == sorted(set(out.jobs))
+    jobs = {j.label: j for j in queue.jobs(store)}
+    # exp 1: pd eval, expert, its eval, rollout, gail-sac, gail-ppo and their evals; exp 2 also has ddpg
+    assert "expert ddpg exp 2 seed 0" in jobs and "expert ddpg exp 1 seed 0" not in jobs
+    assert "gail-ppo exp 1 seed 0" in jobs
+    con = sqlite3.connect(store.results_dir / "capctl.db")
+    deps = {(a, b) for a, b in con.execute("select job_id, depends_on from job_deps")}
+    assert (jobs["rollout exp 1 seed 0"].id, jobs["expert sac exp 1 seed 0"].id) in deps
+    assert (jobs["gail-sac exp 1 seed 0"].id, jobs["rollout exp 1 seed 0"].id) in deps
+    # only the pd evaluations and the experts are ready at first
+    ready = {j.label.split(" exp")[0] for j in queue.jobs(store)
+             if not any(a == j.id for a, _ in deps)}
+    assert ready == {"evaluate pd", "expert sac", "expert ddpg"}
+
+
+def test_finished_expert_is_not_queued_again(store, results):
+    r = CliRunner().invoke(app, ["--results", str(results), "train", "expert", "--exp", "1", "--profile", "smoke"])
+    assert r.exit_code == 0, r.output
+    queue.expand(store, load_matrix(), experiments=["1"], stages=["expert"], profile="smoke")
+    (job,) = queue.jobs(store)
+    assert job.status == "done" and job.run_id == 1
+
+
+def test_two_workers_run_every_job_exactly_once(store, results):
+    m = load_matrix()
+    n = 16
+    for i in range(n):  # many tiny jobs: short PD evaluations, each its own config
+        queue.add_job(store, "evaluate", "1", f"pd {i}", {"exp": "1", "profile": "smoke", "controller": "pd",
+                                                          "horizon_s": 0.5 + 0.1 * i})
+    procs = [_worker(results, f"w{k}") for k in range(2)]
+    outs = [p.communicate(timeout=300)[0].decode() for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    jobs = queue.jobs(store)
+    assert [j.status for j in jobs] == ["done"] * n
+    assert all(j.attempts == 1 for j in jobs)
+    assert len({j.run_id for j in jobs}) == n  # one evaluation run per job, none twice
+    assert len(repo.list_runs(store, kind="evaluation")) == n
+    workers = {j.worker for j in jobs}
+    assert workers <= {"w0", "w1"}
+    del m
+
+
+def test_killed_worker_job_is_recovered_and_resumed(store, results):
+    m = load_matrix()
+    queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None, "seed": 5,
+                                                   "profile": "smoke"})
+    p = _worker(results, "doomed", stale_after=1.0)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120:
+        if any(a.kind == "checkpoint" for r in repo.list_runs(store, kind="expert")
+               for a in repo.artifacts_of(store, r.id)):
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail("no checkpoint")
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    (job,) = queue.jobs(store)
+    assert job.status == "running"  # dead, but nobody knows yet
+    time.sleep(1.5)
+    p2 = _worker(results, "rescuer", stale_after=1.0)
+    out = p2.communicate(timeout=300)[0].decode()
+    assert p2.returncode == 0, out
+    (job,) = queue.jobs(store)
+    assert job.status == "done" and job.attempts == 2 and job.worker == "rescuer"
+    (run,) = repo.list_runs(store, kind="expert")
+    assert run.id == job.run_id and run.status == "finished" and run.timesteps_done == 600
+    steps = [s for s, _, _ in repo.metrics_of(store, run.id, "train/episode_reward")]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))
+    del m
+
+
+def test_failing_job_retried_recorded_and_dependents_wait(store, results):
+    bad, _ = queue.add_job(store, "expert", "1", "bad expert", {"exp": "1", "algo": "ppo", "reward": None,
+                                                                "seed": 0, "profile": "smoke"}, max_attempts=2)
+    dep, _ = queue.add_job(store, "evaluate", "1", "eval of bad", {"exp": "1", "profile": "smoke",
+                                                                   "of": "dependency"}, deps=[bad])
+    ok, _ = queue.add_job(store, "evaluate", "1", "pd", {"exp": "1", "profile": "smoke", "controller": "pd",
+                                                         "horizon_s": 1.0})
+    n = queue.work(store, load_matrix(), worker="t", poll_s=0.05)
+    assert n == 1
+    jobs = {j.id: j for j in queue.jobs(store)}
+    assert jobs[ok].status == "done"
+    assert jobs[bad].status == "failed" and jobs[bad].attempts == 2 and "ppo is a learner ablation" in jobs[bad].error
+    assert jobs[dep].status == "queued"
+    why = queue.blocked(store)
+    assert dep in why and f"job {bad}" in why[dep] and "failed" in why[dep]
+    r = CliRunner().invoke(app, ["--results", str(results), "status"])
+    assert r.exit_code == 0 and "failed" in r.output and "waiting" in r.output
+
+
+def test_run_exp_smoke_prints_table_2(results):
+    r = CliRunner().invoke(app, ["--results", str(results), "run", "--exp", "1", "--profile", "smoke",
+                                 "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert "Table 2" in r.output and "learner" in r.output and "expert" in r.output
+    con = sqlite3.connect(results / "capctl.db")
+    kinds = dict(con.execute("select kind, count(*) from runs where status='finished' group by kind"))
+    assert kinds == {"expert": 1, "rollout": 1, "learner": 1, "evaluation": 3}
