@@ -86,6 +86,9 @@ def run_cmd(
                                                                       "handed back")] = 120.0,
     table: Annotated[bool, typer.Option("--table/--no-table", help="print the experiment's paper table after")
                      ] = True,
+    backend: Annotated[str, typer.Option("--backend", help="local (worker processes) | ray")] = "local",
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (default: "
+                                                                   "RAY_ADDRESS or a local Ray)")] = None,
 ) -> None:
     """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first."""
     try:
@@ -97,8 +100,20 @@ def run_cmd(
         if exp is not None:
             out = _queue(m, st, exp, None, None, seeds, profile, 3)
             console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
-        n = workers or os.cpu_count() or 1
-        _drain(st, n, stale_after)
+        if backend not in ("local", "ray"):
+            raise UserError(f"unknown backend {backend!r}; known: local, ray")
+        if backend == "ray":
+            from capctl.config import default_matrix_path
+            from capctl.ray_backend import run_with_ray
+
+            n = run_with_ray(st, (state.experiments or default_matrix_path()).resolve(), address=address,
+                             max_parallel=workers or None, stale_after_s=stale_after,
+                             on_event=lambda ev, job, msg: err_console.print(
+                                 f"ray: {ev} job {getattr(job, 'id', job)} {msg}", markup=False, highlight=False))
+            console.print(f"ray: {n} job(s) done")
+        else:
+            n = workers or os.cpu_count() or 1
+            _drain(st, n, stale_after)
     except CapctlError as exc:
         fail(exc)
     _print_status(st)

@@ -1,0 +1,75 @@
+"""The Ray backend on a real local Ray cluster (``ray start --head`` on 127.0.0.1).
+
+The cluster runs inside a fresh network namespace (``unshare -n``) that has only the loopback
+interface, so every Ray process talks over 127.0.0.1 and nothing else, with Ray's token
+authentication on. Skipped, with the reason, where ray is not installed or no namespace can be made.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import sqlite3
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[test]' or '.[ray]')")
+
+ROOT = Path(__file__).resolve().parents[1]
+RAY = str(Path(sys.executable).with_name("ray"))
+PORT = 6391
+
+SCRIPT = r"""
+set -e
+ip link set lo up
+"$RAY" start --head --node-ip-address=127.0.0.1 --port={port} --num-cpus=2 --include-dashboard=false \
+    --disable-usage-stats --temp-dir="$RAY_TMP" > "$RAY_TMP/start.log" 2>&1
+trap '"$RAY" stop --force > /dev/null 2>&1 || true' EXIT
+"$PY" -m capctl run --exp 1 --profile smoke --no-table --backend ray --address 127.0.0.1:{port}
+"""
+
+
+def _namespace_ok() -> bool:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return False
+    return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
+
+
+def _rows(results: Path):
+    con = sqlite3.connect(results / "capctl.db")
+    runs = con.execute("select kind, name, status, config_hash from runs order by kind, name").fetchall()
+    evals = con.execute("select r.name, e.state_index, e.rms_deg, e.duty_cycle, e.max_deg, e.min_deg "
+                        "from eval_results e join runs r on r.id = e.run_id order by r.name, e.state_index").fetchall()
+    jobs = con.execute("select stage, label, status from jobs order by label").fetchall()
+    con.close()
+    return runs, evals, jobs
+
+
+def test_smoke_pipeline_through_ray_matches_local_backend(tmp_path):
+    if not _namespace_ok():
+        pytest.skip("cannot create a network namespace (unshare -n) to keep Ray on loopback")
+    ray_res, local_res = tmp_path / "ray", tmp_path / "local"
+    ray_tmp = Path(tempfile.mkdtemp(prefix="capctl-ray-"))
+    env = {**os.environ, "CAPCTL_RESULTS": str(ray_res), "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token",
+           "RAY_AUTH_TOKEN": secrets.token_hex(32), "RAY": RAY, "PY": sys.executable, "RAY_TMP": str(ray_tmp)}
+    try:
+        r = subprocess.run(["unshare", "-n", "bash", "-c", SCRIPT.format(port=PORT)], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=600)
+        log = (ray_tmp / "start.log").read_text() if (ray_tmp / "start.log").exists() else ""
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert r.returncode == 0, r.stdout + r.stderr + log
+    assert "ray: 6 job(s) done" in r.stdout
+    env_local = {**os.environ, "CAPCTL_RESULTS": str(local_res)}
+    r = subprocess.run([sys.executable, "-m", "capctl", "run", "--exp", "1", "--profile", "smoke", "--no-table",
+                        "--workers", "2"], cwd=ROOT, env=env_local, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    ray_rows, local_rows = _rows(ray_res), _rows(local_res)
+    assert ray_rows[0] == local_rows[0]  # the same runs with the same configs
+    assert ray_rows[1] == local_rows[1]  # the same evaluation numbers, exactly
+    assert ray_rows[2] == local_rows[2] and {s for *_, s in ray_rows[2]} == {"done"}
