@@ -236,7 +236,8 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
     sp = job.spec
     if job.stage == "expert":
         return pipeline.train_expert(store, matrix, exp=sp["exp"], algo=sp["algo"], reward=sp["reward"],
-                                     seed=sp["seed"], profile=sp["profile"], resume="auto").run_id
+                                     seed=sp["seed"], profile=sp["profile"], timesteps=sp.get("timesteps"),
+                                     resume="auto").run_id
     if job.stage == "rollout":
         return pipeline.rollout(store, matrix, exp=sp["exp"], run_id=_dep_run(store, job), seed=sp["seed"])[0]
     if job.stage == "imitate":
