@@ -45,14 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     algo = m.algorithm("sac")
     tmp = tempfile.mkdtemp(prefix="capctl-bench-")
     store = Store(f"sqlite:///{tmp}/bench.db", results_dir=tmp)
-    seeds = iter(range(1000))
 
     def plain() -> None:
         model = experts.build_model(algo, experts.make_env(spec), seed=0, buffer_size=args.buffer_size)
         model.learn(args.timesteps)
 
     def capctl() -> None:
-        train_expert(store, m, exp="1", profile="bench", timesteps=args.timesteps, seed=next(seeds),
+        # the same seed as plain (force: a new run each time), so both do exactly the same training
+        train_expert(store, m, exp="1", profile="bench", timesteps=args.timesteps, seed=0, force=True,
                      progress=lambda done, total: None)
 
     _util.limit_torch_threads()
