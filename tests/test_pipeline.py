@@ -51,20 +51,25 @@ def _checkpoints(tmp_path):
         return 0
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_train_kill_resume_evaluate(tmp_path, sig):
+def _train_until_checkpoints(tmp_path, args, n, sig):
+    """Train a smoke expert in a subprocess and send it ``sig`` once ``n`` checkpoints are recorded."""
     env = {**os.environ, "CAPCTL_RESULTS": str(tmp_path / "results"), "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "capctl", "train", "expert", "--exp", "1", "--profile", "smoke",
-           "--timesteps", "1200", "--seed", "3"]
+    cmd = [sys.executable, "-m", "capctl", "train", "expert", "--exp", "1", "--profile", "smoke", *args]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        assert _wait_for(lambda: _checkpoints(tmp_path) >= 1), "no checkpoint was recorded"
+        assert _wait_for(lambda: _checkpoints(tmp_path) >= n), f"fewer than {n} checkpoint(s) were recorded"
         proc.send_signal(sig)
         proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    return env, cmd
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_train_kill_resume_evaluate(tmp_path, sig):
+    _train_until_checkpoints(tmp_path, ["--timesteps", "1200", "--seed", "3"], 1, sig)
     con = _db(tmp_path)
     run = con.execute("select * from runs").fetchone()
     expected = "running" if sig == signal.SIGKILL else "interrupted"
@@ -148,18 +153,7 @@ def test_same_seed_same_result(tmp_path):
 
 
 def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(tmp_path):
-    env = {**os.environ, "CAPCTL_RESULTS": str(tmp_path / "results"), "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, "-m", "capctl", "train", "expert", "--exp", "1", "--profile", "smoke",
-           "--timesteps", "1500", "--seed", "4"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        assert _wait_for(lambda: _checkpoints(tmp_path) >= 2), "fewer than two checkpoints were recorded"
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    env, cmd = _train_until_checkpoints(tmp_path, ["--timesteps", "1500", "--seed", "4"], 2, signal.SIGTERM)
     con = _db(tmp_path)
     ck = con.execute("select step, path from artifacts where kind='checkpoint' order by step").fetchall()
     con.close()

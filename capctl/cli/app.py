@@ -93,6 +93,17 @@ def progress_bar(label: str):
     return bar, update
 
 
+def with_progress(label: str, work):
+    """Run ``work(progress)`` under a progress bar; Ctrl-C says how to resume and exits 130."""
+    bar, update = progress_bar(label)
+    try:
+        with bar:
+            return work(update)
+    except KeyboardInterrupt:
+        err_console.print("interrupted: the run is marked interrupted; continue it with --resume")
+        raise typer.Exit(code=130) from None
+
+
 def fail(exc: CapctlError) -> None:
     err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=exc.exit_code)

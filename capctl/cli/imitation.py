@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, err_console, fail, matrix, progress_bar, store
+from capctl.cli.app import app, console, fail, matrix, store, with_progress
 from capctl.errors import CapctlError, UserError
 
 
@@ -68,16 +68,12 @@ def imitate_cmd(
 
         pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
                                 seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout)  # validate
-        bar, update = progress_bar(f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else ""))
-        with bar:
-            out = pipeline.imitate(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
-                                   seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
-                                   resume=resume, force=force, progress=update)
+        label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
+        out = with_progress(label, lambda update: pipeline.imitate(
+            st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
+            profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force, progress=update))
     except CapctlError as exc:
         fail(exc)
-    except KeyboardInterrupt:
-        err_console.print("interrupted: the run is marked interrupted; continue it with --resume")
-        raise typer.Exit(code=130) from None
     if out.status == "already-finished":
         console.print(f"learner run {out.run_id} already trained this exact config; nothing to do (--force)")
     else:

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, err_console, fail, matrix, progress_bar, store
+from capctl.cli.app import app, console, fail, matrix, store, with_progress
 from capctl.errors import CapctlError
 
 train_app = typer.Typer(help="Train experts.", no_args_is_help=True)
@@ -32,15 +32,11 @@ def expert_cmd(
         pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps)  # validate before writing
         st = store()
 
-        bar, update = progress_bar(f"training exp {exp} / {algo}")
-        with bar:
-            out = pipeline.train_expert(st, m, exp=exp, algo=algo, reward=reward, seed=seed, profile=profile,
-                                        timesteps=timesteps, resume=resume, force=force, progress=update)
+        out = with_progress(f"training exp {exp} / {algo}", lambda update: pipeline.train_expert(
+            st, m, exp=exp, algo=algo, reward=reward, seed=seed, profile=profile, timesteps=timesteps,
+            resume=resume, force=force, progress=update))
     except CapctlError as exc:
         fail(exc)
-    except KeyboardInterrupt:
-        err_console.print("interrupted: the run is marked interrupted; continue it with --resume")
-        raise typer.Exit(code=130) from None
     if out.status == "already-finished":
         console.print(f"run {out.run_id} already trained this exact config ({out.timesteps:,} steps); "
                       "nothing to do (--force to train again)")
