@@ -86,3 +86,36 @@ def test_schema_and_repository_on_postgres(pg_url, tmp_path):
         s.dispose()
     # reopening checks the recorded schema version
     Store(pg_url, results_dir=tmp_path).dispose()
+
+
+def test_claims_are_atomic_on_postgres(pg_url, tmp_path):
+    """Workers sharing one PostgreSQL database never get the same job."""
+    import threading
+
+    from capctl import queue
+
+    s = Store(pg_url, results_dir=tmp_path)
+    try:
+        ids = {queue.add_job(s, "evaluate", "1", f"job {i}", {"exp": "1", "i": i, "controller": "pd"})[0]
+               for i in range(40)}
+        got: dict[str, list[int]] = {}
+
+        def worker(name: str) -> None:
+            own = Store(pg_url, results_dir=tmp_path)
+            try:
+                mine = got.setdefault(name, [])
+                while (job := queue.claim(own, name)) is not None:
+                    mine.append(job.id)
+            finally:
+                own.dispose()
+
+        threads = [threading.Thread(target=worker, args=(f"w{k}",)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        claimed = [j for js in got.values() for j in js]
+        assert sorted(claimed) == sorted(ids)  # every job claimed, none twice
+        assert {j.status for j in queue.jobs(s) if j.id in ids} == {"running"}
+    finally:
+        s.dispose()
