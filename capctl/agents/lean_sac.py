@@ -1,0 +1,121 @@
+"""A leaner SAC update for one run: SB3 2.2.1's algorithm and model format, less overhead per step.
+
+``LeanSAC`` is a subclass of SB3's ``SAC`` whose ``train`` computes exactly the same update (the
+paper's SAC, Haarnoja et al. 2018, as SB3 implements it: twin critics, entropy coefficient tuned
+against ``target_entropy``, Polyak-averaged targets) with the per-operation overhead cut:
+
+* the target update is two fused ``torch._foreach_*`` calls instead of two ops per tensor;
+* no ``.item()`` host round trips per gradient step: losses stay tensors and are converted only
+  when the logger's values are read;
+* the train/eval mode switch (a recursive ``Module.train``) only when the mode really changes;
+* parameter lists built once.
+
+Saved models are ordinary SB3 SAC zips (``SAC.load`` reads them). The test suite checks that one
+update from the same parameters, optimizer state and batch gives SB3's new parameters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from torch.nn import functional as F
+
+__all__ = ["LeanSAC"]
+
+
+class _LazyMean:
+    """A logged value kept as tensors until read (``float()``), so logging costs no host sync."""
+
+    __slots__ = ("_ts",)
+
+    def __init__(self, ts: list[th.Tensor]) -> None:
+        self._ts = ts
+
+    def __float__(self) -> float:
+        return float(th.stack(self._ts).mean()) if len(self._ts) > 1 else float(self._ts[0])
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(float(self), dtype=dtype)
+
+    def __repr__(self) -> str:
+        return repr(float(self))
+
+
+class LeanSAC(SAC):
+    """SB3 SAC with a lean ``train`` (see module docstring)."""
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_lean_params"]
+
+    def _param_lists(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
+        cache = getattr(self, "_lean_params", None)
+        if cache is None or cache[2] is not self.critic:  # rebuilt after load / set_parameters
+            cache = ([p.data for p in self.critic.parameters()], [p.data for p in self.critic_target.parameters()],
+                     self.critic)
+            self._lean_params = cache
+        return cache[0], cache[1]
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if not self.policy.training:
+            self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers += [self.ent_coef_optimizer]
+        self._update_learning_rate(optimizers)
+        params, targets = self._param_lists()
+        ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
+
+        for gradient_step in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            if self.use_sde:
+                self.actor.reset_noise()
+            actions_pi, log_prob = self.actor.action_log_prob(data.observations)
+            log_prob = log_prob.reshape(-1, 1)
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef = th.exp(self.log_ent_coef.detach())
+                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                ent_coef_losses.append(ent_coef_loss.detach())
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+            else:
+                ent_coef = self.ent_coef_tensor
+            ent_coefs.append(ent_coef)
+
+            with th.no_grad():
+                next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
+                next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
+                next_q, _ = th.min(next_q, dim=1, keepdim=True)
+                next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
+                target_q = data.rewards + (1 - data.dones) * self.gamma * next_q
+
+            current_q = self.critic(data.observations, data.actions)
+            critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
+            critic_losses.append(critic_loss.detach())
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            q_pi = th.cat(self.critic(data.observations, actions_pi), dim=1)
+            min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+            actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+            actor_losses.append(actor_loss.detach())
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+
+            if gradient_step % self.target_update_interval == 0:
+                with th.no_grad():  # SB3's polyak_update, fused: t <- t * (1 - tau); t <- t + tau * p
+                    th._foreach_mul_(targets, 1 - self.tau)
+                    th._foreach_add_(targets, params, alpha=self.tau)
+                    for p, t in zip(self.batch_norm_stats, self.batch_norm_stats_target, strict=True):
+                        t.copy_(p)
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", _LazyMean(ent_coefs))
+        self.logger.record("train/actor_loss", _LazyMean(actor_losses))
+        self.logger.record("train/critic_loss", _LazyMean(critic_losses))
+        if ent_coef_losses:
+            self.logger.record("train/ent_coef_loss", _LazyMean(ent_coef_losses))

@@ -1,0 +1,74 @@
+"""LeanSAC's update is SB3's SAC update: same parameters after the same batch."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import SAC
+
+from capctl.agents import experts
+from capctl.agents.lean_sac import LeanSAC
+from capctl.config import load_matrix
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return load_matrix().env_spec("1", profile="smoke")
+
+
+def _pair(spec):
+    """An SB3 SAC and a LeanSAC with identical parameters, optimizer states and replay buffers."""
+    torch.set_num_threads(1)
+    ref = SAC("MlpPolicy", experts.make_env(spec), seed=0, device="cpu", batch_size=64, learning_starts=50,
+              buffer_size=2000, learning_rate=1e-3)
+    ref.learn(300)  # fills the buffer, trains the optimizers a little, tunes ent_coef
+    lean = LeanSAC("MlpPolicy", experts.make_env(spec), seed=0, device="cpu", batch_size=64, learning_starts=50,
+                   buffer_size=2000, learning_rate=1e-3)
+    lean.learn(1)
+    lean.set_parameters(ref.get_parameters(), exact_match=True)
+    lean.log_ent_coef.data.copy_(ref.log_ent_coef.data)
+    for name in ("actor", "critic"):
+        getattr(lean, name).optimizer.load_state_dict(copy.deepcopy(getattr(ref, name).optimizer.state_dict()))
+    lean.ent_coef_optimizer.load_state_dict(copy.deepcopy(ref.ent_coef_optimizer.state_dict()))
+    lean.critic_target.load_state_dict(ref.critic_target.state_dict())
+    lean.replay_buffer = copy.deepcopy(ref.replay_buffer)
+    lean._current_progress_remaining = ref._current_progress_remaining
+    return ref, lean
+
+
+def _state(model) -> dict[str, torch.Tensor]:
+    out = {f"policy.{k}": v.clone() for k, v in model.policy.state_dict().items()}
+    out["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    return out
+
+
+def test_one_update_equals_sb3(spec):
+    ref, lean = _pair(spec)
+    before = _state(ref)
+    assert all(torch.equal(before[k], v) for k, v in _state(lean).items())
+    batch = ref.replay_buffer.sample(64)
+    ref.replay_buffer.sample = lambda *a, **k: batch  # the same sampled batch for both
+    lean.replay_buffer.sample = lambda *a, **k: batch
+    for model in (ref, lean):
+        torch.manual_seed(123)  # the same actor noise
+        model.train(gradient_steps=1, batch_size=64)
+    a, b = _state(ref), _state(lean)
+    changed = [k for k in a if not torch.equal(a[k], before[k])]
+    assert any("critic_target" in k for k in changed) and any("actor" in k for k in changed)
+    assert a["log_ent_coef"] != before["log_ent_coef"]  # the entropy coefficient still adapts
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=1e-6, atol=1e-7, msg=k)
+
+
+def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
+    _, lean = _pair(spec)
+    lean.learn(100, reset_num_timesteps=False)
+    lean.save(tmp_path / "lean.zip")
+    plain = SAC.load(tmp_path / "lean.zip", device="cpu")
+    obs = np.random.default_rng(0).normal(size=(6, 10)).astype(np.float32)
+    np.testing.assert_array_equal(plain.predict(obs, deterministic=True)[0], lean.predict(obs, deterministic=True)[0])
+    # the lazily converted losses read like SB3's floats
+    assert isinstance(float(lean.logger.name_to_value["train/critic_loss"]), float)
