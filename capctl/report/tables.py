@@ -346,7 +346,7 @@ def resolve_profile(cat: Catalog, profile: str | None) -> tuple[str, str]:
         return profile, f"profile {profile}"
     prof, ev = cat.default_profile()
     if ev is None:
-        return prof, f"profile {prof} (the default: the database has no finished evaluation yet)"
+        return prof, f"profile {prof} (the default: no finished evaluation in the database names a profile)"
     return prof, f"profile {prof} (that of the newest finished evaluation, run {ev})"
 
 
