@@ -43,13 +43,15 @@ def evaluate_cmd(
             m.profile(profile)
         st = store()
         from capctl import pipeline
+        from capctl.store import repo
+
+        if run is not None:
+            repo.get_run(st, run)  # a clear error before the progress bar
 
         bar, update = progress_bar("evaluating")
         with bar:
             out = pipeline.evaluate(st, m, exp=exp, controller=controller, run_id=run, profile=profile,
                                     horizon_s=horizon, force=force, progress=update)
-        from capctl.store import repo
-
         ev = repo.get_run(st, out.run_id)
     except CapctlError as exc:
         fail(exc)
