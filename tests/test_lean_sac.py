@@ -33,6 +33,9 @@ def _pair(spec):
     for name in ("actor", "critic"):
         getattr(lean, name).optimizer.load_state_dict(copy.deepcopy(getattr(ref, name).optimizer.state_dict()))
     lean.ent_coef_optimizer.load_state_dict(copy.deepcopy(ref.ent_coef_optimizer.state_dict()))
+    for opt in (lean.actor.optimizer, lean.critic.optimizer, lean.ent_coef_optimizer):
+        for group in opt.param_groups:  # load_state_dict copied SB3's per-tensor setting: restore LeanSAC's
+            group["fused"], group["foreach"] = True, None
     lean.critic_target.load_state_dict(ref.critic_target.state_dict())
     lean.replay_buffer = copy.deepcopy(ref.replay_buffer)
     lean._current_progress_remaining = ref._current_progress_remaining
@@ -59,6 +62,7 @@ def test_one_update_equals_sb3(spec):
     changed = [k for k in a if not torch.equal(a[k], before[k])]
     assert any("critic_target" in k for k in changed) and any("actor" in k for k in changed)
     assert a["log_ent_coef"] != before["log_ent_coef"]  # the entropy coefficient still adapts
+    assert lean.actor.optimizer.param_groups[0]["fused"] and not ref.actor.optimizer.param_groups[0].get("fused")
     for k in a:
         torch.testing.assert_close(b[k], a[k], rtol=1e-6, atol=1e-7, msg=k)
 

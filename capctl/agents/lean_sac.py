@@ -8,7 +8,10 @@ against ``target_entropy``, Polyak-averaged targets) with the per-operation over
 * no ``.item()`` host round trips per gradient step: losses stay tensors and are converted only
   when the logger's values are read;
 * the train/eval mode switch (a recursive ``Module.train``) only when the mode really changes;
-* parameter lists built once.
+* parameter lists built once;
+* the actor's squashed-Gaussian sample and log-probability, and the critics' forward passes, are
+  the same operations on the same layers in the same order (the same random draws too), without
+  building a ``torch.distributions.Normal`` and a chain of ``Module.__call__`` per step.
 
 Saved models are ordinary SB3 SAC zips (``SAC.load`` reads them). The test suite checks that one
 update from the same parameters, optimizer state and batch gives SB3's new parameters.
@@ -16,10 +19,24 @@ update from the same parameters, optimizer state and batch gives SB3's new param
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
+from torch import nn
 from torch.nn import functional as F
+
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+_SQUASH_EPS = 1e-6  # SB3's SquashedDiagGaussianDistribution.epsilon
+
+
+def _mlp(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
+    for layer in seq:
+        x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else layer(x)
+    return x
 
 __all__ = ["LeanSAC"]
 
@@ -43,7 +60,23 @@ class _LazyMean:
 
 
 class LeanSAC(SAC):
-    """SB3 SAC with a lean ``train`` (see module docstring)."""
+    """SB3 SAC with a lean ``train`` (see module docstring).
+
+    Adam runs fused (``fused=True``, PyTorch's single-kernel CPU Adam: the same update rule as the
+    per-tensor loop SB3 gets by default) unless ``policy_kwargs["optimizer_kwargs"]`` says otherwise.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        pk = dict(kwargs.get("policy_kwargs") or {})
+        pk["optimizer_kwargs"] = {"fused": True, **(pk.get("optimizer_kwargs") or {})}
+        kwargs["policy_kwargs"] = pk
+        super().__init__(*args, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if self.ent_coef_optimizer is not None:  # SB3 builds this one without optimizer_kwargs
+            fused = self.policy_kwargs.get("optimizer_kwargs", {}).get("fused", False)
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=fused)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lean_params"]
@@ -56,7 +89,40 @@ class LeanSAC(SAC):
             self._lean_params = cache
         return cache[0], cache[1]
 
+    def _fast_path(self) -> bool:
+        a, c = self.actor, self.critic
+        return (not self.use_sde and isinstance(a.features_extractor, FlattenExtractor)
+                and isinstance(c.features_extractor, FlattenExtractor) and isinstance(a.mu, nn.Linear)
+                and isinstance(a.log_std, nn.Linear) and a.action_dist.epsilon == _SQUASH_EPS)
+
+    def _actor_log_prob(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``actor.action_log_prob(obs)``: the same ops (and draw) as SB3's squashed Gaussian."""
+        a = self.actor
+        latent = _mlp(a.latent_pi, th.flatten(obs, 1))
+        mean = F.linear(latent, a.mu.weight, a.mu.bias)
+        log_std = th.clamp(F.linear(latent, a.log_std.weight, a.log_std.bias), LOG_STD_MIN, LOG_STD_MAX)
+        scale = log_std.exp()
+        gauss = mean + th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_() * scale
+        actions = th.tanh(gauss)
+        log_prob = (-((gauss - mean) ** 2) / (2 * scale**2) - scale.log() - _LOG_SQRT_2PI).sum(dim=1)
+        log_prob = log_prob - th.sum(th.log(1 - actions**2 + _SQUASH_EPS), dim=1)
+        return actions, log_prob
+
+    @staticmethod
+    def _q(critic, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        x = th.cat([th.flatten(obs, 1), actions], dim=1)
+        return tuple(_mlp(q, x) for q in critic.q_networks)
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if not self._fast_path():
+            return self._train_sb3_calls(gradient_steps, batch_size)
+        return self._train(gradient_steps, batch_size, self._actor_log_prob, self._q)
+
+    def _train_sb3_calls(self, gradient_steps: int, batch_size: int) -> None:
+        return self._train(gradient_steps, batch_size, self.actor.action_log_prob,
+                           lambda critic, o, a: critic(o, a))
+
+    def _train(self, gradient_steps: int, batch_size: int, log_prob_fn, q_fn) -> None:
         if not self.policy.training:
             self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
@@ -70,7 +136,7 @@ class LeanSAC(SAC):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             if self.use_sde:
                 self.actor.reset_noise()
-            actions_pi, log_prob = self.actor.action_log_prob(data.observations)
+            actions_pi, log_prob = log_prob_fn(data.observations)
             log_prob = log_prob.reshape(-1, 1)
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 ent_coef = th.exp(self.log_ent_coef.detach())
@@ -84,20 +150,20 @@ class LeanSAC(SAC):
             ent_coefs.append(ent_coef)
 
             with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(data.next_observations)
-                next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
+                next_actions, next_log_prob = log_prob_fn(data.next_observations)
+                next_q = th.cat(q_fn(self.critic_target, data.next_observations, next_actions), dim=1)
                 next_q, _ = th.min(next_q, dim=1, keepdim=True)
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 target_q = data.rewards + (1 - data.dones) * self.gamma * next_q
 
-            current_q = self.critic(data.observations, data.actions)
+            current_q = q_fn(self.critic, data.observations, data.actions)
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             critic_losses.append(critic_loss.detach())
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            q_pi = th.cat(self.critic(data.observations, actions_pi), dim=1)
+            q_pi = th.cat(q_fn(self.critic, data.observations, actions_pi), dim=1)
             min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_q_pi).mean()
             actor_losses.append(actor_loss.detach())

@@ -1,0 +1,57 @@
+"""LeanSAC against plain SB3 SAC: training steps/s on the same env and hyperparameters, one thread.
+
+Both learn ``--timesteps`` steps of experiment 1 with the paper's SAC preset (after 1000 learning
+starts every step is a gradient update), timed in ABBA order in the same run. Issue 7's target for
+the lean single-run trainer: >= 1.5 x.
+
+    python bench/bench_lean.py [--timesteps 3000] [--repeats 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+
+import _util
+
+from capctl.agents import experts  # noqa: E402
+from capctl.agents.lean_sac import LeanSAC  # noqa: E402
+from capctl.config import load_matrix  # noqa: E402
+
+TARGET = 1.5
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--timesteps", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=4)
+    args = ap.parse_args(argv)
+    print(_util.machine_line())
+    m = load_matrix(_util.REPO_ROOT / "experiments.toml")
+    spec = m.env_spec("1")
+    algo = m.algorithm("sac")
+    import torch
+
+    torch.set_num_threads(1)
+
+    def plain() -> None:
+        experts.build_model(algo, experts.make_env(spec), seed=0, buffer_size=100_000).learn(args.timesteps)
+
+    def lean() -> None:
+        kw = experts._algo_kwargs(algo, buffer_size=100_000, learning_starts=None)
+        LeanSAC("MlpPolicy", experts.make_env(spec), seed=0, device="cpu", verbose=0, **kw).learn(args.timesteps)
+
+    times: dict[str, list[float]] = {"plain": [], "lean": []}
+    for i in range(args.repeats):
+        order = [("plain", plain), ("lean", lean)]
+        for name, fn in (order if i % 2 == 0 else order[::-1]):
+            times[name].append(_util.time_once(fn))
+    for k, ts in times.items():
+        print(f"  {k:6s} per repeat (s): " + " ".join(f"{t:.2f}" for t in ts))
+    rate = {k: args.timesteps / statistics.median(v) for k, v in times.items()}
+    _util.result_line("LeanSAC training", rate["lean"], rate["plain"], TARGET)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
