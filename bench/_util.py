@@ -25,7 +25,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 __all__ = ["REPO_ROOT", "limit_torch_threads", "time_once", "median_time", "interleaved",
-           "result_line", "machine_line"]
+           "result_line", "machine_line", "abba"]
 
 
 def limit_torch_threads() -> None:
@@ -70,6 +70,16 @@ def interleaved(fns: Mapping[str, Callable[[], object]], repeats: int = 5,
         for name, fn in fns.items():
             if name in setups:
                 setups[name]()
+            out[name].append(time_once(fn))
+    return out
+
+
+def abba(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
+    """Time two candidates in ABBA order (A B, B A, A B, ...) so that drift of the machine cancels."""
+    (a, fa), (b, fb) = fns.items()
+    out: dict[str, list[float]] = {a: [], b: []}
+    for i in range(repeats):
+        for name, fn in ([(a, fa), (b, fb)] if i % 2 == 0 else [(b, fb), (a, fa)]):
             out[name].append(time_once(fn))
     return out
 

@@ -41,11 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         kw = experts._algo_kwargs(algo, buffer_size=100_000, learning_starts=None)
         LeanSAC("MlpPolicy", experts.make_env(spec), seed=0, device="cpu", verbose=0, **kw).learn(args.timesteps)
 
-    times: dict[str, list[float]] = {"plain": [], "lean": []}
-    for i in range(args.repeats):
-        order = [("plain", plain), ("lean", lean)]
-        for name, fn in (order if i % 2 == 0 else order[::-1]):
-            times[name].append(_util.time_once(fn))
+    times = _util.abba({"plain": plain, "lean": lean}, args.repeats)
     for k, ts in times.items():
         print(f"  {k:6s} per repeat (s): " + " ".join(f"{t:.2f}" for t in ts))
     rate = {k: args.timesteps / statistics.median(v) for k, v in times.items()}

@@ -59,12 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    # ABBA order: plain, capctl, capctl, plain, ... so that drift of the machine cancels
-    times: dict[str, list[float]] = {"plain": [], "capctl": []}
-    for i in range(args.repeats):
-        order = [("plain", plain), ("capctl", capctl)]
-        for name, fn in (order if i % 2 == 0 else order[::-1]):
-            times[name].append(_util.time_once(fn))
+    times = _util.abba({"plain": plain, "capctl": capctl}, args.repeats)
     for name, ts in times.items():
         print(f"  {name:7s} per repeat (s): " + " ".join(f"{t:.2f}" for t in ts))
     rate = {k: args.timesteps / statistics.median(v) for k, v in times.items()}
