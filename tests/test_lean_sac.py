@@ -76,3 +76,18 @@ def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
     np.testing.assert_array_equal(plain.predict(obs, deterministic=True)[0], lean.predict(obs, deterministic=True)[0])
     # the lazily converted losses read like SB3's floats
     assert isinstance(float(lean.logger.name_to_value["train/critic_loss"]), float)
+
+
+def test_whole_training_follows_sb3(spec):
+    """With SB3's own Adam, a LeanSAC run is SB3's run: same actions collected, same parameters."""
+    torch.set_num_threads(1)
+    kw = dict(seed=3, device="cpu", batch_size=64, learning_starts=100, buffer_size=2000, learning_rate=1e-3)
+    # each model seeds torch's global generator when built: build and train one after the other
+    ref = SAC("MlpPolicy", experts.make_env(spec), **kw)
+    ref.learn(400)
+    lean = LeanSAC("MlpPolicy", experts.make_env(spec), policy_kwargs={"optimizer_kwargs": {"fused": False}}, **kw)
+    lean.learn(400)
+    np.testing.assert_array_equal(lean.replay_buffer.actions[:400], ref.replay_buffer.actions[:400])
+    a, b = _state(ref), _state(lean)
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-6, msg=k)

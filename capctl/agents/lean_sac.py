@@ -113,6 +113,23 @@ class LeanSAC(SAC):
         x = th.cat([th.flatten(obs, 1), actions], dim=1)
         return tuple(_mlp(q, x) for q in critic.q_networks)
 
+    def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
+        """SB3's ``_sample_action``, with the policy's sample taken without ``predict``'s mode switch.
+
+        ``predict`` puts the whole policy in eval mode every step (and ``train`` back in training
+        mode); for these MLPs the two modes compute the same thing, so the lean path samples with
+        the same ops and the same random draw as ``actor(obs, deterministic=False)``.
+        """
+        if (not self._fast_path() or action_noise is not None or self.num_timesteps < learning_starts
+                or self._last_obs is None):
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        with th.no_grad():
+            obs = th.as_tensor(np.asarray(self._last_obs, dtype=np.float32), device=self.device)
+            actions, _ = self._actor_log_prob(obs)
+        unscaled = self.policy.unscale_action(actions.cpu().numpy().reshape((-1, *self.action_space.shape)))
+        buffer_action = self.policy.scale_action(unscaled)
+        return self.policy.unscale_action(buffer_action), buffer_action
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if not self._fast_path():
             return self._train_sb3_calls(gradient_steps, batch_size)
