@@ -66,7 +66,7 @@ def run_dir(store: Store, run_id: int, name: str) -> Path:
 
 
 def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
-                  timesteps: int | None) -> dict[str, Any]:
+                  timesteps: int | None, trainer: str = "sb3") -> dict[str, Any]:
     """The resolved config of an expert run: everything that decides its result."""
     e = matrix.experiment(exp)
     a = matrix.algorithm(algo)
@@ -83,9 +83,16 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
         algo_d["buffer_size"] = p.buffer_size
     if p.learning_starts is not None:
         algo_d["learning_starts"] = p.learning_starts
-    return {"kind": "expert", "experiment": e.key, "algo": algo_d, "reward": spec.reward_name,
+    cfg = {"kind": "expert", "experiment": e.key, "algo": algo_d, "reward": spec.reward_name,
             "env": env_spec_to_dict(spec), "total_timesteps": steps, "seed": seed, "profile": p.name,
             "checkpoint_every": min(p.checkpoint_every, steps)}
+    if trainer not in ("sb3", "lean"):
+        raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean")
+    if trainer == "lean":  # recorded only when not SB3's own, so SB3 runs keep their identity
+        if a.kind != "sac":
+            raise UserError("--trainer lean is for SAC experts; DDPG trains with SB3's own update")
+        cfg["trainer"] = "lean"
+    return cfg
 
 
 def _algo_from(cfg: dict[str, Any]):
@@ -96,7 +103,8 @@ def _algo_from(cfg: dict[str, Any]):
     return AlgoSpec(**d)
 
 
-def _resume_expert(store: Store, run_id: int, algo_spec, env, progress_note: Callable[[str], None]):
+def _resume_expert(store: Store, run_id: int, algo_spec, env, progress_note: Callable[[str], None],
+                   trainer: str = "sb3"):
     """The newest checkpoint that still verifies (model + its replay buffer), else (None, 0).
 
     A checkpoint whose file is missing or changed is never loaded: capctl says so and falls back to
@@ -110,7 +118,7 @@ def _resume_expert(store: Store, run_id: int, algo_spec, env, progress_note: Cal
         except CapctlError as exc:
             progress_note(f"skipping checkpoint at step {ckpt.step}: {exc}")
             continue
-        model = experts.load_model(algo_spec, path, env=env)
+        model = experts.load_model(algo_spec, path, env=env, trainer=trainer)
         rb = next((a for a in repo.artifacts_of(store, run_id, "replay_buffer") if a.step == ckpt.step), None)
         try:
             if rb is None:
@@ -132,13 +140,13 @@ def warn(msg: str) -> None:
 
 def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
                  seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool | str = False,
-                 force: bool = False, progress: Progress | None = None) -> TrainOutcome:
+                 force: bool = False, progress: Progress | None = None, trainer: str = "sb3") -> TrainOutcome:
     """Train (or resume) one expert; record the run, checkpoints, curve and final model.
 
     ``resume=True`` continues the newest interrupted run of this config (an error if there is none);
     ``resume="auto"`` does so when there is one and starts afresh otherwise.
     """
-    cfg = expert_config(matrix, exp, algo, reward, seed, profile, timesteps)
+    cfg = expert_config(matrix, exp, algo, reward, seed, profile, timesteps, trainer)
     h = repo.config_hash(cfg)
     e = matrix.experiment(exp)
     total = cfg["total_timesteps"]
@@ -161,10 +169,12 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
             raise UserError(f"nothing to resume: no interrupted run of this config ({e.label}, {algo}, seed {seed}, "
                             f"profile {profile}); run it without --resume")
         run_id = prev.id
-        model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn)
+        model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn,
+                                      trainer=cfg.get("trainer", "sb3"))
         if model is None:
             model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
-                                        learning_starts=cfg["algo"]["learning_starts"])
+                                        learning_starts=cfg["algo"]["learning_starts"],
+                                        trainer=cfg.get("trainer", "sb3"))
         repo.delete_metrics_after(store, run_id, start)
         repo.reopen_run(store, run_id)
     else:
@@ -173,7 +183,8 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
                                  versions=package_versions(), git_commit=git_commit(), seed=seed, algo=algo,
                                  reward=cfg["reward"], profile=profile, total_timesteps=total)
         model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
-                                    learning_starts=cfg["algo"]["learning_starts"])
+                                    learning_starts=cfg["algo"]["learning_starts"],
+                                    trainer=cfg.get("trainer", "sb3"))
         start = 0
     rdir = run_dir(store, run_id, f"{e.label}-{algo}")
     rec = RunRecorder(store, run_id)

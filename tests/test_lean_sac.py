@@ -91,3 +91,25 @@ def test_whole_training_follows_sb3(spec):
     a, b = _state(ref), _state(lean)
     for k in a:
         torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_cli_trains_with_the_lean_trainer_and_records_it(tmp_path):
+    import sqlite3
+
+    from typer.testing import CliRunner
+
+    from capctl.cli import app
+
+    res = tmp_path / "results"
+    r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--profile", "smoke",
+                                 "--trainer", "lean"])
+    assert r.exit_code == 0, r.output
+    con = sqlite3.connect(res / "capctl.db")
+    (cfg,) = con.execute("select json_extract(config, '$.trainer') from runs").fetchone()
+    assert cfg == "lean"
+    r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--profile", "smoke"])
+    assert r.exit_code == 0 and "finished" in r.output  # the SB3 trainer is another config: trained anew
+    assert con.execute("select count(*) from runs where kind='expert'").fetchone()[0] == 2
+    r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--algo", "ddpg",
+                                 "--trainer", "lean"])
+    assert r.exit_code == 2 and "for SAC experts" in r.output

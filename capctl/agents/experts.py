@@ -62,22 +62,37 @@ def _algo_kwargs(algo: AlgoSpec, *, buffer_size: int | None, learning_starts: in
     return kw
 
 
+TRAINERS = ("sb3", "lean")
+
+
+def _cls(algo: AlgoSpec, trainer: str) -> type[BaseAlgorithm]:
+    if trainer not in TRAINERS:
+        raise ValueError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
+    if trainer == "lean":
+        if algo.kind != "sac":
+            raise ValueError("the lean trainer is SAC's: use --trainer sb3 for DDPG")
+        from capctl.agents.lean_sac import LeanSAC
+
+        return LeanSAC
+    return ALGORITHMS[algo.kind]
+
+
 def build_model(algo: AlgoSpec, env, seed: int, *, buffer_size: int | None = None,
-                learning_starts: int | None = None) -> BaseAlgorithm:
-    """A fresh SB3 model for the preset (one torch thread, CPU)."""
+                learning_starts: int | None = None, trainer: str = "sb3") -> BaseAlgorithm:
+    """A fresh SB3 model for the preset (one torch thread, CPU); ``trainer="lean"``: LeanSAC."""
     torch.set_num_threads(1)
     kw = _algo_kwargs(algo, buffer_size=buffer_size, learning_starts=learning_starts)
     if algo.kind == "ddpg":
         kw["action_noise"] = NormalActionNoise(np.zeros(3), algo.action_noise_sigma * np.ones(3))
-    return ALGORITHMS[algo.kind]("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kw)
+    return _cls(algo, trainer)("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kw)
 
 
-def load_model(algo: AlgoSpec, path: Path, env=None) -> BaseAlgorithm:
+def load_model(algo: AlgoSpec, path: Path, env=None, trainer: str = "sb3") -> BaseAlgorithm:
     """Load an SB3 zip (the caller has verified it against the database's sha256)."""
     torch.set_num_threads(1)
     sched = linear_schedule(algo.learning_rate_start, algo.learning_rate_end)
-    return ALGORITHMS[algo.kind].load(path, env=env, device="cpu",
-                                      custom_objects={"learning_rate": sched, "lr_schedule": sched})
+    return _cls(algo, trainer).load(path, env=env, device="cpu",
+                                    custom_objects={"learning_rate": sched, "lr_schedule": sched})
 
 
 @dataclass

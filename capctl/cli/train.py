@@ -23,18 +23,21 @@ def expert_cmd(
     timesteps: Annotated[int | None, typer.Option("--timesteps", help="override the profile's budget")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="continue the interrupted run of this config")] = False,
     force: Annotated[bool, typer.Option("--force", help="train again even if an identical run finished")] = False,
+    trainer: Annotated[str, typer.Option("--trainer", help="sb3 (SB3's SAC.train) | lean (LeanSAC: the same "
+                                                            "update, less overhead; opt-in until issue 7's "
+                                                            "learning-quality check)")] = "sb3",
 ) -> None:
     """Train one expert on an experiment of experiments.toml."""
     try:
         m = matrix()
         from capctl import pipeline
 
-        pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps)  # validate before writing
+        pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps, trainer)  # validate before writing
         st = store()
 
         out = with_progress(f"training exp {exp} / {algo}", lambda update: pipeline.train_expert(
             st, m, exp=exp, algo=algo, reward=reward, seed=seed, profile=profile, timesteps=timesteps,
-            resume=resume, force=force, progress=update))
+            resume=resume, force=force, progress=update, trainer=trainer))
     except CapctlError as exc:
         fail(exc)
     if out.status == "already-finished":
