@@ -345,8 +345,6 @@ def _row_dict(r) -> dict[str, Any]:
                                        "min_deg", "episode_return", "rate_limit_exceeded_s")}
 
 
-def remove_run_files(store: Store, run_id: int, name: str) -> None:
-    shutil.rmtree(run_dir(store, run_id, name), ignore_errors=True)
 
 
 # ------------------------------------------------------------------------------------ rollouts
@@ -426,16 +424,12 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
         trajs, stats = imitate.generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
         path = run_dir(store, rid, f"{e.label}-rollout") / "trajectories"
         imitate.save_rollouts(trajs, path)
-        meta = dataclasses_asdict(stats)
+        meta = asdict(stats)
         repo.add_artifact(store, rid, "rollouts", path, meta=meta)
         rec.metrics(0, {f"rollout/{k}": float(v) for k, v in meta.items()})
         repo.heartbeat(store, rid, stats.transitions)
     repo.end_run(store, rid, "finished", timesteps_done=stats.transitions)
     return rid, meta, False
-
-
-def dataclasses_asdict(obj) -> dict[str, Any]:
-    return dict(asdict(obj))
 
 
 # ------------------------------------------------------------------------------------ learners
