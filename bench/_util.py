@@ -25,7 +25,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 __all__ = ["REPO_ROOT", "limit_torch_threads", "time_once", "median_time", "interleaved",
-           "result_line", "machine_line", "abba"]
+           "result_line", "machine_line", "abba", "report_pair"]
 
 
 def limit_torch_threads() -> None:
@@ -82,6 +82,14 @@ def abba(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, lis
         for name, fn in ([(a, fa), (b, fb)] if i % 2 == 0 else [(b, fb), (a, fa)]):
             out[name].append(time_once(fn))
     return out
+
+
+def report_pair(label: str, times: Mapping[str, list[float]], steps: int, target: float) -> bool:
+    """Print each side's repeats and the result line for ``abba`` timings: (baseline, candidate) order."""
+    for name, ts in times.items():
+        print(f"  {name:7s} per repeat (s): " + " ".join(f"{t:.2f}" for t in ts))
+    (base, tb), (cand, tc) = times.items()
+    return result_line(label, steps / statistics.median(tc), steps / statistics.median(tb), target)
 
 
 def result_line(name: str, rate: float, baseline_rate: float, target: float, unit: str = "steps/s") -> bool:

@@ -10,7 +10,6 @@ the lean single-run trainer: >= 1.5 x.
 from __future__ import annotations
 
 import argparse
-import statistics
 
 import _util
 
@@ -42,10 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         LeanSAC("MlpPolicy", experts.make_env(spec), seed=0, device="cpu", verbose=0, **kw).learn(args.timesteps)
 
     times = _util.abba({"plain": plain, "lean": lean}, args.repeats)
-    for k, ts in times.items():
-        print(f"  {k:6s} per repeat (s): " + " ".join(f"{t:.2f}" for t in ts))
-    rate = {k: args.timesteps / statistics.median(v) for k, v in times.items()}
-    _util.result_line("LeanSAC training", rate["lean"], rate["plain"], TARGET)
+    _util.report_pair("LeanSAC training", times, args.timesteps, TARGET)
     return 0
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import statistics
 import tempfile
 
 import _util  # noqa: F401  (thread limits before numpy; repo root on sys.path)
@@ -60,10 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     times = _util.abba({"plain": plain, "capctl": capctl}, args.repeats)
-    for name, ts in times.items():
-        print(f"  {name:7s} per repeat (s): " + " ".join(f"{t:.2f}" for t in ts))
-    rate = {k: args.timesteps / statistics.median(v) for k, v in times.items()}
-    _util.result_line("capctl train expert", rate["capctl"], rate["plain"], TARGET)
+    _util.report_pair("capctl train expert", times, args.timesteps, TARGET)
     return 0
 
 

@@ -95,6 +95,13 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     return cfg
 
 
+def _imitation_from(cfg: dict[str, Any]):
+    """The ImitationSpec a learner run recorded (JSON lists back to tuples)."""
+    from capctl.config import ImitationSpec
+
+    return ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+
+
 def _algo_from(cfg: dict[str, Any]):
     from capctl.config import AlgoSpec
 
@@ -360,13 +367,11 @@ def _load_policy(store: Store, run, model_dir: Path | None = None) -> Callable[[
 
     if run.config.get("method") == "bc":
         from capctl.agents import imitate
-        from capctl.config import ImitationSpec
 
         art = repo.latest_artifact(store, run.id, "policy")
         if art is None:
             raise CapctlError(f"run {run.id} has no recorded policy artifact")
-        icfg = ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v)
-                                for k, v in run.config["imitation"].items()})
+        icfg = _imitation_from(run.config["imitation"])
         spec = env_spec_from_dict(run.config["env"], model_dir)
         policy = imitate.load_bc_policy(spec, icfg, repo.verified_artifact_path(store, art))
 
@@ -479,7 +484,6 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
     import torch
 
     from capctl.agents import imitate as im
-    from capctl.config import ImitationSpec
 
     cfg, ro = learner_config(store, matrix, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
                              seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run)
@@ -493,7 +497,7 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
     if resume == "auto":
         resume = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"]) is not None
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
-    icfg = ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg["imitation"].items()})
+    icfg = _imitation_from(cfg["imitation"])
     demos = im.load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),
                                 expert_buffer, seed)
     tag = f"{method}-{cfg['learner']}" if method == "gail" else "bc"

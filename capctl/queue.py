@@ -33,7 +33,7 @@ from capctl.store.db import Store, utcnow
 from capctl.store.models import Job, JobDep
 
 __all__ = ["STAGES", "ABLATIONS", "expand", "add_job", "claim", "run_job", "work", "status_counts", "blocked",
-           "parse_experiments", "JOB_STALE_AFTER_S"]
+           "parse_experiments", "JOB_STALE_AFTER_S", "execute", "drained"]
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
@@ -281,29 +281,36 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
             if not until_idle:
                 time.sleep(poll_s)
                 continue
-            busy = sum(c.get("running", 0) for c in status_counts(store).values())
-            if busy == 0 or not any_ready_later(store):
-                return n  # nothing running that could unlock the rest: done (or blocked by failures)
+            if drained(store):
+                return n
             time.sleep(poll_s)  # dependencies still running in other workers
             continue
-        beat = _Beat(store, job.id, heartbeat_s)
-        beat.start()
         if on_event:
             on_event("start", job, "")
-        try:
-            run_id = run_job(store, matrix, job)
-        except Exception as exc:
-            beat.stop.set()
-            status = fail(store, job.id, "".join(traceback.format_exception_only(exc)).strip())
-            if on_event:
-                on_event("retry" if status == "queued" else "failed", job, str(exc))
-            continue
-        finally:
-            beat.stop.set()
-        finish(store, job.id, run_id)
-        n += 1
+        status, detail = execute(store, matrix, job, heartbeat_s)
+        n += status == "done"
         if on_event:
-            on_event("done", job, f"run {run_id}")
+            on_event("retry" if status == "queued" else status, job, detail)
+
+
+def execute(store: Store, matrix: Matrix, job: Job, heartbeat_s: float = 10.0) -> tuple[str, str]:
+    """Run a claimed job with heartbeats and record the outcome: (new status, run or error text)."""
+    beat = _Beat(store, job.id, heartbeat_s)
+    beat.start()
+    try:
+        run_id = run_job(store, matrix, job)
+    except Exception as exc:
+        return fail(store, job.id, "".join(traceback.format_exception_only(exc)).strip()), str(exc)
+    finally:
+        beat.stop.set()
+    finish(store, job.id, run_id)
+    return "done", f"run {run_id}"
+
+
+def drained(store: Store) -> bool:
+    """Nothing is running that could still make a queued job ready: the queue is done (or blocked)."""
+    busy = sum(c.get("running", 0) for c in status_counts(store).values())
+    return busy == 0 or not any_ready_later(store)
 
 
 def any_ready_later(store: Store) -> bool:

@@ -24,8 +24,6 @@ __all__ = ["run_with_ray", "execute_job"]
 def execute_job(db_url: str, results_dir: str, experiments: str, job_id: int, heartbeat_s: float = 10.0
                 ) -> dict[str, Any]:
     """One job, inside a Ray task (or anywhere): run it and record the outcome in the database."""
-    import traceback
-
     import torch
 
     from capctl import queue
@@ -38,17 +36,8 @@ def execute_job(db_url: str, results_dir: str, experiments: str, job_id: int, he
     try:
         with store.session() as s:
             job = s.get(Job, job_id)
-        beat = queue._Beat(store, job_id, heartbeat_s)
-        beat.start()
-        try:
-            run_id = queue.run_job(store, load_matrix(experiments), job)
-        except Exception as exc:
-            status = queue.fail(store, job_id, "".join(traceback.format_exception_only(exc)).strip())
-            return {"job": job_id, "status": status, "error": str(exc)}
-        finally:
-            beat.stop.set()
-        queue.finish(store, job_id, run_id)
-        return {"job": job_id, "status": "done", "run": run_id}
+        status, detail = queue.execute(store, load_matrix(experiments), job, heartbeat_s)
+        return {"job": job_id, "status": status, "detail": detail}
     finally:
         store.dispose()
 
@@ -85,8 +74,7 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
                 if on_event:
                     on_event("start", job, "")
             if not pending:
-                busy = sum(c.get("running", 0) for c in queue.status_counts(store).values())
-                if busy == 0 or not queue.any_ready_later(store):
+                if queue.drained(store):
                     return done
                 time.sleep(poll_s)
                 continue
@@ -99,7 +87,7 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
                     out = {"job": jid, "status": queue.fail(store, jid, f"Ray task failed: {exc}")}
                 done += out["status"] == "done"
                 if on_event:
-                    on_event(out["status"], jid, str(out.get("run", out.get("error", ""))))
+                    on_event(out["status"], jid, out.get("detail", ""))
     finally:
         if started_here:
             ray.shutdown()
