@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         inertia=tuple(float(x) for x in model.body_inertia[1]),
         antenna_axis=spec.antenna_axis,
         max_torque_nm=spec.max_torque_nm,
-        obs_rate_scale_deg_s=spec.max_rate_deg_s,
+        obs_rate_scale_deg_s=spec.rate_obs_scale_deg_s,
+        observation=spec.observation,
     )
 
     datas = [mujoco.MjData(model) for _ in range(n_states)]

@@ -108,6 +108,13 @@ class EnvSpec:
     max_rate_deg_s: float = 10.0
     max_episode_steps: int = 1000
     initial_rate_max_deg_s: float = 0.5
+    #: observation components, in order (names of :data:`capctl.sim.task.OBS_COMPONENTS`)
+    observation: tuple[str, ...] = ("q_perceived", "rate_measured", "target_body")
+    #: the measured rate enters the observation divided by this (deg/s)
+    rate_obs_scale_deg_s: float = 10.0
+    #: training episodes only: this fraction starts with the antenna within ``init_near_target_max_deg``
+    init_near_target_fraction: float = 0.0
+    init_near_target_max_deg: float = 30.0
     reward_name: str = "refined"
     reward: RewardWeights = field(default_factory=RewardWeights)
     perturbations: tuple[PerturbationSpec, ...] = ()
@@ -130,6 +137,18 @@ class EnvSpec:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.initial_rate_max_deg_s < 0:
             raise ConfigError("initial_rate_max_deg_s must be >= 0")
+        from capctl.sim.observation import OBS_COMPONENTS  # numpy only; no cycle at import time
+
+        bad = [c for c in self.observation if c not in OBS_COMPONENTS]
+        if bad or not self.observation or len(set(self.observation)) != len(self.observation):
+            raise ConfigError(f"observation must be distinct names from {', '.join(OBS_COMPONENTS)}, "
+                              f"got {list(self.observation)!r}")
+        if not self.rate_obs_scale_deg_s > 0:
+            raise ConfigError("rate_obs_scale_deg_s must be > 0")
+        if not 0.0 <= self.init_near_target_fraction <= 1.0:
+            raise ConfigError("init_near_target_fraction must be in [0, 1]")
+        if not 0.0 < self.init_near_target_max_deg <= 180.0:
+            raise ConfigError("init_near_target_max_deg must be in (0, 180]")
 
     def with_overrides(self, **kw: Any) -> EnvSpec:
         """A copy with some fields replaced (unknown names rejected)."""
@@ -140,6 +159,8 @@ class EnvSpec:
         for key in ("antenna_axis", "target_direction"):
             if key in kw:
                 kw[key] = tuple(float(a) for a in kw[key])
+        if "observation" in kw:
+            kw["observation"] = tuple(kw["observation"])
         return replace(self, **kw)
 
 
@@ -308,6 +329,7 @@ def env_spec_to_dict(spec: EnvSpec) -> dict[str, Any]:
                        "sha256": hashlib.sha256(spec.model_path.read_bytes()).hexdigest()}
     d["antenna_axis"] = list(spec.antenna_axis)
     d["target_direction"] = list(spec.target_direction)
+    d["observation"] = list(spec.observation)
     d["perturbations"] = [{"name": p.name, "kind": p.kind, "params": {k: (list(v) if isinstance(v, tuple) else v)
                                                                        for k, v in p.params}}
                           for p in spec.perturbations]
@@ -329,8 +351,31 @@ def env_spec_from_dict(d: Mapping[str, Any], model_dir: Path | None = None) -> E
                                                 for k, v in p["params"].items()))
                   for p in d.pop("perturbations"))
     reward = RewardWeights(**d.pop("reward"))
+    if "observation" in d:  # runs recorded before the field existed used the default
+        d["observation"] = tuple(d["observation"])
     return EnvSpec(model_path=path, perturbations=perts, reward=reward,
                    antenna_axis=tuple(d.pop("antenna_axis")), target_direction=tuple(d.pop("target_direction")), **d)
+
+
+def _env_learning_fields(r, etab: dict) -> dict[str, Any]:
+    """The optional [env] fields that shape what SAC learns from (docs/learning.md)."""
+    from capctl.sim.observation import OBS_COMPONENTS
+
+    d = EnvSpec()
+    obs = r.get(etab, "observation", list, "env", default=list(d.observation),
+                check=lambda v: bool(v) and all(c in OBS_COMPONENTS for c in v) and len(set(v)) == len(v),
+                expect=f"a non-empty list of distinct names from {', '.join(OBS_COMPONENTS)}")
+    return {
+        "observation": tuple(obs),
+        "rate_obs_scale_deg_s": r.get(etab, "rate_obs_scale_deg_s", float, "env", default=d.rate_obs_scale_deg_s,
+                                      check=_POS, expect="a number > 0"),
+        "init_near_target_fraction": r.get(etab, "init_near_target_fraction", float, "env",
+                                           default=d.init_near_target_fraction,
+                                           check=lambda v: 0.0 <= v <= 1.0, expect="a number in [0, 1]"),
+        "init_near_target_max_deg": r.get(etab, "init_near_target_max_deg", float, "env",
+                                          default=d.init_near_target_max_deg,
+                                          check=lambda v: 0.0 < v <= 180.0, expect="a number in (0, 180]"),
+    }
 
 
 def _natural(s: str) -> tuple:
@@ -504,7 +549,8 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
     # env defaults
     etab = r.table(r.get(raw, "env", dict, ""), "env")
     envkeys = {"model", "frame_skip", "max_torque_nm", "antenna_axis", "target_direction", "max_rate_deg_s",
-               "max_episode_steps", "initial_rate_max_deg_s", "reward", "eval_seed", "eval_states"}
+               "max_episode_steps", "initial_rate_max_deg_s", "reward", "eval_seed", "eval_states",
+               "observation", "rate_obs_scale_deg_s", "init_near_target_fraction", "init_near_target_max_deg"}
     r.unknown(etab, envkeys, "env")
     model = r.get(etab, "model", str, "env")
     model_path = (p.parent / model).resolve()
@@ -527,6 +573,7 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
         reward=rewards[reward_name],
         eval_seed=r.get(etab, "eval_seed", int, "env", check=_NONNEG, expect="an integer >= 0"),
         eval_states=r.get(etab, "eval_states", int, "env", check=_POS, expect="an integer > 0"),
+        **_env_learning_fields(r, etab),
     )
 
     # algorithms

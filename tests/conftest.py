@@ -94,7 +94,8 @@ def pd_for(inertia: np.ndarray) -> Callable[[EnvSpec], RateCommandController]:
             inertia=tuple(float(j) for j in inertia),
             antenna_axis=spec.antenna_axis,
             max_torque_nm=spec.max_torque_nm,
-            obs_rate_scale_deg_s=spec.max_rate_deg_s,
+            obs_rate_scale_deg_s=spec.rate_obs_scale_deg_s,
+            observation=spec.observation,
         )
 
     return _pd

@@ -36,7 +36,7 @@ def test_policy_function_matches_predict(matrix):
     spec = matrix.env_spec("1", profile="smoke")
     for algo in ("sac", "ddpg"):
         model = experts.build_model(matrix.algorithm(algo), experts.make_env(spec), seed=1, buffer_size=1000)
-        obs = np.random.default_rng(0).normal(size=(6, 10)).astype(np.float32)
+        obs = np.random.default_rng(0).normal(size=(6, model.observation_space.shape[0])).astype(np.float32)
         fast = experts.policy_function(model)(obs)
         slow = model.predict(obs, deterministic=True)[0]
         np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-6)

@@ -18,6 +18,7 @@ from capctl.config import EnvSpec, load_matrix
 from capctl.errors import ConfigError
 from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
 from capctl.sim.env import CapstoneAttitudeEnv, make_env_spec
+from capctl.sim.observation import obs_dim
 from capctl.sim.rewards import TERMS
 from capctl.sim.task import evaluation_initial_states, evaluation_seeds
 
@@ -50,9 +51,10 @@ def test_make_without_arguments_is_experiment_1(matrix, spec1):
         assert env.unwrapped.spec_.perturbations == ()
         assert env.unwrapped.spec_.reward_name == "refined"
         assert env.action_space == gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
-        assert env.observation_space.shape == (10,) and env.observation_space.dtype == np.float32
+        dim = obs_dim(spec1.observation)
+        assert env.observation_space.shape == (dim,) and env.observation_space.dtype == np.float32
         obs, info = env.reset(seed=0)
-        assert obs.shape == (10,) and obs.dtype == np.float32
+        assert obs.shape == (dim,) and obs.dtype == np.float32
         assert info["perturbation"] == {}
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert isinstance(reward, float) and terminated is False and truncated is False
@@ -117,7 +119,7 @@ def test_different_seeds_differ(make_env, rollout, experiment):
 
 
 def test_reset_samples_uniform_attitude_and_bounded_rate(make_env):
-    env = make_env(1)
+    env = make_env(1, init_near_target_fraction=0.0)
     qs, ws = [], []
     for seed in range(300):
         _, info = env.reset(seed=seed)
@@ -516,3 +518,83 @@ def test_info_reports_every_perturbation(make_env):
     _, info_z = make_env(1, perturbations=["z_fail"]).reset(seed=0)
     assert info_xz["perturbation"].keys() != info_z["perturbation"].keys() or any(
         not np.array_equal(info_xz["perturbation"][k], info_z["perturbation"][k]) for k in info_z["perturbation"])
+
+
+# --------------------------------------------------------------------------- observation / initial states
+FULL = ("q_perceived", "rate_measured", "target_body")
+
+
+@pytest.mark.parametrize("experiment", [1, 8, 10])
+def test_observation_components_and_rate_scale(make_env, experiment):
+    """Any subset/order of the components is the full vector's slices; the rate scale divides."""
+    full = make_env(experiment, observation=FULL, rate_obs_scale_deg_s=10.0)
+    part = make_env(experiment, observation=("target_body", "rate_measured"), rate_obs_scale_deg_s=2.0)
+    assert part.observation_space.shape == (6,)
+    a = full.reset(seed=3)[0]
+    b = part.reset(seed=3)[0]
+    for _ in range(5):
+        np.testing.assert_allclose(b[:3], a[7:10], rtol=1e-6)
+        np.testing.assert_allclose(b[3:], a[4:7] * 5.0, rtol=1e-5)
+        act = np.array([0.3, -0.2, 0.1], dtype=np.float32)
+        a, b = full.step(act)[0], part.step(act)[0]
+
+
+def test_pd_is_the_same_controller_under_any_layout(make_env, pd_for, spec1):
+    full_spec = spec1.with_overrides(observation=FULL, rate_obs_scale_deg_s=10.0)
+    part_spec = spec1.with_overrides(observation=("rate_measured", "target_body"), rate_obs_scale_deg_s=1.0)
+    full, part = make_env(spec=full_spec), make_env(spec=part_spec)
+    oa, ob = full.reset(seed=5)[0], part.reset(seed=5)[0]
+    np.testing.assert_allclose(pd_for(part_spec)(ob), pd_for(full_spec)(oa), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="needs target_body"):
+        pd_for(spec1.with_overrides(observation=("q_perceived", "rate_measured")))
+
+
+def test_near_target_starts_are_uniform_on_the_cap(make_env):
+    """fraction 1: every start within the cap, cos(alpha) uniform on it (uniform SO(3) restricted)."""
+    from scipy import stats
+
+    env = make_env(1, init_near_target_fraction=1.0, init_near_target_max_deg=30.0)
+    errs = np.array([env.reset(seed=s)[1]["pointing_error_deg"] for s in range(400)])
+    assert errs.max() <= 30.0 + 1e-9 and errs.min() >= 0.0
+    c = np.cos(np.radians(errs))
+    lo = math.cos(math.radians(30.0))
+    assert stats.kstest((c - lo) / (1.0 - lo), "uniform").pvalue > 1e-3
+    # the roll about the boresight is free: the quaternions are spread, not one attitude per error
+    qs = np.array([env.reset(seed=s)[1]["attitude_true"] for s in range(50)])
+    assert np.linalg.svd(qs, compute_uv=False)[2] > 0.5
+
+
+def test_near_target_fraction_mixes_and_zero_is_the_old_draw(make_env):
+    half = make_env(1, init_near_target_fraction=0.5, init_near_target_max_deg=20.0)
+    errs = np.array([half.reset(seed=s)[1]["pointing_error_deg"] for s in range(400)])
+    near = (errs <= 20.0).mean()  # uniform starts land in a 20 deg cap with probability 0.03
+    assert 0.42 < near < 0.62
+    # fraction 0 draws exactly the uniform start, from the episode's own stream
+    from gymnasium.utils import seeding
+
+    from capctl.sim.task import sample_initial_state
+
+    zero = make_env(1, init_near_target_fraction=0.0)
+    for s in range(5):
+        info = zero.reset(seed=s)[1]
+        q, w = sample_initial_state(seeding.np_random(s)[0], math.radians(0.5))
+        np.testing.assert_allclose(info["attitude_true"], q / np.linalg.norm(q), atol=1e-15)
+        np.testing.assert_array_equal(info["rate_true"], w)
+
+
+def test_evaluation_states_ignore_the_training_start_distribution(spec1):
+    a = evaluation_initial_states(spec1.with_overrides(init_near_target_fraction=0.0))
+    b = evaluation_initial_states(spec1.with_overrides(init_near_target_fraction=1.0))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_recorded_spec_without_the_new_fields_is_the_old_env(spec1):
+    from capctl.config import env_spec_from_dict, env_spec_to_dict
+
+    d = env_spec_to_dict(spec1)
+    for k in ("observation", "rate_obs_scale_deg_s", "init_near_target_fraction", "init_near_target_max_deg"):
+        d.pop(k)
+    old = env_spec_from_dict(d)
+    assert old.observation == FULL and old.rate_obs_scale_deg_s == 10.0 and old.init_near_target_fraction == 0.0
+    assert env_spec_from_dict(env_spec_to_dict(spec1)) == spec1

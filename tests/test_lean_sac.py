@@ -72,7 +72,7 @@ def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
     lean.learn(100, reset_num_timesteps=False)
     lean.save(tmp_path / "lean.zip")
     plain = SAC.load(tmp_path / "lean.zip", device="cpu")
-    obs = np.random.default_rng(0).normal(size=(6, 10)).astype(np.float32)
+    obs = np.random.default_rng(0).normal(size=(6, lean.observation_space.shape[0])).astype(np.float32)
     np.testing.assert_array_equal(plain.predict(obs, deterministic=True)[0], lean.predict(obs, deterministic=True)[0])
     # the lazily converted losses read like SB3's floats
     assert isinstance(float(lean.logger.name_to_value["train/critic_loss"]), float)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from capctl.sim.observation import OBS_COMPONENTS
 from capctl.sim.quaternion import cross
 
 __all__ = ["RateCommandController"]
@@ -21,10 +22,11 @@ __all__ = ["RateCommandController"]
 
 @dataclass
 class RateCommandController:
-    """Batched controller: ``act(obs (N, 10)) -> actions (N, 3)`` in ``[-1, 1]``.
+    """Batched controller: ``act(obs (N, D)) -> actions (N, 3)`` in ``[-1, 1]``.
 
     Parameters are the nominal inertia ``J`` (kg m^2, the paper's diag(0.482, 1.094, 1.100)),
-    the body antenna axis, the torque limit, the observation's rate scale, and the gains:
+    the body antenna axis, the torque limit, the observation's layout and rate scale (the
+    ``[env]`` fields ``observation`` and ``rate_obs_scale_deg_s``), and the gains:
     ``kp`` (1/s, commanded rate per radian of error), ``kd`` (1/s, rate-loop bandwidth) and the
     rate cap (deg/s).
     """
@@ -33,6 +35,7 @@ class RateCommandController:
     antenna_axis: tuple[float, float, float]
     max_torque_nm: float = 0.1
     obs_rate_scale_deg_s: float = 10.0
+    observation: tuple[str, ...] = ("q_perceived", "rate_measured", "target_body")
     kp: float = 0.15
     kd: float = 1.0
     rate_cap_deg_s: float = 6.0
@@ -47,11 +50,19 @@ class RateCommandController:
         self._perp = p / np.linalg.norm(p)
         self._rate_scale = math.radians(self.obs_rate_scale_deg_s)
         self._cap = math.radians(self.rate_cap_deg_s)
+        missing = {"rate_measured", "target_body"} - set(self.observation)
+        if missing:
+            raise ValueError(f"the PD controller needs {', '.join(sorted(missing))} in the observation")
+        offsets, at = {}, 0
+        for name in self.observation:
+            offsets[name] = slice(at, at + OBS_COMPONENTS[name][0])
+            at += OBS_COMPONENTS[name][0]
+        self._w_slice, self._t_slice = offsets["rate_measured"], offsets["target_body"]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         obs = np.atleast_2d(np.asarray(obs, dtype=float))
-        w_meas = obs[:, 4:7] * self._rate_scale
-        t_b = obs[:, 7:10]
+        w_meas = obs[:, self._w_slice] * self._rate_scale
+        t_b = obs[:, self._t_slice]
         e = cross(np.broadcast_to(self._a, t_b.shape), t_b)
         s = np.sqrt((e * e).sum(axis=-1))
         theta = np.arctan2(s, t_b @ self._a)

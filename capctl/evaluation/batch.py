@@ -22,7 +22,7 @@ from capctl.sim.task import AttitudeTask, evaluation_initial_states, evaluation_
 
 __all__ = ["EvaluationResult", "evaluate_policy", "Policy"]
 
-Policy = Callable[[np.ndarray], np.ndarray]  # obs (N, 10) -> actions (N, 3) in [-1, 1]
+Policy = Callable[[np.ndarray], np.ndarray]  # obs (N, D) -> actions (N, 3) in [-1, 1]
 
 
 @dataclass

@@ -22,7 +22,8 @@ def make_controller(spec: EnvSpec, name: str) -> RateCommandController:
         inertia=tuple(float(x) for x in model.body_inertia[1]),
         antenna_axis=spec.antenna_axis,
         max_torque_nm=spec.max_torque_nm,
-        obs_rate_scale_deg_s=spec.max_rate_deg_s,
+        obs_rate_scale_deg_s=spec.rate_obs_scale_deg_s,
+        observation=spec.observation,
     )
 
 

@@ -4,8 +4,8 @@ An MJCF file (``models/capstone.xml``) plus this small env, after gymnasium's Mu
 
 * action: ``[-1, 1]^3``, scaled to +-0.1 N m body-frame torques, held for 10 physics steps
   (agent step 0.1 s);
-* observation: what the satellite's sensors report (:data:`~capctl.sim.task.OBS_LAYOUT`), never
-  the truth;
+* observation: what the satellite's sensors report (``[env] observation``, see
+  :data:`~capctl.sim.observation.OBS_COMPONENTS`), never the truth;
 * reward: the paper's Eq. (reward) from the true state; every term is in ``info`` as
   ``reward_<term>`` and they sum to the reward exactly;
 * termination when the true body rate exceeds 10 deg/s; truncation at ``max_episode_steps``.
@@ -24,7 +24,8 @@ from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 from capctl.config import EnvSpec, load_matrix
 from capctl.errors import ConfigError
-from capctl.sim.task import OBS_DIM, AttitudeTask, StepResult, sample_initial_state
+from capctl.sim.observation import obs_dim
+from capctl.sim.task import AttitudeTask, StepResult, sample_training_state
 
 __all__ = ["CapstoneAttitudeEnv", "make_env_spec"]
 
@@ -78,7 +79,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
         self.spec_ = spec
         timestep = mujoco.MjModel.from_xml_path(str(spec.model_path)).opt.timestep
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (timestep * spec.frame_skip)))}
-        obs_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        obs_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim(spec.observation),), dtype=np.float32)
         super().__init__(str(spec.model_path), spec.frame_skip, observation_space=obs_space,
                          render_mode=render_mode, width=width, height=height,
                          default_camera_config=DEFAULT_CAMERA)
@@ -105,7 +106,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
         if "initial_state" in options:
             q, w = (np.asarray(x, dtype=float) for x in options["initial_state"])
         else:
-            q, w = sample_initial_state(self.np_random, math.radians(self.spec_.initial_rate_max_deg_s))
+            q, w = sample_training_state(self.np_random, self.spec_)
         obs = self.task.reset(q[None], w[None], self._rngs)
         self._steps = 0
         self._perturbation_info = {k: _readonly(v[0]) for k, v in self.task.drawn.items()}
@@ -116,7 +117,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
         return obs[0], info
 
     def reset_model(self) -> np.ndarray:  # required by MujocoEnv; reset() above does the work
-        q, w = sample_initial_state(self.np_random, math.radians(self.spec_.initial_rate_max_deg_s))
+        q, w = sample_training_state(self.np_random, self.spec_)
         return self.task.reset(q[None], w[None], self._rngs)[0]
 
     def step(self, action):

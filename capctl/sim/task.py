@@ -16,20 +16,13 @@ import mujoco
 import numpy as np
 
 from capctl.config import EnvSpec
+from capctl.sim.observation import OBS_COMPONENTS, obs_dim
 from capctl.sim.perturbations import PerturbationStack
-from capctl.sim.quaternion import FixedVectorRotation, canonical, random_quaternion
+from capctl.sim.quaternion import FixedVectorRotation, canonical, quat_mul, random_quaternion
 from capctl.sim.rewards import PointingReward
 
-__all__ = ["AttitudeTask", "StepResult", "OBS_DIM", "OBS_LAYOUT", "load_model", "sample_initial_state",
-           "evaluation_initial_states", "evaluation_seeds"]
-
-OBS_DIM = 10
-#: The observation vector, in order (all from the perceived / measured state).
-OBS_LAYOUT = (
-    ("q_perceived", 4, "perceived attitude quaternion (w, x, y, z), w >= 0"),
-    ("rate_measured", 3, "measured body rate / max_rate (10 deg/s), body frame"),
-    ("target_body", 3, "unit target direction in the perceived body frame"),
-)
+__all__ = ["AttitudeTask", "StepResult", "OBS_COMPONENTS", "obs_dim", "load_model", "sample_initial_state",
+           "sample_training_state", "evaluation_initial_states", "evaluation_seeds"]
 
 
 def load_model(spec: EnvSpec) -> mujoco.MjModel:
@@ -44,6 +37,60 @@ def sample_initial_state(rng: np.random.Generator, rate_max_rad_s: float) -> tup
     q = random_quaternion(rng)
     w = rng.uniform(-rate_max_rad_s, rate_max_rad_s, size=3)
     return q, w
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    return np.concatenate(([math.cos(angle / 2)], math.sin(angle / 2) * axis))
+
+
+def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` onto unit vector ``b``."""
+    c = float(a @ b)
+    axis = np.cross(a, b)
+    if np.linalg.norm(axis) < 1e-12:
+        if c > 0:
+            return np.array([1.0, 0.0, 0.0, 0.0])
+        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return _axis_angle(perp, math.pi)
+    return _axis_angle(axis, math.atan2(np.linalg.norm(axis), c))
+
+
+def sample_near_target(rng: np.random.Generator, antenna: np.ndarray, target: np.ndarray,
+                       max_error_rad: float) -> np.ndarray:
+    """An attitude whose pointing error is at most ``max_error_rad``: uniform SO(3) conditioned on it.
+
+    The antenna direction is uniform on the spherical cap around the target (``cos alpha``
+    uniform), the roll about it uniform; ``q`` maps body to inertial (``R(q) a`` is the antenna).
+    """
+    cos_a = rng.uniform(math.cos(max_error_rad), 1.0)
+    alpha = math.acos(min(1.0, cos_a))
+    phi = rng.uniform(0.0, 2.0 * math.pi)
+    roll = rng.uniform(0.0, 2.0 * math.pi)
+    q_align = _shortest_arc(antenna, target)  # R a = t
+    q_roll = _axis_angle(target, roll)  # about the inertial target: keeps R a = t
+    # the tilt axis: a unit vector perpendicular to the target, at azimuth phi about it
+    p = np.cross(target, [1.0, 0.0, 0.0] if abs(target[0]) < 0.9 else [0.0, 1.0, 0.0])
+    p /= np.linalg.norm(p)
+    q_tilt = _axis_angle(math.cos(phi) * p + math.sin(phi) * np.cross(target, p), alpha)
+    return quat_mul(q_tilt, quat_mul(q_roll, q_align))
+
+
+def sample_training_state(rng: np.random.Generator, spec: EnvSpec) -> tuple[np.ndarray, np.ndarray]:
+    """A training episode's initial state: :func:`sample_initial_state`, except that a fraction
+    ``init_near_target_fraction`` of episodes start within ``init_near_target_max_deg``.
+
+    With the fraction at 0 this draws exactly what :func:`sample_initial_state` draws (the
+    evaluation states never use it).
+    """
+    rate_max = math.radians(spec.initial_rate_max_deg_s)
+    if spec.init_near_target_fraction > 0.0 and rng.uniform() < spec.init_near_target_fraction:
+        a = np.asarray(spec.antenna_axis, float)
+        t = np.asarray(spec.target_direction, float)
+        q = sample_near_target(rng, a / np.linalg.norm(a), t / np.linalg.norm(t),
+                               math.radians(spec.init_near_target_max_deg))
+        return q, rng.uniform(-rate_max, rate_max, size=3)
+    return sample_initial_state(rng, rate_max)
 
 
 def evaluation_initial_states(spec: EnvSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -93,6 +140,8 @@ class AttitudeTask:
         self.antenna = np.asarray(spec.antenna_axis, float) / np.linalg.norm(spec.antenna_axis)
         self.target = np.asarray(spec.target_direction, float) / np.linalg.norm(spec.target_direction)
         self.max_rate = math.radians(spec.max_rate_deg_s)
+        self.obs_dim = obs_dim(spec.observation)
+        self._rate_obs_scale = math.radians(spec.rate_obs_scale_deg_s)
         self.dt = model.opt.timestep * spec.frame_skip
         self._target_in_body = FixedVectorRotation(self.target, inverse=True)
         ax = self.antenna
@@ -123,7 +172,8 @@ class AttitudeTask:
         return np.arctan2(np.sqrt((s * s).sum(axis=-1)), t_b @ self.antenna)
 
     def observe(self, quats: np.ndarray, rates: np.ndarray, rngs) -> np.ndarray:
-        """The observation vector from the perceived state (see :data:`OBS_LAYOUT`)."""
+        """The observation vector from the perceived state (``spec.observation``, see
+        :data:`~capctl.sim.observation.OBS_COMPONENTS`)."""
         q_att = self.perturbations.measure_attitude(quats)
         w_meas = self.perturbations.measure_rate(rates, rngs)
         cached_q, cached_t = self._cache
@@ -132,7 +182,8 @@ class AttitudeTask:
         tgt_b = cached_t if q_att is cached_q else self._target_in_body(q_att)
         q_meas = canonical(q_att)
         self._last_measured = (q_meas, w_meas)
-        return np.concatenate((q_meas, w_meas / self.max_rate, tgt_b), axis=-1).astype(np.float32)
+        parts = {"q_perceived": q_meas, "rate_measured": w_meas / self._rate_obs_scale, "target_body": tgt_b}
+        return np.concatenate([parts[c] for c in self.spec.observation], axis=-1).astype(np.float32)
 
     @property
     def last_measured(self) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,22 @@
+"""The observation components an experiment can choose (``[env] observation`` of the matrix).
+
+Every component comes from the perceived / measured state, never the truth. The default is the
+10-vector ``q_perceived, rate_measured, target_body``; ``docs/learning.md`` measures what the
+choice does to SAC's learning pace.
+"""
+
+from __future__ import annotations
+
+__all__ = ["OBS_COMPONENTS", "obs_dim"]
+
+#: name -> (size, meaning)
+OBS_COMPONENTS: dict[str, tuple[int, str]] = {
+    "q_perceived": (4, "perceived attitude quaternion (w, x, y, z), w >= 0"),
+    "rate_measured": (3, "measured body rate / rate_obs_scale_deg_s, body frame"),
+    "target_body": (3, "unit target direction in the perceived body frame"),
+}
+
+
+def obs_dim(components: tuple[str, ...]) -> int:
+    """Length of the observation vector made of ``components``."""
+    return sum(OBS_COMPONENTS[c][0] for c in components)
