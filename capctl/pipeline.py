@@ -86,12 +86,12 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     cfg = {"kind": "expert", "experiment": e.key, "algo": algo_d, "reward": spec.reward_name,
             "env": env_spec_to_dict(spec), "total_timesteps": steps, "seed": seed, "profile": p.name,
             "checkpoint_every": min(p.checkpoint_every, steps)}
-    if trainer not in ("sb3", "lean"):
-        raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean")
-    if trainer == "lean":  # recorded only when not SB3's own, so SB3 runs keep their identity
+    if trainer not in ("sb3", "lean", "lockstep"):
+        raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
+    if trainer != "sb3":  # recorded only when not SB3's own, so SB3 runs keep their identity
         if a.kind != "sac":
-            raise UserError("--trainer lean is for SAC experts; DDPG trains with SB3's own update")
-        cfg["trainer"] = "lean"
+            raise UserError(f"the {trainer} trainer is for SAC experts; DDPG trains with SB3's own update")
+        cfg["trainer"] = trainer
     return cfg
 
 
@@ -145,18 +145,48 @@ def warn(msg: str) -> None:
     print(f"capctl: {msg}", file=sys.stderr)
 
 
-def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
-                 seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool | str = False,
-                 force: bool = False, progress: Progress | None = None, trainer: str = "sb3") -> TrainOutcome:
-    """Train (or resume) one expert; record the run, checkpoints, curve and final model.
+@dataclass
+class _ExpertRun:
+    """An expert run made ready to train: its row, model, env and hooks (see :func:`_prepare_expert`)."""
 
-    ``resume=True`` continues the newest interrupted run of this config (an error if there is none);
-    ``resume="auto"`` does so when there is one and starts afresh otherwise.
+    run_id: int
+    cfg: dict[str, Any]
+    model: Any
+    env: Any
+    start: int
+    rec: RunRecorder
+    hooks: Any
+    rdir: Path
+
+    @property
+    def total(self) -> int:
+        return int(self.cfg["total_timesteps"])
+
+    def finish(self) -> None:
+        """Save the final model (inside the recorder's context, so a failure here marks the run)."""
+        self.rec.flush()
+        final = self.rdir / "model.zip"
+        self.model.save(final)
+        repo.add_artifact(self.rec.store, self.run_id, "model", final, step=int(self.model.num_timesteps))
+
+
+def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume: bool | str, force: bool,
+                    progress: Progress | None, on_built: Callable[[], None] | None = None
+                    ) -> _ExpertRun | TrainOutcome:
+    """Create (or reopen, to resume) the run row of ``cfg`` and build its model and hooks.
+
+    Returns a :class:`TrainOutcome` instead when an identical run already finished (and not ``force``).
+    ``on_built`` is called right after a fresh model is built (the lockstep trainer captures the
+    random streams a single run would go on with).
     """
-    cfg = expert_config(matrix, exp, algo, reward, seed, profile, timesteps, trainer)
+    from capctl.agents import experts
+
     h = repo.config_hash(cfg)
+    exp, algo, seed, profile = cfg["experiment"], cfg["algo"]["name"], cfg["seed"], cfg["profile"]
     e = matrix.experiment(exp)
     total = cfg["total_timesteps"]
+    trainer = cfg.get("trainer", "sb3")
+    model_trainer = "lean" if trainer == "lockstep" else trainer
     if not force and resume is not True:
         done = repo.find_run(store, h, "expert", ["finished"])
         if done is not None:
@@ -165,23 +195,26 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
     repo.mark_stale_runs(store)
     if resume == "auto":  # the queue: resume an interrupted run of this config if there is one
         resume = repo.find_run(store, h, "expert", ["interrupted", "failed", "stale"]) is not None
-    from capctl.agents import experts
-
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
     algo_spec = _algo_from(cfg["algo"])
     env = experts.make_env(spec)
+
+    def build():
+        model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
+                                    learning_starts=cfg["algo"]["learning_starts"], trainer=model_trainer)
+        if on_built is not None:
+            on_built()
+        return model
+
     if resume:
         prev = repo.find_run(store, h, "expert", ["interrupted", "failed", "stale"])
         if prev is None:
             raise UserError(f"nothing to resume: no interrupted run of this config ({e.label}, {algo}, seed {seed}, "
                             f"profile {profile}); run it without --resume")
         run_id = prev.id
-        model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn,
-                                      trainer=cfg.get("trainer", "sb3"))
+        model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn, trainer=model_trainer)
         if model is None:
-            model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
-                                        learning_starts=cfg["algo"]["learning_starts"],
-                                        trainer=cfg.get("trainer", "sb3"))
+            model = build()
         repo.delete_metrics_after(store, run_id, start)
         repo.reopen_run(store, run_id)
     else:
@@ -189,9 +222,7 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
         run_id = repo.create_run(store, name=name, kind="expert", experiment_id=exp_id, config=cfg,
                                  versions=package_versions(), git_commit=git_commit(), seed=seed, algo=algo,
                                  reward=cfg["reward"], profile=profile, total_timesteps=total)
-        model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
-                                    learning_starts=cfg["algo"]["learning_starts"],
-                                    trainer=cfg.get("trainer", "sb3"))
+        model = build()
         start = 0
     rdir = run_dir(store, run_id, f"{e.label}-{algo}")
     rec = RunRecorder(store, run_id)
@@ -210,20 +241,91 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
         on_episode=rec.metrics, on_checkpoint=on_checkpoint,
         on_heartbeat=lambda n: repo.heartbeat(store, run_id, n),
         checkpoint_every=cfg["checkpoint_every"])
+    return _ExpertRun(run_id, cfg, model, env, start, rec, hooks, rdir)
+
+
+def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
+                 seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool | str = False,
+                 force: bool = False, progress: Progress | None = None, trainer: str = "sb3") -> TrainOutcome:
+    """Train (or resume) one expert; record the run, checkpoints, curve and final model.
+
+    ``resume=True`` continues the newest interrupted run of this config (an error if there is none);
+    ``resume="auto"`` does so when there is one and starts afresh otherwise.
+    """
+    from capctl.agents import experts
+
+    cfg = expert_config(matrix, exp, algo, reward, seed, profile, timesteps, trainer)
+    run = _prepare_expert(store, matrix, cfg, resume=resume, force=force, progress=progress)
+    if isinstance(run, TrainOutcome):
+        return run
     import time
 
     t0 = time.perf_counter()
-    with rec.recording(lambda: int(model.num_timesteps)):
-        experts.train(model, total, hooks)
-        rec.flush()
-        final = rdir / "model.zip"
-        model.save(final)
-        repo.add_artifact(store, run_id, "model", final, step=int(model.num_timesteps))
-    env.close()
+    with run.rec.recording(lambda: int(run.model.num_timesteps)):
+        experts.train(run.model, run.total, run.hooks)
+        run.finish()
+    run.env.close()
     if progress:
-        progress(total, total)
+        progress(run.total, run.total)
     dt = time.perf_counter() - t0
-    return TrainOutcome(run_id, "finished", total, (total - start) / dt if dt > 0 else None)
+    return TrainOutcome(run.run_id, "finished", run.total, (run.total - run.start) / dt if dt > 0 else None)
+
+
+def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[str, int]], algo: str = "sac",
+                           reward: str | None = None, profile: str = "quick", timesteps: int | None = None,
+                           resume: bool | str = False, force: bool = False,
+                           progress: Progress | None = None) -> list[TrainOutcome]:
+    """Train the experts ``pairs`` = [(experiment, seed), ...] in one process, in lockstep
+    (``capctl.agents.lockstep``).
+
+    Each run is recorded exactly as :func:`train_expert` records one (its own row, curve,
+    checkpoints with replay buffers, final SB3 model, status on the way out), with
+    ``"trainer": "lockstep"`` in its config. Runs that already finished are reported, not retrained.
+    """
+    import contextlib
+    import time
+
+    from capctl.agents.lockstep import LockstepSAC, capture_rng
+
+    cfgs = [expert_config(matrix, e, algo, reward, s, profile, timesteps, "lockstep") for e, s in pairs]
+    outcomes: dict[int, TrainOutcome] = {}
+    runs: list[_ExpertRun] = []
+    rngs: list = []
+    for k, cfg in enumerate(cfgs):
+        fresh: list = []
+        r = _prepare_expert(store, matrix, cfg, resume=resume, force=force, progress=None,
+                            on_built=lambda fresh=fresh: fresh.append(capture_rng()))
+        if isinstance(r, TrainOutcome):
+            outcomes[k] = r
+            continue
+        runs.append(r)
+        rngs.append(fresh[0] if fresh else None)
+    if runs:
+        from capctl.agents.lockstep import RunRNG
+
+        rngs = [g if g is not None else RunRNG.from_seed(int(r.cfg["seed"]) * 1_000_003 + r.start)
+                for g, r in zip(rngs, runs)]
+        grand = sum(r.total for r in runs)
+        lock = LockstepSAC([r.model for r in runs], [r.total for r in runs], rngs, [r.hooks for r in runs])
+        t0 = time.perf_counter()
+        with contextlib.ExitStack() as stack:
+            for r in runs:
+                stack.enter_context(r.rec.recording(lambda r=r: int(r.model.num_timesteps)))
+            lock.learn(on_progress=(lambda n: progress(n, grand)) if progress else None)
+            for r in runs:
+                r.finish()
+        dt = time.perf_counter() - t0
+        if progress:
+            progress(grand, grand)
+        done_steps = sum(r.total - r.start for r in runs)
+        it = iter(runs)
+        for k in range(len(cfgs)):
+            if k not in outcomes:
+                r = next(it)
+                r.env.close()
+                outcomes[k] = TrainOutcome(r.run_id, "finished", r.total,
+                                           done_steps / len(runs) / dt if dt > 0 else None)
+    return [outcomes[k] for k in range(len(cfgs))]
 
 
 class RunRecorder:

@@ -266,10 +266,73 @@ class _Beat(threading.Thread):
                 pass
 
 
+def _lockstep_key(job: Job) -> tuple | None:
+    """Expert jobs with the same key train together in lockstep (same algorithm preset, reward,
+    profile and budget override: the same network shapes and update rule)."""
+    sp = job.spec
+    if job.stage != "expert" or sp.get("algo") != "sac":
+        return None
+    return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
+
+
+def claim_lockstep(store: Store, worker: str, first: Job, limit: int,
+                   stale_after_s: float = JOB_STALE_AFTER_S) -> list[Job]:
+    """``first`` plus up to ``limit - 1`` more ready expert jobs that can train in lockstep with it."""
+    key = _lockstep_key(first)
+    group = [first]
+    if key is None:
+        return group
+    with store.session() as s:
+        candidates = list(s.scalars(_ready_query().where(Job.stage == "expert").limit(200)))
+    for jid in candidates:
+        if len(group) >= limit:
+            break
+        with store.session() as s:
+            job = s.get(Job, jid)
+            if job is None or job.status != "queued" or _lockstep_key(job) != key:
+                continue
+            now = utcnow()
+            got = s.execute(update(Job).where(Job.id == jid, Job.status == "queued").values(
+                status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
+            if got.rowcount == 1:
+                group.append(s.get(Job, jid))
+    return group
+
+
+def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbeat_s: float = 10.0
+                     ) -> list[tuple[str, str]]:
+    """Run claimed expert jobs together in lockstep; each job's outcome as :func:`execute` gives it."""
+    from capctl import pipeline
+
+    if len(group) == 1:
+        return [execute(store, matrix, group[0], heartbeat_s)]
+    beats = [_Beat(store, j.id, heartbeat_s) for j in group]
+    for b in beats:
+        b.start()
+    sp = group[0].spec
+    try:
+        outs = pipeline.train_experts_lockstep(
+            store, matrix, pairs=[(j.spec["exp"], j.spec["seed"]) for j in group], algo=sp["algo"],
+            reward=sp["reward"], profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto")
+    except Exception as exc:
+        err = "".join(traceback.format_exception_only(exc)).strip()
+        return [(fail(store, j.id, err), str(exc)) for j in group]
+    finally:
+        for b in beats:
+            b.stop.set()
+    for j, o in zip(group, outs):
+        finish(store, j.id, o.run_id)
+    return [("done", f"run {o.run_id}") for o in outs]
+
+
 def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after_s: float = JOB_STALE_AFTER_S,
          heartbeat_s: float = 10.0, poll_s: float = 1.0, until_idle: bool = True,
-         on_event: Callable[[str, Job, str], None] | None = None) -> int:
-    """A worker: claim and run ready jobs until none is left (and none is running); jobs done."""
+         on_event: Callable[[str, Job, str], None] | None = None, lockstep: int = 1) -> int:
+    """A worker: claim and run ready jobs until none is left (and none is running); jobs done.
+
+    ``lockstep > 1``: a claimed SAC expert job takes up to ``lockstep - 1`` more ready compatible
+    expert jobs with it, and they train together in one process (:func:`execute_lockstep`).
+    """
     import torch
 
     torch.set_num_threads(1)
@@ -285,12 +348,16 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
                 return n
             time.sleep(poll_s)  # dependencies still running in other workers
             continue
-        if on_event:
-            on_event("start", job, "")
-        status, detail = execute(store, matrix, job, heartbeat_s)
-        n += status == "done"
-        if on_event:
-            on_event("retry" if status == "queued" else status, job, detail)
+        group = claim_lockstep(store, worker, job, lockstep, stale_after_s) if lockstep > 1 else [job]
+        for j in group:
+            if on_event:
+                on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
+        results = execute_lockstep(store, matrix, group, heartbeat_s) if len(group) > 1 else \
+            [execute(store, matrix, job, heartbeat_s)]
+        for j, (status, detail) in zip(group, results):
+            n += status == "done"
+            if on_event:
+                on_event("retry" if status == "queued" else status, j, detail)
 
 
 def execute(store: Store, matrix: Matrix, job: Job, heartbeat_s: float = 10.0) -> tuple[str, str]:

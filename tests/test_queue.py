@@ -143,3 +143,20 @@ def test_run_exp_smoke_prints_table_2(results):
     con = sqlite3.connect(results / "capctl.db")
     kinds = dict(con.execute("select kind, count(*) from runs where status='finished' group by kind"))
     assert kinds == {"expert": 1, "rollout": 1, "learner": 1, "evaluation": 3}
+
+
+def test_worker_trains_ready_experts_in_lockstep(store, results):
+    """Three ready SAC expert jobs, one worker with --lockstep 4: one lockstep group, three runs."""
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1", "2"], stages=["expert"], profile="smoke", seeds=[0, 1])
+    assert sum(j.stage == "expert" for j in queue.jobs(store)) == 4
+    events = []
+    n = queue.work(store, m, worker="w", lockstep=3, on_event=lambda ev, job, msg: events.append((ev, job.id, msg)))
+    jobs = queue.jobs(store)
+    assert n == len(jobs) and {j.status for j in jobs} == {"done"}
+    assert sum(1 for ev, _, msg in events if ev == "start" and msg == "lockstep x3") == 3
+    runs = repo.list_runs(store, kind="expert")
+    assert len(runs) == 4 and {r.status for r in runs} == {"finished"}
+    # three trained together; the fourth, alone, with the single-run trainer
+    assert sorted(r.config.get("trainer", "sb3") for r in runs) == ["lockstep", "lockstep", "lockstep", "sb3"]
+    assert {j.run_id for j in queue.jobs(store) if j.stage == "expert"} == {r.id for r in runs}

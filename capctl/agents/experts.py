@@ -25,7 +25,8 @@ from stable_baselines3.common.noise import NormalActionNoise
 from capctl.config import AlgoSpec, EnvSpec
 from capctl.sim.env import CapstoneAttitudeEnv
 
-__all__ = ["ALGORITHMS", "linear_schedule", "make_env", "build_model", "load_model", "TrainHooks", "train"]
+__all__ = ["ALGORITHMS", "linear_schedule", "make_env", "build_model", "load_model", "TrainHooks", "HookDispatcher",
+           "train"]
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ddpg": DDPG, "ppo": PPO}
 LOSS_KEYS = ("train/actor_loss", "train/critic_loss", "train/ent_coef", "train/ent_coef_loss", "train/loss",
@@ -108,28 +109,31 @@ class TrainHooks:
     extra: dict = field(default_factory=dict)
 
 
-class _HooksCallback(BaseCallback):
+class HookDispatcher:
+    """Calls a run's :class:`TrainHooks` after each env step (SB3's callback point, before the step's
+    transition is stored); shared by the SB3 callback and the lockstep trainer."""
+
     def __init__(self, hooks: TrainHooks) -> None:
-        super().__init__()
         self.h = hooks
         self._t_progress = 0.0
         self._t_beat = time.monotonic()
 
-    def _on_step(self) -> bool:
+    def step(self, model: BaseAlgorithm, n: int, infos, losses: Callable[[], dict[str, Any]],
+             before_checkpoint: Callable[[], None] | None = None) -> None:
         h = self.h
-        n = self.num_timesteps
         if h.on_episode is not None:
-            for info in self.locals.get("infos", ()):
+            for info in infos:
                 ep = info.get("episode")
                 if ep is not None:
                     vals = {"train/episode_reward": float(ep["r"]), "train/episode_length": float(ep["l"])}
-                    logged = self.model.logger.name_to_value
-                    for k in LOSS_KEYS:
-                        if k in logged:
-                            vals[k] = float(logged[k])
+                    for k, v in losses().items():
+                        if k in LOSS_KEYS:
+                            vals[k] = float(v)
                     h.on_episode(n, vals)
         if h.on_checkpoint is not None and h.checkpoint_every and n % h.checkpoint_every == 0:
-            h.on_checkpoint(self.model, n)
+            if before_checkpoint is not None:
+                before_checkpoint()
+            h.on_checkpoint(model, n)
         if h.on_progress is not None or h.on_heartbeat is not None:
             now = time.monotonic()
             if h.on_progress is not None and now - self._t_progress > 0.2:
@@ -138,6 +142,16 @@ class _HooksCallback(BaseCallback):
             if h.on_heartbeat is not None and now - self._t_beat > h.heartbeat_s:
                 self._t_beat = now
                 h.on_heartbeat(n)
+
+
+class _HooksCallback(BaseCallback):
+    def __init__(self, hooks: TrainHooks) -> None:
+        super().__init__()
+        self.d = HookDispatcher(hooks)
+
+    def _on_step(self) -> bool:
+        self.d.step(self.model, self.num_timesteps, self.locals.get("infos", ()),
+                    lambda: self.model.logger.name_to_value)
         return True
 
 
@@ -151,7 +165,7 @@ def train(model: BaseAlgorithm, total_timesteps: int, hooks: TrainHooks | None =
 
 
 def policy_function(model: BaseAlgorithm) -> Callable[[np.ndarray], np.ndarray]:
-    """A batched deterministic policy ``obs (N, 10) -> actions (N, 3)``.
+    """A batched deterministic policy ``obs (N, D) -> actions (N, 3)``.
 
     The same actions as ``model.predict(obs, deterministic=True)`` (the action space is
     ``[-1, 1]^3``, so SB3's unscaling is the identity), without its per-call preprocessing: one

@@ -62,13 +62,14 @@ def queue_cmd(
 
 @app.command("worker", hidden=True)
 def worker_cmd(name: Annotated[str, typer.Option("--name")] = "",
-               stale_after: Annotated[float, typer.Option("--stale-after")] = 120.0) -> None:
+               stale_after: Annotated[float, typer.Option("--stale-after")] = 120.0,
+               lockstep: Annotated[int, typer.Option("--lockstep")] = 1) -> None:
     """One worker process (what ``capctl run --workers N`` starts N of)."""
     try:
         from capctl import queue
 
         m, st = matrix(), store()
-        n = queue.work(st, m, worker=name or None, stale_after_s=stale_after,
+        n = queue.work(st, m, worker=name or None, stale_after_s=stale_after, lockstep=lockstep,
                        on_event=lambda ev, job, msg: err_console.print(f"{name}: {ev} job {job.id} {job.label} {msg}",
                                                                       highlight=False, markup=False))
     except CapctlError as exc:
@@ -89,6 +90,8 @@ def run_cmd(
     backend: Annotated[str, typer.Option("--backend", help="local (worker processes) | ray")] = "local",
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (default: "
                                                                    "RAY_ADDRESS or a local Ray)")] = None,
+    lockstep: Annotated[int, typer.Option("--lockstep", help="local workers: train up to N ready SAC expert "
+                                                             "jobs together in one process (docs/lockstep.md)")] = 1,
 ) -> None:
     """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first."""
     try:
@@ -102,6 +105,10 @@ def run_cmd(
             console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
         if backend not in ("local", "ray"):
             raise UserError(f"unknown backend {backend!r}; known: local, ray")
+        if lockstep < 1:
+            raise UserError("--lockstep must be >= 1")
+        if lockstep > 1 and backend == "ray":
+            raise UserError("--lockstep is for local workers; Ray tasks train one run each")
         if backend == "ray":
             from capctl.config import default_matrix_path
             from capctl.ray_backend import run_with_ray
@@ -113,7 +120,7 @@ def run_cmd(
             console.print(f"ray: {n} job(s) done")
         else:
             n = workers or os.cpu_count() or 1
-            _drain(st, n, stale_after)
+            _drain(st, n, stale_after, lockstep)
     except CapctlError as exc:
         fail(exc)
     _print_status(st)
@@ -121,7 +128,7 @@ def run_cmd(
         _paper_table_for(m, st, exp, profile)
 
 
-def _drain(st, n: int, stale_after: float) -> None:
+def _drain(st, n: int, stale_after: float, lockstep: int = 1) -> None:
     from capctl import queue
 
     base = [sys.executable, "-m", "capctl"]
@@ -130,7 +137,8 @@ def _drain(st, n: int, stale_after: float) -> None:
     base += ["--results", str(state.results)]
     if state.db:
         base += ["--db", state.db]
-    procs = [subprocess.Popen([*base, "worker", "--name", f"w{i}", "--stale-after", str(stale_after)])
+    procs = [subprocess.Popen([*base, "worker", "--name", f"w{i}", "--stale-after", str(stale_after),
+                               "--lockstep", str(lockstep)])
              for i in range(n)]
     try:
         with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=2,

@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from capctl.cli.app import app, console, fail, matrix, store, with_progress
-from capctl.errors import CapctlError
+from capctl.errors import CapctlError, UserError
 
 train_app = typer.Typer(help="Train experts.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
@@ -15,7 +15,8 @@ app.add_typer(train_app, name="train")
 
 @train_app.command("expert")
 def expert_cmd(
-    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id (e.g. 2, or 11:1e-3)")],
+    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id (e.g. 2, or 11:1e-3); with --lockstep "
+                                                        "a comma-separated list (1,2,3)")],
     algo: Annotated[str, typer.Option("--algo", help="algorithm preset: sac | ddpg")] = "sac",
     reward: Annotated[str | None, typer.Option("--reward", help="reward preset: refined | previous")] = None,
     seed: Annotated[int, typer.Option("--seed", "-s", help="random seed")] = 0,
@@ -26,11 +27,19 @@ def expert_cmd(
     trainer: Annotated[str, typer.Option("--trainer", help="sb3 (SB3's SAC.train) | lean (LeanSAC: the same "
                                                             "update, less overhead; opt-in until issue 7's "
                                                             "learning-quality check)")] = "sb3",
+    lockstep: Annotated[bool, typer.Option("--lockstep", help="train every --exp x --seeds run in one process, "
+                                                              "networks stacked (docs/lockstep.md)")] = False,
+    seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "
+                                                              "(default: --seed)")] = None,
 ) -> None:
-    """Train one expert on an experiment of experiments.toml."""
+    """Train one expert on an experiment of experiments.toml (several, with --lockstep)."""
     try:
         m = matrix()
         from capctl import pipeline
+
+        if lockstep or "," in exp or seeds is not None:
+            _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep)
+            return
 
         pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps, trainer)  # validate before writing
         st = store()
@@ -47,3 +56,42 @@ def expert_cmd(
         rate = f" at {out.steps_per_s:,.0f} steps/s" if out.steps_per_s else ""
         console.print(f"run {out.run_id} finished: {out.timesteps:,} steps{rate}. "
                       f"Evaluate it with: capctl evaluate --run {out.run_id}")
+
+
+def _split(text: str, what: str) -> list[str]:
+    items = [t.strip() for t in text.split(",")]
+    if not all(items):
+        raise UserError(f"{what}: empty item in {text!r}")
+    if len(set(items)) != len(items):
+        raise UserError(f"{what}: repeated item in {text!r}")
+    return items
+
+
+def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep) -> None:
+    from capctl import pipeline
+    from capctl.errors import UserError
+
+    if not lockstep:
+        raise UserError("several experiments or --seeds train together only with --lockstep")
+    if trainer != "sb3":
+        raise UserError("--lockstep is its own trainer: leave --trainer out")
+    exps = _split(exp, "--exp")
+    try:
+        seed_list = [int(s) for s in _split(seeds, "--seeds")] if seeds is not None else [seed]
+    except ValueError:
+        raise UserError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
+    for e in exps:  # validate every config before writing anything
+        pipeline.expert_config(m, e, algo, reward, seed_list[0], profile, timesteps, "lockstep")
+    st = store()
+    n = len(exps) * len(seed_list)
+    outs = with_progress(f"training {n} experts in lockstep / {algo}", lambda update: pipeline.train_experts_lockstep(
+        st, m, pairs=[(e, s) for e in exps for s in seed_list], algo=algo, reward=reward, profile=profile,
+        timesteps=timesteps, resume=resume, force=force, progress=update))
+    for e, s, out in zip([e for e in exps for _ in seed_list], seed_list * len(exps), outs):
+        if out.status == "already-finished":
+            console.print(f"exp {e} seed {s}: run {out.run_id} already trained this exact config "
+                          f"({out.timesteps:,} steps); nothing to do (--force to train again)")
+        else:
+            rate = f" at {out.steps_per_s:,.0f} steps/s per run" if out.steps_per_s else ""
+            console.print(f"exp {e} seed {s}: run {out.run_id} finished: {out.timesteps:,} steps{rate}. "
+                          f"Evaluate it with: capctl evaluate --run {out.run_id}")

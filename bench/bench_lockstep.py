@@ -1,0 +1,122 @@
+"""Lockstep SAC against plain SB3 SAC: per-run training steps/s over N, and peak memory per run.
+
+Throughput: for each N, N runs of experiment 1 (seeds 0..N-1, the paper's SAC preset, one torch
+thread) learn ``--timesteps`` steps each in lockstep, and one plain SB3 ``SAC.learn`` run learns
+the same steps; the two are timed in alternating order in the same run (AB, BA, ...). Per-run
+steps/s of lockstep = N x steps / time. Issue 7's target: >= 2.5 x plain SB3 at N = 8.
+
+Memory (``--memory``): peak RSS of one process training N runs in lockstep, divided by N, against
+the peak RSS of one process training one plain SB3 run (each in a fresh subprocess, the paper's
+replay buffer of 1e6, ``--timesteps`` steps).
+
+    python bench/bench_lockstep.py [--n 1,2,4,8,16] [--timesteps 3000] [--repeats 1]
+    python bench/bench_lockstep.py --memory [--n 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+
+import _util
+
+from capctl.agents import experts  # noqa: E402
+from capctl.agents.lockstep import LockstepSAC, capture_rng  # noqa: E402
+from capctl.config import load_matrix  # noqa: E402
+
+TARGET_N8 = 2.5
+
+
+def _setup():
+    import torch
+
+    torch.set_num_threads(1)
+    m = load_matrix(_util.REPO_ROOT / "experiments.toml")
+    return m.env_spec("1"), m.algorithm("sac")
+
+
+def plain(spec, algo, steps: int, buffer: int) -> None:
+    experts.build_model(algo, experts.make_env(spec), seed=0, buffer_size=buffer).learn(steps)
+
+
+def lockstep(spec, algo, steps: int, n: int, buffer: int) -> None:
+    models, rngs = [], []
+    for s in range(n):
+        models.append(experts.build_model(algo, experts.make_env(spec), seed=s, buffer_size=buffer, trainer="lean"))
+        rngs.append(capture_rng())
+    LockstepSAC(models, [steps] * n, rngs).learn()
+
+
+def child(mode: str, n: int, steps: int) -> None:
+    spec, algo = _setup()
+    if mode == "single":
+        plain(spec, algo, steps, 1_000_000)
+    else:
+        lockstep(spec, algo, steps, n, 1_000_000)
+    print(json.dumps({"maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def memory(ns: list[int], steps: int) -> None:
+    def run(mode: str, n: int) -> float:
+        out = subprocess.run([sys.executable, __file__, "--child", mode, "--n", str(n), "--timesteps", str(steps)],
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])["maxrss_mib"]
+
+    single = run("single", 1)
+    print(f"one plain SB3 run per process: peak RSS {single:.0f} MiB")
+    for n in ns:
+        total = run("lockstep", n)
+        print(f"lockstep N={n}: peak RSS {total:.0f} MiB in all, {total / n:.0f} MiB per run; "
+              f"a process per run: {single:.0f} MiB per run, ratio {single / (total / n):.2f} x less per run",
+              flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", default="1,2,4,8,16")
+    ap.add_argument("--timesteps", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--buffer", type=int, default=100_000)
+    ap.add_argument("--memory", action="store_true")
+    ap.add_argument("--child", choices=("single", "lockstep"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    ns = [int(x) for x in args.n.split(",")]
+    if args.child:
+        child(args.child, ns[0], args.timesteps)
+        return 0
+    print(_util.machine_line())
+    if args.memory:
+        memory(ns, args.timesteps)
+        return 0
+    spec, algo = _setup()
+    rows = []
+    for n in ns:
+        t_plain, t_lock = [], []
+        for r in range(args.repeats * 2):
+            first_plain = r % 2 == 0
+            for which in ("plain", "lock") if first_plain else ("lock", "plain"):
+                if which == "plain":
+                    t_plain.append(_util.time_once(lambda: plain(spec, algo, args.timesteps, args.buffer)))
+                else:
+                    t_lock.append(_util.time_once(lambda n=n: lockstep(spec, algo, args.timesteps, n, args.buffer)))
+        import statistics
+
+        sp = args.timesteps / statistics.median(t_plain)
+        sl = n * args.timesteps / statistics.median(t_lock)
+        rows.append((n, sp, sl))
+        if n == 8:
+            _util.result_line("lockstep N= 8 per run vs plain SB3", sl, sp, TARGET_N8)
+        else:
+            print(f"lockstep N={n:2d} per run vs plain SB3: {sl:,.0f} steps/s vs baseline {sp:,.0f} steps/s, "
+                  f"ratio {sl / sp:.3f}", flush=True)
+    print("\n| N | plain SB3 steps/s | lockstep steps/s per run | ratio |\n| ---: | ---: | ---: | ---: |")
+    for n, sp, sl in rows:
+        print(f"| {n} | {sp:.0f} | {sl:.0f} | {sl / sp:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

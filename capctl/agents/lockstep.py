@@ -1,0 +1,492 @@
+"""Several SAC runs trained in one process, in lockstep, with their networks stacked.
+
+N independent SB3 SAC runs (each its own environment, replay buffer, optimizers, entropy
+coefficient, seed and learning curve) take one environment step each and then one gradient step
+each, together: every layer of the N actors (and of the 2 x N critics and their targets) is one
+batched matrix product (``torch.baddbmm`` over weights stacked to ``(N, out, in)``), so the
+per-operation overhead that dominates a 64-sample SAC update is paid once for N runs.
+
+The update is SB3 2.2.1's SAC (Haarnoja et al. 2018, the paper's expert algorithm, Appendix A),
+computed as :class:`~capctl.agents.lean_sac.LeanSAC` computes it, run by run:
+
+* each run's losses are its own batch means; the sum over runs is back-propagated, which gives
+  every run exactly its own gradient (the runs share no parameter);
+* Adam is PyTorch's fused Adam applied to each run's slices with that run's learning rate (the
+  linear 1e-3 -> 1e-4 schedule of its own budget);
+* every random draw a single run takes (its policy's action noise, the replay-buffer indices,
+  the actor's reparameterisation noise) comes from that run's own generators, in the single
+  run's order, so a run trained in lockstep draws what it would have drawn alone.
+
+The SB3 models stay the record of each run: :meth:`LockstepSAC.sync` copies the stacked
+parameters and optimizer moments back into them (at checkpoints and at the end), so checkpoints,
+final models and replay buffers are ordinary SB3 SAC files that ``SAC.load`` reads and the single
+trainers resume.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
+from torch import nn
+
+from capctl.agents.experts import HookDispatcher, TrainHooks
+
+__all__ = ["LockstepSAC", "RunRNG", "capture_rng", "compatible"]
+
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+_SQUASH_EPS = 1e-6
+
+
+@dataclass
+class RunRNG:
+    """One run's private random streams: torch (action and actor noise) and numpy (batch indices)."""
+
+    torch: th.Generator
+    numpy: np.random.RandomState
+
+    @classmethod
+    def from_seed(cls, seed: int) -> RunRNG:
+        g = th.Generator()
+        g.manual_seed(seed)
+        return cls(g, np.random.RandomState(seed))
+
+
+def capture_rng() -> RunRNG:
+    """The process's global torch and numpy streams as they are now, as a private copy.
+
+    Called right after building a model, it gives the streams a single run of that model would
+    go on drawing from (SB3 seeds the global generators when it builds a model).
+    """
+    g = th.Generator()
+    g.set_state(th.get_rng_state())
+    rs = np.random.RandomState()
+    rs.set_state(np.random.get_state())
+    return RunRNG(g, rs)
+
+
+def _mlp_layers(seq: nn.Sequential) -> list[nn.Linear]:
+    """The Linear layers of a Linear/ReLU stack (the only shape the lockstep path takes)."""
+    layers = []
+    for i, layer in enumerate(seq):
+        if isinstance(layer, nn.Linear):
+            layers.append(layer)
+        elif not isinstance(layer, nn.ReLU):
+            raise ValueError(f"lockstep supports Linear/ReLU MLPs only, found {type(layer).__name__}")
+        if isinstance(layer, nn.Linear) and i + 1 < len(seq) and not isinstance(seq[i + 1], nn.ReLU):
+            raise ValueError("lockstep supports Linear/ReLU MLPs only")
+    return layers
+
+
+def _shape_key(model: SAC) -> tuple:
+    a, c = model.actor, model.critic
+    return (
+        tuple(tuple(layer.weight.shape) for layer in _mlp_layers(a.latent_pi)),
+        tuple(a.mu.weight.shape), tuple(a.log_std.weight.shape),
+        tuple(tuple(tuple(layer.weight.shape) for layer in _mlp_layers(q)) for q in c.q_networks),
+        model.batch_size, model.gamma, model.tau, model.learning_starts, model.target_update_interval,
+        model.gradient_steps, model.train_freq.frequency, model.train_freq.unit.value,
+        float(model.target_entropy),
+    )
+
+
+def compatible(models: Sequence[SAC]) -> None:
+    """Raise ``ValueError`` unless the models can train in lockstep (same shapes and update rule)."""
+    for m in models:
+        if not isinstance(m, SAC):
+            raise ValueError("lockstep trains SAC models only")
+        if m.use_sde or m.action_noise is not None or m.ent_coef_optimizer is None:
+            raise ValueError("lockstep needs SAC without gSDE or action noise, with the tuned entropy coefficient")
+        if not (isinstance(m.actor.features_extractor, FlattenExtractor)
+                and isinstance(m.critic.features_extractor, FlattenExtractor)):
+            raise ValueError("lockstep needs SB3's flat MLP policy")
+        if m.gradient_steps != 1 or m.train_freq.frequency != 1 or m.train_freq.unit.value != "step":
+            raise ValueError("lockstep implements train_freq = 1 step, gradient_steps = 1 (the paper's SAC)")
+        if m.n_envs != 1 or m.critic.n_critics != 2 or m.target_update_interval != 1:
+            raise ValueError("lockstep needs one env per run, twin critics, target update every step")
+        if m._vec_normalize_env is not None or m.replay_buffer.optimize_memory_usage:
+            raise ValueError("lockstep does not support VecNormalize or memory-optimised replay buffers")
+    keys = {_shape_key(m) for m in models}
+    if len(keys) > 1:
+        raise ValueError("lockstep runs must share network shapes, batch size, gamma, tau and learning_starts")
+
+
+class _Stack:
+    """The parameters of one kind of network of all N runs, stacked: per layer (N, out, in), (N, out)."""
+
+    def __init__(self, modules_per_run: Sequence[Sequence[nn.Linear]], requires_grad: bool) -> None:
+        n_layers = len(modules_per_run[0])
+        self.w = [th.stack([m[k].weight.detach() for m in modules_per_run]).contiguous().requires_grad_(requires_grad)
+                  for k in range(n_layers)]
+        self.b = [th.stack([m[k].bias.detach() for m in modules_per_run]).contiguous().requires_grad_(requires_grad)
+                  for k in range(n_layers)]
+
+    def tensors(self) -> list[th.Tensor]:
+        """Weight, bias of each layer in turn (the order of SB3's ``parameters()``)."""
+        return [t for pair in zip(self.w, self.b) for t in pair]
+
+    def forward(self, x: th.Tensor, start: int = 0, stop: int | None = None, relu_last: bool = True,
+                detach: bool = False) -> th.Tensor:
+        ws, bs = self.w[start:stop], self.b[start:stop]
+        for k, (w, b) in enumerate(zip(ws, bs)):
+            if detach:
+                w, b = w.detach(), b.detach()
+            x = th.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+            if relu_last or k + 1 < len(ws):
+                x = th.relu(x)
+        return x
+
+
+class _Adam:
+    """PyTorch's fused Adam on each run's slices of stacked parameters, with per-run learning rates.
+
+    The moments live stacked like the parameters; runs that share a learning rate and a step count
+    (normally all of them) are updated by one fused call.
+    """
+
+    def __init__(self, params: list[th.Tensor], moments: list[tuple[th.Tensor, th.Tensor]], steps: list[float],
+                 betas: tuple[float, float], eps: float) -> None:
+        self.params = params
+        self.exp_avg = [m[0] for m in moments]
+        self.exp_avg_sq = [m[1] for m in moments]
+        self.steps = list(steps)  # per run
+        self.betas, self.eps = betas, eps
+
+    def step(self, lrs: Sequence[float], runs: Sequence[int]) -> None:
+        groups: dict[tuple[float, float], list[int]] = {}
+        for i in runs:
+            groups.setdefault((float(lrs[i]), self.steps[i]), []).append(i)
+        n = self.params[0].shape[0]
+        for (lr, step), idx in groups.items():
+            # each run's own slices, tensor by tensor, exactly the tensors a single run's fused Adam
+            # gets (one call over the stacked tensors would vectorise across runs and round differently)
+            pick = (lambda views: views) if len(idx) == n else (lambda views, idx=idx: [views[i] for i in idx])
+            ps = [v for p in self.params for v in pick(p.data.unbind(0))]
+            gs = [v for p in self.params for v in pick(p.grad.unbind(0))]
+            ms = [v for m in self.exp_avg for v in pick(m.unbind(0))]
+            vs = [v for m in self.exp_avg_sq for v in pick(m.unbind(0))]
+            st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
+            th._fused_adam_(ps, gs, ms, vs, [], st, amsgrad=False, lr=lr, beta1=self.betas[0],
+                            beta2=self.betas[1], weight_decay=0.0, eps=self.eps, maximize=False,
+                            grad_scale=None, found_inf=None)
+            for i in idx:
+                self.steps[i] = step + 1.0
+
+    def zero_grad(self) -> None:
+        grads = [p.grad for p in self.params if p.grad is not None]
+        if grads:
+            th._foreach_zero_(grads)
+
+
+def _opt_moments(opt: th.optim.Optimizer, params: Sequence[th.Tensor]) -> tuple[list[tuple], float]:
+    """Adam's (exp_avg, exp_avg_sq) per parameter and its step count (zeros before the first step)."""
+    out, step = [], 0.0
+    for p in params:
+        s = opt.state.get(p, {})
+        if "exp_avg" in s:
+            out.append((s["exp_avg"].detach(), s["exp_avg_sq"].detach()))
+            step = float(s["step"])
+        else:
+            out.append((th.zeros_like(p), th.zeros_like(p)))
+    return out, step
+
+
+@dataclass
+class _RunView:
+    """What one run keeps beside the stacks: its model, generators, hooks and last losses."""
+
+    model: SAC
+    rng: RunRNG
+    total: int
+    hooks: HookDispatcher | None = None
+    losses: dict[str, th.Tensor] = field(default_factory=dict)
+
+
+class LockstepSAC:
+    """Train N SB3 SAC models in lockstep (see the module docstring).
+
+    ``models`` are built as for single runs (same seeds, same hyperparameters); ``rngs[i]`` is run
+    i's private streams (:func:`capture_rng` right after building it gives a fresh run the draws it
+    would take alone); ``totals[i]`` its budget in env steps; ``hooks[i]`` its
+    :class:`~capctl.agents.experts.TrainHooks`, called as a single run's are (its model synced before
+    each checkpoint).
+    """
+
+    def __init__(self, models: Sequence[SAC], totals: Sequence[int], rngs: Sequence[RunRNG] | None = None,
+                 hooks: Sequence[TrainHooks | None] | None = None) -> None:
+        compatible(models)
+        if len(models) != len(totals):
+            raise ValueError("one budget per model")
+        rngs = list(rngs) if rngs is not None else [RunRNG.from_seed(int(m.seed or 0) + m.num_timesteps)
+                                                    for m in models]
+        hooks = list(hooks) if hooks is not None else [None] * len(models)
+        self.runs = [_RunView(m, r, int(t), HookDispatcher(h) if h is not None else None)
+                     for m, r, t, h in zip(models, rngs, totals, hooks)]
+        self._stack()
+
+    # -- stacking ------------------------------------------------------------------------------
+    @property
+    def models(self) -> list[SAC]:
+        return [r.model for r in self.runs]
+
+    def _stack(self) -> None:
+        ms = self.models
+        self.actor = _Stack([[*_mlp_layers(m.actor.latent_pi), m.actor.mu, m.actor.log_std] for m in ms], True)
+        self.n_latent = len(_mlp_layers(ms[0].actor.latent_pi))
+        self.critic = [_Stack([_mlp_layers(m.critic.q_networks[q]) for m in ms], True) for q in range(2)]
+        self.target = [_Stack([_mlp_layers(m.critic_target.q_networks[q]) for m in ms], False) for q in range(2)]
+        self.log_alpha = th.stack([m.log_ent_coef.detach().reshape(()) for m in ms]).requires_grad_(True)
+        self.target_entropy = float(ms[0].target_entropy)
+
+        def adam(get_opt, stack_tensors, model_params) -> _Adam:
+            per_run = [_opt_moments(get_opt(m), model_params(m)) for m in ms]
+            moments = [(th.stack([pr[0][k][0] for pr in per_run]).contiguous(),
+                        th.stack([pr[0][k][1] for pr in per_run]).contiguous()) for k in range(len(stack_tensors))]
+            opt = get_opt(ms[0])
+            g = opt.param_groups[0]
+            return _Adam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"])
+
+        self._actor_params = lambda m: [*self._linear_params([*_mlp_layers(m.actor.latent_pi), m.actor.mu,
+                                                              m.actor.log_std])]
+        self._critic_params = lambda m: [p for q in m.critic.q_networks for p in self._linear_params(_mlp_layers(q))]
+        self.actor_opt = adam(lambda m: m.actor.optimizer, self.actor.tensors(), self._actor_params)
+        self.critic_opt = adam(lambda m: m.critic.optimizer, [t for c in self.critic for t in c.tensors()],
+                               self._critic_params)
+        ent = [_opt_moments(m.ent_coef_optimizer, [m.log_ent_coef]) for m in ms]
+        g = ms[0].ent_coef_optimizer.param_groups[0]
+        self.ent_opt = _Adam([self.log_alpha],
+                             [(th.stack([e[0][0][0].reshape(()) for e in ent]), th.stack([e[0][0][1].reshape(())
+                                                                                          for e in ent]))],
+                             [e[1] for e in ent], tuple(g["betas"]), g["eps"])
+        self._targets = [t for c in self.target for t in c.tensors()]
+        self._critic_tensors = [t.data for c in self.critic for t in c.tensors()]
+
+    @staticmethod
+    def _linear_params(layers: Sequence[nn.Linear]) -> list[th.Tensor]:
+        return [p for layer in layers for p in (layer.weight, layer.bias)]
+
+    def sync(self, runs: Sequence[int] | None = None) -> None:
+        """Copy the stacked parameters, targets, Adam moments and entropy coefficient into the models."""
+        for i in range(len(self.runs)) if runs is None else runs:
+            m = self.runs[i].model
+            with th.no_grad():
+                for p, t in zip(self._actor_params(m), self.actor.tensors()):
+                    p.copy_(t[i])
+                for p, t in zip(self._critic_params(m), [t for c in self.critic for t in c.tensors()]):
+                    p.copy_(t[i])
+                target_params = [p for q in m.critic_target.q_networks for p in self._linear_params(_mlp_layers(q))]
+                for p, t in zip(target_params, self._targets):
+                    p.copy_(t[i])
+                m.log_ent_coef.copy_(self.log_alpha[i].reshape(m.log_ent_coef.shape))
+            lr = getattr(self, "_lrs", None)
+            if lr is not None:
+                for opt in (m.actor.optimizer, m.critic.optimizer, m.ent_coef_optimizer):
+                    for group in opt.param_groups:  # what SB3's _update_learning_rate leaves there
+                        group["lr"] = lr[i]
+            for opt, params, adam in ((m.actor.optimizer, self._actor_params(m), self.actor_opt),
+                                      (m.critic.optimizer, self._critic_params(m), self.critic_opt),
+                                      (m.ent_coef_optimizer, [m.log_ent_coef], self.ent_opt)):
+                if adam.steps[i] == 0:
+                    continue
+                for p, mom, sq in zip(params, adam.exp_avg, adam.exp_avg_sq):
+                    opt.state[p] = {"step": th.tensor(adam.steps[i]), "exp_avg": mom[i].clone().reshape(p.shape),
+                                    "exp_avg_sq": sq[i].clone().reshape(p.shape)}
+
+    # -- the two halves of a step --------------------------------------------------------------
+    def _actor(self, obs: th.Tensor, noise: th.Tensor, detach: bool = False) -> tuple[th.Tensor, th.Tensor]:
+        """LeanSAC's ``_actor_log_prob`` for all runs: (N, B, obs) -> actions (N, B, A), log-prob (N, B)."""
+        latent = self.actor.forward(obs, 0, self.n_latent, relu_last=True, detach=detach)
+        mean = self.actor.forward(latent, self.n_latent, self.n_latent + 1, relu_last=False, detach=detach)
+        log_std = th.clamp(self.actor.forward(latent, self.n_latent + 1, None, relu_last=False, detach=detach),
+                           LOG_STD_MIN, LOG_STD_MAX)
+        scale = log_std.exp()
+        gauss = mean + noise * scale
+        actions = th.tanh(gauss)
+        log_prob = (-((gauss - mean) ** 2) / (2 * scale**2) - scale.log() - _LOG_SQRT_2PI).sum(dim=-1)
+        log_prob = log_prob - th.sum(th.log(1 - actions**2 + _SQUASH_EPS), dim=-1)
+        return actions, log_prob
+
+    @staticmethod
+    def _q_min(stacks: Sequence[_Stack], obs: th.Tensor, actions: th.Tensor, detach: bool = False) -> list[th.Tensor]:
+        x = th.cat([obs, actions], dim=-1)
+        return [s.forward(x, relu_last=False, detach=detach) for s in stacks]
+
+    def _act(self, active: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Each active run's (env action, buffer action), as SB3's ``_sample_action`` gives them."""
+        out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        policy_runs = []
+        for i in active:
+            m = self.runs[i].model
+            if m.num_timesteps < m.learning_starts:
+                out[i] = m._sample_action(m.learning_starts, None, 1)  # the action space's own stream
+            else:
+                policy_runs.append(i)
+        if policy_runs:
+            sel = th.as_tensor(policy_runs)
+            obs = th.as_tensor(np.stack([np.asarray(self.runs[i].model._last_obs, dtype=np.float32)
+                                         for i in policy_runs]))
+            a_dim = self.runs[policy_runs[0]].model.action_space.shape[0]
+            noise = th.stack([th.empty((1, a_dim)).normal_(generator=self.runs[i].rng.torch) for i in policy_runs])
+            with th.no_grad():
+                actions, _ = self._actor_sel(sel, obs, noise)
+            actions = actions.numpy()
+            for k, i in enumerate(policy_runs):
+                pol = self.runs[i].model.policy
+                unscaled = pol.unscale_action(actions[k].reshape((-1, *self.runs[i].model.action_space.shape)))
+                buffer_action = pol.scale_action(unscaled)
+                out[i] = (pol.unscale_action(buffer_action), buffer_action)
+        return [out[i] for i in active]
+
+    def _actor_sel(self, sel: th.Tensor, obs: th.Tensor, noise: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        if len(sel) == len(self.runs):
+            return self._actor(obs, noise)
+        sub = LockstepSAC.__new__(LockstepSAC)
+        sub.actor = _Stack.__new__(_Stack)
+        sub.actor.w = [w[sel] for w in self.actor.w]
+        sub.actor.b = [b[sel] for b in self.actor.b]
+        sub.n_latent = self.n_latent
+        return LockstepSAC._actor(sub, obs, noise)
+
+    def _sample(self, i: int) -> None:
+        """Run i's replay batch into row i of the stacked batch: SB3's ``ReplayBuffer.sample`` (the same
+        two index draws, from the run's own numpy stream) without its per-array tensor copies."""
+        r = self.runs[i]
+        buf = r.model.replay_buffer
+        rs = r.rng.numpy
+        upper = buf.buffer_size if buf.full else buf.pos
+        bi = rs.randint(0, upper, size=self._b)
+        ei = rs.randint(0, high=buf.n_envs, size=(self._b,))
+        self._np_obs[i] = buf.observations[bi, ei, :]
+        self._np_act[i] = buf.actions[bi, ei, :]
+        self._np_next[i] = buf.next_observations[bi, ei, :]
+        self._np_done[i, :, 0] = buf.dones[bi, ei] * (1 - buf.timeouts[bi, ei])
+        self._np_rew[i, :, 0] = buf.rewards[bi, ei]
+
+    def _batch_buffers(self) -> None:
+        n, b = len(self.runs), self.runs[0].model.batch_size
+        m = self.runs[0].model
+        self._b = b
+        od, ad = m.replay_buffer.obs_shape[0], m.replay_buffer.action_dim
+        self._np_obs = np.zeros((n, b, od), np.float32)
+        self._np_next = np.zeros((n, b, od), np.float32)
+        self._np_act = np.zeros((n, b, ad), np.float32)
+        self._np_done = np.zeros((n, b, 1), np.float32)
+        self._np_rew = np.zeros((n, b, 1), np.float32)
+        self._noise1 = th.zeros((n, b, ad))
+        self._noise2 = th.zeros((n, b, ad))
+
+    def _train(self, runs: list[int]) -> None:
+        """One gradient step for each run in ``runs`` (the others' parameters do not move)."""
+        n = len(self.runs)
+        if getattr(self, "_np_obs", None) is None or self._np_obs.shape[0] != n:
+            self._batch_buffers()
+        for i in runs:
+            self._sample(i)
+            g = self.runs[i].rng.torch
+            self._noise1[i].normal_(generator=g)  # the draws of the single run's two actor passes
+            self._noise2[i].normal_(generator=g)
+        obs, next_obs = th.from_numpy(self._np_obs), th.from_numpy(self._np_next)
+        acts, rewards, dones = th.from_numpy(self._np_act), th.from_numpy(self._np_rew), th.from_numpy(self._np_done)
+        noise1, noise2 = self._noise1, self._noise2
+        everyone = len(runs) == n
+        mask = None if everyone else th.tensor([1.0 if i in runs else 0.0 for i in range(n)])
+
+        def total(per_run: th.Tensor) -> th.Tensor:
+            return per_run.sum() if mask is None else (per_run * mask).sum()
+
+        lrs = [r.model.lr_schedule(r.model._current_progress_remaining) for r in self.runs]
+        self._lrs = lrs
+        for i in runs:
+            self.runs[i].model._n_updates += 1
+        gamma = self.runs[0].model.gamma
+        tau = self.runs[0].model.tau
+
+        actions_pi, log_prob = self._actor(obs, noise1)
+        log_prob = log_prob.unsqueeze(-1)  # (N, B, 1)
+        # entropy coefficient: each run's loss is its batch mean; the sum gives each its own gradient
+        ent_coef = th.exp(self.log_alpha.detach()).reshape(n, 1, 1)
+        ent_loss_runs = -(self.log_alpha.reshape(n, 1, 1) * (log_prob + self.target_entropy).detach()).mean(dim=(1, 2))
+        self.ent_opt.zero_grad()
+        total(ent_loss_runs).backward()
+        self.ent_opt.step(lrs, runs)
+
+        with th.no_grad():
+            next_actions, next_log_prob = self._actor(next_obs, noise2)
+            next_q = th.min(th.cat(self._q_min(self.target, next_obs, next_actions), dim=-1), dim=-1, keepdim=True)[0]
+            next_q = next_q - ent_coef * next_log_prob.unsqueeze(-1)
+            target_q = rewards + (1 - dones) * gamma * next_q
+        current_q = self._q_min(self.critic, obs, acts)
+        critic_loss_runs = 0.5 * sum(((q - target_q) ** 2).mean(dim=(1, 2)) for q in current_q)
+        self.critic_opt.zero_grad()
+        total(critic_loss_runs).backward()
+        self.critic_opt.step(lrs, runs)
+
+        q_pi = th.cat(self._q_min(self.critic, obs, actions_pi, detach=True), dim=-1)
+        min_q_pi = th.min(q_pi, dim=-1, keepdim=True)[0]
+        actor_loss_runs = (ent_coef * log_prob - min_q_pi).mean(dim=(1, 2))
+        self.actor_opt.zero_grad()
+        total(actor_loss_runs).backward()
+        self.actor_opt.step(lrs, runs)
+
+        with th.no_grad():  # Polyak: t <- t (1 - tau) + tau p, for the stepped runs only
+            if everyone:
+                th._foreach_mul_(self._targets, 1 - tau)
+                th._foreach_add_(self._targets, self._critic_tensors, alpha=tau)
+            else:
+                for i in runs:
+                    ts = [t[i] for t in self._targets]
+                    th._foreach_mul_(ts, 1 - tau)
+                    th._foreach_add_(ts, [c[i] for c in self._critic_tensors], alpha=tau)
+        losses = {"train/actor_loss": actor_loss_runs.detach(), "train/critic_loss": critic_loss_runs.detach(),
+                  "train/ent_coef": ent_coef.detach().reshape(n), "train/ent_coef_loss": ent_loss_runs.detach()}
+        for i in runs:
+            self.runs[i].losses = {k: v[i] for k, v in losses.items()}
+
+    # -- the loop ------------------------------------------------------------------------------
+    def learn(self, on_progress: Callable[[int], None] | None = None) -> list[SAC]:
+        """Train every run to its budget; the models hold the result (synced) when this returns."""
+        for r in self.runs:
+            m = r.model
+            remaining = r.total - m.num_timesteps
+            if remaining > 0:
+                m._setup_learn(remaining, None, reset_num_timesteps=m.num_timesteps == 0, tb_log_name="lockstep",
+                               progress_bar=False)
+        active = [i for i, r in enumerate(self.runs) if r.model.num_timesteps < r.total]
+        import time
+
+        t_progress = 0.0
+        while active:
+            steps = self._act(active)
+            train_runs = []
+            for i, (action, buffer_action) in zip(active, steps):
+                r = self.runs[i]
+                m = r.model
+                new_obs, rewards, dones, infos = m.env.step(action)
+                m.num_timesteps += 1
+                if r.hooks is not None:
+                    r.hooks.step(m, m.num_timesteps, infos, lambda r=r: r.losses,
+                                 before_checkpoint=lambda i=i: self.sync([i]))
+                m._update_info_buffer(infos, dones)
+                m._store_transition(m.replay_buffer, buffer_action, new_obs, rewards, dones, infos)
+                m._update_current_progress_remaining(m.num_timesteps, m._total_timesteps)
+                m._on_step()
+                m._episode_num += int(np.sum(dones))
+                if m.num_timesteps > 0 and m.num_timesteps > m.learning_starts:
+                    train_runs.append(i)
+            if train_runs:
+                self._train(train_runs)
+            if on_progress is not None and time.monotonic() - t_progress > 0.2:
+                t_progress = time.monotonic()
+                on_progress(sum(r.model.num_timesteps for r in self.runs))
+            done = [i for i in active if self.runs[i].model.num_timesteps >= self.runs[i].total]
+            if done:
+                self.sync(done)
+                active = [i for i in active if i not in done]
+        self.sync()
+        return self.models
