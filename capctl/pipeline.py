@@ -490,6 +490,41 @@ def _load_policy(store: Store, run, model_dir: Path | None = None) -> Callable[[
                                                       repo.verified_artifact_path(store, art)))
 
 
+def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
+                     progress: Progress | None = None) -> list[tuple[int, dict[str, float]]]:
+    """Evaluate every verified checkpoint of an expert run (deterministic, the six states, ``horizon_s``)
+    and record the mean metrics in the run's curve as ``eval_<H>s/<metric>`` at the checkpoint's
+    step: the paper's metrics as a learning curve. Checkpoints already recorded are not redone."""
+    from capctl.agents import experts
+    from capctl.evaluation.batch import evaluate_policy
+
+    run = repo.get_run(store, run_id)
+    if run.kind != "expert":
+        raise UserError(f"run {run_id} is a {run.kind} run; checkpoint curves are for expert runs")
+    if not horizon_s > 0:
+        raise UserError("--horizon must be > 0")
+    spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
+        eval_horizon_s=float(horizon_s))
+    prefix = f"eval_{horizon_s:g}s/"
+    done = {step for step, name, _ in repo.metrics_of(store, run_id) if name.startswith(prefix)}
+    ckpts = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step)
+    final = repo.latest_artifact(store, run_id, "model")
+    if final is not None:  # the final model, not the checkpoint one update before it at the same step
+        ckpts = [c for c in ckpts if c.step != final.step] + [final]
+    algo = _algo_from(run.config["algo"])
+    out = []
+    for k, art in enumerate(ckpts):
+        if art.step in done:
+            continue
+        model = experts.load_model(algo, repo.verified_artifact_path(store, art))
+        mean = evaluate_policy(spec, experts.policy_function(model)).mean
+        repo.add_metrics(store, run_id, [(int(art.step), prefix + name, float(v)) for name, v in mean.items()])
+        out.append((int(art.step), mean))
+        if progress:
+            progress(k + 1, len(ckpts))
+    return out
+
+
 def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None, episodes: int | None = None,
             timesteps: int | None = None, seed: int = 0, force: bool = False) -> tuple[int, dict[str, Any], bool]:
     """Roll out a finished expert (deterministically) into imitation's format; (run id, stats, reused)."""

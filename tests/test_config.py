@@ -68,7 +68,7 @@ def _broken(tmp_path: Path, old: str, new: str) -> Path:
         ("antenna_axis = [0.0, 1.0, 0.0]", "antenna_axis = [0.0, 0.0, 0.0]", r"zero vector"),
         ('kind = "gyro_noise"', 'kind = "gyro_nois"', r"unknown perturbation kind 'gyro_nois'"),
         ("schema = 1", "schema = [", r"invalid TOML"),
-        ('observation = ["q_perceived"', 'observation = ["q_percieved"',
+        ('observation = ["target_body"', 'observation = ["target_bdy"',
          r"env\.observation: expected a non-empty list"),
         ("init_near_target_fraction = 0.0", "init_near_target_fraction = 1.5", r"expected a number in \[0, 1\]"),
         ("rate_obs_scale_deg_s = 10.0", "rate_obs_scale_deg_s = 0", r"rate_obs_scale_deg_s: expected a number > 0"),

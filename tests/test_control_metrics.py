@@ -60,7 +60,9 @@ def test_average_over_states():
 
 # --------------------------------------------------------------------------- PD baseline
 def test_pd_controller_law(spec1, pd_for, inertia):
-    pd = pd_for(spec1)
+    # the 10-float layout, rate / 10 deg/s (the PD reads any layout; this test writes this one)
+    pd = pd_for(spec1.with_overrides(observation=("q_perceived", "rate_measured", "target_body"),
+                                     rate_obs_scale_deg_s=10.0))
     a = np.array([0.0, 1.0, 0.0])
     obs = np.zeros((4, 10))
     obs[0, 7:10] = a  # on target, at rest: no torque
@@ -81,14 +83,21 @@ def test_pd_controller_law(spec1, pd_for, inertia):
 def _evaluate_pd(spec, pd, horizon_s):
     """Run the batched evaluation; in a clean experiment the observation's rate is the true rate,
     so the wrapper also records the largest true rate the policy ever saw."""
+    from capctl.sim.observation import OBS_COMPONENTS
+
     seen = {"max_rate": 0.0}
+    at = 0
+    for name in spec.observation:
+        if name == "rate_measured":
+            break
+        at += OBS_COMPONENTS[name][0]
 
     def policy(obs):
-        seen["max_rate"] = max(seen["max_rate"], float(np.linalg.norm(obs[:, 4:7], axis=1).max()))
+        seen["max_rate"] = max(seen["max_rate"], float(np.linalg.norm(obs[:, at:at + 3], axis=1).max()))
         return pd(obs)
 
     res = evaluate_policy(spec, policy, horizon_s=horizon_s)
-    return res, seen["max_rate"] * spec.max_rate_deg_s
+    return res, seen["max_rate"] * spec.rate_obs_scale_deg_s
 
 
 def test_pd_points_the_antenna_within_300_s(spec1, pd_for):

@@ -93,7 +93,7 @@ def test_learner_model_is_an_ordinary_sb3_zip(results):
     run = con.execute("select id from runs where kind='learner' and algo='sac' order by id").fetchone()
     art = con.execute("select path from artifacts where run_id=? and kind='model'", (run[0],)).fetchone()
     model = SAC.load(results / art[0], device="cpu")
-    assert model.predict(np.zeros(10, np.float32), deterministic=True)[0].shape == (3,)
+    assert model.predict(np.zeros(model.observation_space.shape, np.float32), deterministic=True)[0].shape == (3,)
 
 
 def test_imitate_without_rollouts_says_which_command(tmp_path):

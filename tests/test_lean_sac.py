@@ -52,10 +52,8 @@ def test_one_update_equals_sb3(spec):
     ref, lean = _pair(spec)
     before = _state(ref)
     assert all(torch.equal(before[k], v) for k, v in _state(lean).items())
-    batch = ref.replay_buffer.sample(64)
-    ref.replay_buffer.sample = lambda *a, **k: batch  # the same sampled batch for both
-    lean.replay_buffer.sample = lambda *a, **k: batch
     for model in (ref, lean):
+        np.random.seed(7)  # the same batch indices from identical buffers (LeanSAC gathers them itself)
         torch.manual_seed(123)  # the same actor noise
         model.train(gradient_steps=1, batch_size=64)
     a, b = _state(ref), _state(lean)

@@ -24,6 +24,10 @@ pytestmark = pytest.mark.usefixtures("repo_cwd")
 AGENT_DT = 0.1
 
 
+#: the 10-float observation whose slices these tests read (perceived q, rate / 10 deg/s, target)
+FULL = ("q_perceived", "rate_measured", "target_body")
+
+
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
@@ -48,7 +52,7 @@ def test_gyro_noise_statistics(matrix):
 
 
 def test_gyro_noise_in_env_is_fresh_and_observed(make_env, rollout):
-    env = make_env(10)
+    env = make_env(10, observation=FULL, rate_obs_scale_deg_s=10.0)
     actions = np.random.default_rng(0).uniform(-0.3, 0.3, size=(1500, 3))
     obs, _, _, _, infos = rollout(env, actions, seed=5)
     eps = np.array([i["rate_measured"] - i["rate_true"] for i in infos]) / DEG
@@ -255,7 +259,7 @@ def test_misalignment_quaternion_is_the_321_euler_rotation(matrix):
 
 
 def test_misalignment_in_env_observes_dq_times_q(make_env, rollout):
-    env = make_env(5)  # x_fail + misalignment
+    env = make_env(5, observation=FULL, rate_obs_scale_deg_s=10.0)  # x_fail + misalignment
     dq = _scipy_dq(15.0, 18.0, 21.0)
     actions = np.random.default_rng(8).uniform(-1, 1, size=(100, 3))
     obs, _, _, _, infos = rollout(env, actions, seed=4)
@@ -289,7 +293,9 @@ def test_experiment1_is_the_clean_simulator(make_env, rollout, spec1, model):
     import mujoco
 
     actions = np.random.default_rng(12).uniform(-1, 1, size=(200, 3))
-    envs = [make_env(1), make_env(1, perturbations=[]), make_env(5, perturbations=[]), make_env(spec=spec1)]
+    full = {"observation": FULL, "rate_obs_scale_deg_s": 10.0}
+    envs = [make_env(1, **full), make_env(1, perturbations=[], **full), make_env(5, perturbations=[], **full),
+            make_env(spec=spec1.with_overrides(**full))]
     runs = [rollout(e, actions, seed=21) for e in envs]
     obs0, rew0, term0, _, inf0 = runs[0]
     for obs, rew, term, _, inf in runs[1:]:

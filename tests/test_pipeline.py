@@ -169,3 +169,29 @@ def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(tmp_path):
     steps = [x[0] for x in con.execute("select step from metrics where name='train/episode_reward' order by id")]
     assert steps == sorted(steps) and len(steps) == len(set(steps))
     con.close()
+
+
+def test_checkpoint_curve_records_the_papers_metrics_per_checkpoint(tmp_path):
+    """``capctl evaluate --run ID --checkpoints``: each checkpoint evaluated once, into the run's curve."""
+    assert _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke").exit_code == 0
+    r = _cli(tmp_path, "evaluate", "--run", "1", "--checkpoints", "--horizon", "5")
+    assert r.exit_code == 0, r.output
+    con = _db(tmp_path)
+    rows = con.execute("select step, name, value from metrics where run_id=1 and name like 'eval_5s/%' "
+                       "order by step").fetchall()
+    steps = sorted({x["step"] for x in rows})
+    assert steps == [300, 600]  # the checkpoint every 300 steps and the final model at 600
+    duty = {x["step"]: x["value"] for x in rows if x["name"] == "eval_5s/duty_cycle"}
+    assert all(0.0 <= v <= 1.0 for v in duty.values())
+    assert "600" in r.output and "duty_cycle" in r.output
+    # the final checkpoint's numbers are the ones a plain evaluation over the same horizon gives
+    ev = _cli(tmp_path, "evaluate", "--run", "1", "--horizon", "5", "--no-plot")
+    assert ev.exit_code == 0
+    rms = con.execute("select avg(rms_deg) from eval_results").fetchone()[0]
+    (ck,) = [x["value"] for x in rows if x["name"] == "eval_5s/rms_deg" and x["step"] == 600]
+    assert abs(rms - ck) < 1e-9
+    again = _cli(tmp_path, "evaluate", "--run", "1", "--checkpoints", "--horizon", "5")
+    assert again.exit_code == 0
+    assert con.execute("select count(*) from metrics where name like 'eval_5s/%'").fetchone()[0] == len(rows)
+    bad = _cli(tmp_path, "evaluate", "--checkpoints")
+    assert bad.exit_code == 2 and "needs --run" in bad.output

@@ -9,6 +9,9 @@ against ``target_entropy``, Polyak-averaged targets) with the per-operation over
   when the logger's values are read;
 * the train/eval mode switch (a recursive ``Module.train``) only when the mode really changes;
 * parameter lists built once;
+* the replay batch gathered straight from the buffer's arrays (SB3's own index draws);
+* the actor loss's pass through the critics with their parameters detached (SB3 computes the
+  critic-weight gradients of the actor loss and then throws them away);
 * the actor's squashed-Gaussian sample and log-probability, and the critics' forward passes, are
   the same operations on the same layers in the same order (the same random draws too), without
   building a ``torch.distributions.Normal`` and a chain of ``Module.__call__`` per step.
@@ -24,7 +27,9 @@ import math
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 from torch.nn import functional as F
@@ -36,6 +41,13 @@ _SQUASH_EPS = 1e-6  # SB3's SquashedDiagGaussianDistribution.epsilon
 def _mlp(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
     for layer in seq:
         x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else layer(x)
+    return x
+
+
+def _mlp_frozen(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
+    """``_mlp`` with the layers' parameters detached: gradients flow to the input only."""
+    for layer in seq:
+        x = F.linear(x, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) else layer(x)
     return x
 
 __all__ = ["LeanSAC"]
@@ -109,9 +121,10 @@ class LeanSAC(SAC):
         return actions, log_prob
 
     @staticmethod
-    def _q(critic, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+    def _q(critic, obs: th.Tensor, actions: th.Tensor, frozen: bool = False) -> tuple[th.Tensor, ...]:
         x = th.cat([th.flatten(obs, 1), actions], dim=1)
-        return tuple(_mlp(q, x) for q in critic.q_networks)
+        f = _mlp_frozen if frozen else _mlp
+        return tuple(f(q, x) for q in critic.q_networks)
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
         """SB3's ``_sample_action``, with the policy's sample taken without ``predict``'s mode switch.
@@ -133,13 +146,29 @@ class LeanSAC(SAC):
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if not self._fast_path():
             return self._train_sb3_calls(gradient_steps, batch_size)
-        return self._train(gradient_steps, batch_size, self._actor_log_prob, self._q)
+        return self._train(gradient_steps, batch_size, self._actor_log_prob, self._q, self._sample_fast)
 
     def _train_sb3_calls(self, gradient_steps: int, batch_size: int) -> None:
         return self._train(gradient_steps, batch_size, self.actor.action_log_prob,
-                           lambda critic, o, a: critic(o, a))
+                           lambda critic, o, a, frozen=False: critic(o, a),
+                           lambda b: self.replay_buffer.sample(b, env=self._vec_normalize_env))
 
-    def _train(self, gradient_steps: int, batch_size: int, log_prob_fn, q_fn) -> None:
+    def _sample_fast(self, batch_size: int):
+        """``ReplayBuffer.sample``: the same two index draws from numpy's global stream, the same
+        rows, without five tensor copies (one gather per array, then ``from_numpy``)."""
+        buf = self.replay_buffer
+        if buf.optimize_memory_usage or self._vec_normalize_env is not None or type(buf) is not ReplayBuffer:
+            return buf.sample(batch_size, env=self._vec_normalize_env)
+        upper = buf.buffer_size if buf.full else buf.pos
+        bi = np.random.randint(0, upper, size=batch_size)
+        ei = np.random.randint(0, high=buf.n_envs, size=(batch_size,))
+        return ReplayBufferSamples(
+            th.from_numpy(buf.observations[bi, ei, :]), th.from_numpy(buf.actions[bi, ei, :]),
+            th.from_numpy(buf.next_observations[bi, ei, :]),
+            th.from_numpy((buf.dones[bi, ei] * (1 - buf.timeouts[bi, ei])).reshape(-1, 1)),
+            th.from_numpy(buf.rewards[bi, ei].reshape(-1, 1)))
+
+    def _train(self, gradient_steps: int, batch_size: int, log_prob_fn, q_fn, sample_fn) -> None:
         if not self.policy.training:
             self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
@@ -150,7 +179,7 @@ class LeanSAC(SAC):
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
 
         for gradient_step in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            data = sample_fn(batch_size)
             if self.use_sde:
                 self.actor.reset_noise()
             actions_pi, log_prob = log_prob_fn(data.observations)
@@ -180,7 +209,9 @@ class LeanSAC(SAC):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            q_pi = th.cat(q_fn(self.critic, data.observations, actions_pi), dim=1)
+            # the critics' parameters detached: the actor's gradient is the same, and the critic-weight
+            # gradient SB3 computes here (and zeroes before the next critic step) is skipped
+            q_pi = th.cat(q_fn(self.critic, data.observations, actions_pi, frozen=True), dim=1)
             min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_q_pi).mean()
             actor_losses.append(actor_loss.detach())

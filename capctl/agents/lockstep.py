@@ -90,7 +90,7 @@ def _shape_key(model: SAC) -> tuple:
         tuple(tuple(layer.weight.shape) for layer in _mlp_layers(a.latent_pi)),
         tuple(a.mu.weight.shape), tuple(a.log_std.weight.shape),
         tuple(tuple(tuple(layer.weight.shape) for layer in _mlp_layers(q)) for q in c.q_networks),
-        model.batch_size, model.gamma, model.tau, model.learning_starts, model.target_update_interval,
+        model.batch_size, model.learning_starts, model.target_update_interval,
         model.gradient_steps, model.train_freq.frequency, model.train_freq.unit.value,
         float(model.target_entropy),
     )
@@ -114,7 +114,7 @@ def compatible(models: Sequence[SAC]) -> None:
             raise ValueError("lockstep does not support VecNormalize or memory-optimised replay buffers")
     keys = {_shape_key(m) for m in models}
     if len(keys) > 1:
-        raise ValueError("lockstep runs must share network shapes, batch size, gamma, tau and learning_starts")
+        raise ValueError("lockstep runs must share network shapes, batch size and learning_starts")
 
 
 class _Stack:
@@ -243,6 +243,8 @@ class LockstepSAC:
         self.target = [_Stack([_mlp_layers(m.critic_target.q_networks[q]) for m in ms], False) for q in range(2)]
         self.log_alpha = th.stack([m.log_ent_coef.detach().reshape(()) for m in ms]).requires_grad_(True)
         self.target_entropy = float(ms[0].target_entropy)
+        self._gamma = th.tensor([float(m.gamma) for m in ms]).reshape(-1, 1, 1)  # each run's own discount
+        self._tau = [float(m.tau) for m in ms]
 
         def adam(get_opt, stack_tensors, model_params) -> _Adam:
             per_run = [_opt_moments(get_opt(m), model_params(m)) for m in ms]
@@ -404,8 +406,7 @@ class LockstepSAC:
         self._lrs = lrs
         for i in runs:
             self.runs[i].model._n_updates += 1
-        gamma = self.runs[0].model.gamma
-        tau = self.runs[0].model.tau
+        gamma = self._gamma
 
         actions_pi, log_prob = self._actor(obs, noise1)
         log_prob = log_prob.unsqueeze(-1)  # (N, B, 1)
@@ -434,15 +435,15 @@ class LockstepSAC:
         total(actor_loss_runs).backward()
         self.actor_opt.step(lrs, runs)
 
-        with th.no_grad():  # Polyak: t <- t (1 - tau) + tau p, for the stepped runs only
-            if everyone:
-                th._foreach_mul_(self._targets, 1 - tau)
-                th._foreach_add_(self._targets, self._critic_tensors, alpha=tau)
+        with th.no_grad():  # Polyak: t <- t (1 - tau) + tau p, for the stepped runs only (each its own tau)
+            if everyone and len(set(self._tau)) == 1:
+                th._foreach_mul_(self._targets, 1 - self._tau[0])
+                th._foreach_add_(self._targets, self._critic_tensors, alpha=self._tau[0])
             else:
                 for i in runs:
                     ts = [t[i] for t in self._targets]
-                    th._foreach_mul_(ts, 1 - tau)
-                    th._foreach_add_(ts, [c[i] for c in self._critic_tensors], alpha=tau)
+                    th._foreach_mul_(ts, 1 - self._tau[i])
+                    th._foreach_add_(ts, [c[i] for c in self._critic_tensors], alpha=self._tau[i])
         losses = {"train/actor_loss": actor_loss_runs.detach(), "train/critic_loss": critic_loss_runs.detach(),
                   "train/ent_coef": ent_coef.detach().reshape(n), "train/ent_coef_loss": ent_loss_runs.detach()}
         for i in runs:

@@ -23,8 +23,14 @@ def evaluate_cmd(
     profile: Annotated[str | None, typer.Option("--profile", "-p", help="profile (may shorten T)")] = None,
     force: Annotated[bool, typer.Option("--force", help="evaluate again even if stored")] = False,
     plot: Annotated[bool, typer.Option("--plot/--no-plot", help="write the alpha(t) figure")] = True,
+    checkpoints: Annotated[bool, typer.Option("--checkpoints", help="with --run: evaluate every checkpoint over "
+                                                                    "--horizon (default 300 s) into the run's curve")
+                           ] = False,
 ) -> None:
     """Evaluate a trained policy (deterministic) or a baseline controller from the six initial states."""
+    if checkpoints:
+        _checkpoints(run, horizon)
+        return
     try:
         if run is None and controller is None:
             controller = "pd"
@@ -93,4 +99,35 @@ def print_rows(rows, title: str) -> None:
                                                                 "max_deg", "min_deg")}
     t.add_row("mean", f"{mean['initial_error_deg']:.1f}", f"{mean['rms_deg']:.4f}", f"{mean['duty_cycle']:.4f}",
               f"{mean['max_deg']:.4f}", f"{mean['min_deg']:.4f}", "", style="bold")
+    console.print(t)
+
+
+def _checkpoints(run: int | None, horizon: float | None) -> None:
+    try:
+        if run is None:
+            raise UserError("--checkpoints needs --run ID (an expert run)")
+        h = 300.0 if horizon is None else horizon
+        m = matrix()
+        st = store()
+        from capctl import pipeline
+        from capctl.store import repo
+
+        repo.get_run(st, run)
+        bar, update = progress_bar(f"evaluating checkpoints of run {run}")
+        with bar:
+            pipeline.checkpoint_curve(st, m, run_id=run, horizon_s=h, progress=update)
+        rows: dict[int, dict[str, float]] = {}
+        prefix = f"eval_{h:g}s/"
+        for step, name, v in repo.metrics_of(st, run):
+            if name.startswith(prefix):
+                rows.setdefault(step, {})[name[len(prefix):]] = v
+    except CapctlError as exc:
+        fail(exc)
+    t = Table(title=f"run {run}: checkpoints over {h:g} s from the six states (deterministic)")
+    for col in ("step", "duty_cycle", "rms_deg", "max_deg", "min_deg"):
+        t.add_column(col, justify="right")
+    for step in sorted(rows):
+        r = rows[step]
+        t.add_row(f"{step:,}", *(f"{r.get(c, float('nan')):.3f}"
+                                 for c in ("duty_cycle", "rms_deg", "max_deg", "min_deg")))
     console.print(t)

@@ -1,8 +1,9 @@
 """The observation components an experiment can choose (``[env] observation`` of the matrix).
 
-Every component comes from the perceived / measured state, never the truth. The default is the
-10-vector ``q_perceived, rate_measured, target_body``; ``docs/learning.md`` measures what the
-choice does to SAC's learning pace.
+Every component comes from the perceived / measured state, never the truth. The matrix uses
+``target_body, rate_measured`` (6 floats); an :class:`~capctl.config.EnvSpec` built without the
+field (and runs recorded before it existed) uses the 10-vector ``q_perceived, rate_measured,
+target_body``. ``docs/learning.md`` measures what the choice does to SAC's learning pace.
 """
 
 from __future__ import annotations
