@@ -195,3 +195,12 @@ def test_checkpoint_curve_records_the_papers_metrics_per_checkpoint(tmp_path):
     assert con.execute("select count(*) from metrics where name like 'eval_5s/%'").fetchone()[0] == len(rows)
     bad = _cli(tmp_path, "evaluate", "--checkpoints")
     assert bad.exit_code == 2 and "needs --run" in bad.output
+    # the picture of it
+    fig = _cli(tmp_path, "plot", "runs", "--run", "1", "--metric", "eval_5s/duty_cycle", "--metric",
+               "train/episode_reward", "--name", "ck")
+    assert fig.exit_code == 0, fig.output
+    png = tmp_path / "results" / "figures" / "ck.png"
+    assert png.stat().st_size > 5000 and png.with_suffix(".pdf").exists()
+    none = _cli(tmp_path, "plot", "runs", "--run", "1", "--metric", "eval_77s/duty_cycle")
+    assert none.exit_code == 1 and "capctl evaluate --run 1 --checkpoints --horizon 77" in none.output
+    assert _cli(tmp_path, "plot", "runs", "--run", "1,x").exit_code == 2

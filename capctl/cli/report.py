@@ -311,3 +311,33 @@ def plot_curves_cmd(
     except CapctlError as exc:
         fail(exc)
     _print_figure(fig)
+
+
+@plot_app.command("runs")
+def plot_runs_cmd(
+    run: Annotated[str, typer.Option("--run", "-r", help="run ids, comma-separated (e.g. 19,20,21)")],
+    metric: Annotated[list[str] | None, typer.Option("--metric", "-m", help="metric name(s) (default: "
+                                                                            "eval_300s/duty_cycle, eval_300s/rms_deg, "
+                                                                            "train/episode_reward)")] = None,
+    window: Annotated[int, typer.Option("--window", help="rolling mean over this many episodes (train/*)")] = 20,
+    name: Annotated[str | None, typer.Option("--name", help="file name stem")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
+) -> None:
+    """Metrics of several runs over timesteps, colored by trainer (e.g. SB3 vs lean vs lockstep seeds)."""
+    from capctl.report import plots, tables
+
+    try:
+        try:
+            ids = [int(x) for x in run.split(",") if x.strip()]
+        except ValueError:
+            raise UserError(f"--run must be comma-separated integers, got {run!r}") from None
+        st = store()
+        fig = plots.runs_figure(st, ids, tuple(metric) if metric else plots.RUN_METRICS, window,
+                                _figure_out(out), name)
+    except tables.NothingToReport as exc:
+        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
+        print_missing(exc.missing)
+        raise typer.Exit(code=1) from None
+    except CapctlError as exc:
+        fail(exc)
+    _print_figure(fig)

@@ -278,3 +278,67 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
 
 def _label(matrix: Matrix, key: str) -> str:
     return matrix.experiment(key).label
+
+
+#: what ``runs_figure`` draws by default: the paper's duty cycle per checkpoint and the training reward
+RUN_METRICS = ("eval_300s/duty_cycle", "eval_300s/rms_deg", "train/episode_reward")
+
+
+def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = RUN_METRICS, window: int = 20,
+                out_dir: str | Path = "results/figures", name: str | None = None) -> Figure:
+    """One panel per metric over timesteps, one line per run, colored by trainer (SB3, lean, lockstep).
+
+    For comparing runs of one config trained differently (issue 7's learning-quality check) or
+    seeds of one setting; ``eval_<H>s/*`` points come from ``capctl evaluate --run ID --checkpoints``.
+    Training curves (``train/*``) are smoothed with a rolling mean over ``window`` episodes.
+    """
+    if not run_ids:
+        raise UserError("give at least one run id")
+    if window < 1:
+        raise UserError("--window must be >= 1")
+    rows = {r.id: r for r in queries.runs(store)}
+    bad = [i for i in run_ids if i not in rows]
+    if bad:
+        raise UserError(f"no run with id {', '.join(map(str, bad))}")
+    panels = []
+    missing: list[Missing] = []
+    for metric in metrics:
+        lines = []
+        for rid in run_ids:
+            steps, vals = queries.metric_series(store, rid, metric)
+            if not steps:
+                horizon = metric.split("/")[0][len("eval_"):].rstrip("s")
+                missing.append(Missing(rows[rid].exp_key, f"run {rid}", f"no {metric} points",
+                                       (f"capctl evaluate --run {rid} --checkpoints --horizon {horizon}",)
+                                       if metric.startswith("eval_") else ()))
+                continue
+            y = _smooth(vals, window) if metric.startswith("train/") else np.asarray(vals)
+            lines.append((rows[rid], np.asarray(steps), y))
+        if lines:
+            panels.append((metric, lines))
+    if not panels:
+        raise NothingToReport(f"runs {', '.join(map(str, run_ids))} recorded none of {', '.join(metrics)}", missing)
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), dpi=110, squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    trainers = list(dict.fromkeys(r.config.get("trainer", "sb3") for r in rows.values() if r.id in run_ids))
+    for ax, (metric, lines) in zip(axes.flat, panels):
+        for run, steps, y in lines:
+            tr = run.config.get("trainer", "sb3")
+            ax.plot(steps, y, lw=1.2, marker="o" if metric.startswith("eval_") else None, ms=3,
+                    color=colors[trainers.index(tr) % len(colors)], label=f"{tr}, seed {run.seed} (run {run.id})")
+        if metric.endswith("duty_cycle"):
+            ax.axhline(0.9, color="red", lw=0.8, ls="--")
+            ax.set_ylim(-0.02, 1.02)
+        ax.set_title(metric, fontsize=9)
+        ax.set_xlabel("timesteps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    first = rows[run_ids[0]]
+    title = f"Experiment {first.exp_key}: runs {', '.join(map(str, run_ids))}"
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    stem = name or f"runs_{first.exp_label}_{'-'.join(map(str, run_ids))}"
+    paths = _save(fig, Path(out_dir) / stem)
+    plt.close(fig)
+    return Figure(paths, title, missing)
