@@ -117,13 +117,25 @@ def compatible(models: Sequence[SAC]) -> None:
         raise ValueError("lockstep runs must share network shapes, batch size and learning_starts")
 
 
+def _stored(t: th.Tensor) -> th.Tensor:
+    """A model tensor in the stacks' layout: weights transposed to (in, out), biases as they are."""
+    return t.t() if t.dim() == 2 else t
+
+
+def _model_layout(t: th.Tensor) -> th.Tensor:
+    """A run's slice of a stacked tensor, back in the model's layout (a contiguous copy)."""
+    return (t.t() if t.dim() == 2 else t).clone(memory_format=th.contiguous_format)
+
+
 class _Stack:
-    """The parameters of one kind of network of all N runs, stacked: per layer (N, out, in), (N, out)."""
+    """The parameters of one kind of network of all N runs, stacked: per layer the weights as
+    (N, in, out) (transposed: ``baddbmm`` over contiguous right-hand sides measured ~20 % faster,
+    forward and backward, than over transposed views) and the biases as (N, out)."""
 
     def __init__(self, modules_per_run: Sequence[Sequence[nn.Linear]], requires_grad: bool) -> None:
         n_layers = len(modules_per_run[0])
-        self.w = [th.stack([m[k].weight.detach() for m in modules_per_run]).contiguous().requires_grad_(requires_grad)
-                  for k in range(n_layers)]
+        self.w = [th.stack([_stored(m[k].weight.detach()) for m in modules_per_run]).contiguous()
+                  .requires_grad_(requires_grad) for k in range(n_layers)]
         self.b = [th.stack([m[k].bias.detach() for m in modules_per_run]).contiguous().requires_grad_(requires_grad)
                   for k in range(n_layers)]
 
@@ -137,7 +149,7 @@ class _Stack:
         for k, (w, b) in enumerate(zip(ws, bs)):
             if detach:
                 w, b = w.detach(), b.detach()
-            x = th.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+            x = th.baddbmm(b.unsqueeze(1), x, w)
             if relu_last or k + 1 < len(ws):
                 x = th.relu(x)
         return x
@@ -248,8 +260,9 @@ class LockstepSAC:
 
         def adam(get_opt, stack_tensors, model_params) -> _Adam:
             per_run = [_opt_moments(get_opt(m), model_params(m)) for m in ms]
-            moments = [(th.stack([pr[0][k][0] for pr in per_run]).contiguous(),
-                        th.stack([pr[0][k][1] for pr in per_run]).contiguous()) for k in range(len(stack_tensors))]
+            moments = [(th.stack([_stored(pr[0][k][0]) for pr in per_run]).contiguous(),
+                        th.stack([_stored(pr[0][k][1]) for pr in per_run]).contiguous())
+                       for k in range(len(stack_tensors))]
             opt = get_opt(ms[0])
             g = opt.param_groups[0]
             return _Adam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"])
@@ -279,12 +292,12 @@ class LockstepSAC:
             m = self.runs[i].model
             with th.no_grad():
                 for p, t in zip(self._actor_params(m), self.actor.tensors()):
-                    p.copy_(t[i])
+                    p.copy_(_model_layout(t[i]))
                 for p, t in zip(self._critic_params(m), [t for c in self.critic for t in c.tensors()]):
-                    p.copy_(t[i])
+                    p.copy_(_model_layout(t[i]))
                 target_params = [p for q in m.critic_target.q_networks for p in self._linear_params(_mlp_layers(q))]
                 for p, t in zip(target_params, self._targets):
-                    p.copy_(t[i])
+                    p.copy_(_model_layout(t[i]))
                 m.log_ent_coef.copy_(self.log_alpha[i].reshape(m.log_ent_coef.shape))
             lr = getattr(self, "_lrs", None)
             if lr is not None:
@@ -297,8 +310,9 @@ class LockstepSAC:
                 if adam.steps[i] == 0:
                     continue
                 for p, mom, sq in zip(params, adam.exp_avg, adam.exp_avg_sq):
-                    opt.state[p] = {"step": th.tensor(adam.steps[i]), "exp_avg": mom[i].clone().reshape(p.shape),
-                                    "exp_avg_sq": sq[i].clone().reshape(p.shape)}
+                    opt.state[p] = {"step": th.tensor(adam.steps[i]),
+                                    "exp_avg": _model_layout(mom[i]).reshape(p.shape),
+                                    "exp_avg_sq": _model_layout(sq[i]).reshape(p.shape)}
 
     # -- the two halves of a step --------------------------------------------------------------
     def _actor(self, obs: th.Tensor, noise: th.Tensor, detach: bool = False) -> tuple[th.Tensor, th.Tensor]:
