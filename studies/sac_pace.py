@@ -25,12 +25,28 @@ from capctl.config import EnvSpec, load_matrix
 from capctl.evaluation.batch import evaluate_policy
 
 
-def _parse(value: str, like):
+def _parse(value: str, like, sep: str = ","):
     if isinstance(like, tuple):
-        return tuple(value.split(","))
+        return tuple(value.split(sep))
     if isinstance(like, bool):
         return value.lower() in ("1", "true", "yes")
     return type(like)(value)
+
+
+def apply_overrides(items, spec: EnvSpec, algo, sep: str = ","):
+    """``key=value`` items onto an env spec (``[env]`` fields) and an algorithm preset (its fields)."""
+    env_fields = {f.name for f in dataclasses.fields(EnvSpec)}
+    algo_fields = {f.name for f in dataclasses.fields(algo)}
+    env_kw, algo_kw = {}, {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key in env_fields:
+            env_kw[key] = _parse(value, getattr(spec, key), sep)
+        elif key in algo_fields:
+            algo_kw[key] = _parse(value, getattr(algo, key), sep)
+        else:
+            raise SystemExit(f"unknown field {key!r}")
+    return spec.with_overrides(**env_kw), dataclasses.replace(algo, **algo_kw)
 
 
 def main() -> None:
@@ -51,19 +67,7 @@ def main() -> None:
     m = load_matrix()
     spec = m.env_spec(args.exp)
     algo = m.algorithm("sac")
-    env_fields = {f.name for f in dataclasses.fields(EnvSpec)}
-    algo_fields = {f.name for f in dataclasses.fields(algo)}
-    env_kw, algo_kw = {}, {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        if key in env_fields:
-            env_kw[key] = _parse(value, getattr(spec, key))
-        elif key in algo_fields:
-            algo_kw[key] = _parse(value, getattr(algo, key))
-        else:
-            raise SystemExit(f"unknown field {key!r}")
-    spec = spec.with_overrides(**env_kw)
-    algo = dataclasses.replace(algo, **algo_kw)
+    spec, algo = apply_overrides(args.set, spec, algo)
     eval_spec = spec.with_overrides(eval_horizon_s=args.horizon)
 
     env = make_env(spec)

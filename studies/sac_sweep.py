@@ -16,21 +16,16 @@ A variant is ``LABEL:key=value,...`` with ``[env]`` fields (observation=a+b for 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
 
+from sac_pace import apply_overrides  # studies/ is on sys.path when this file runs
+
 from capctl.agents.experts import TrainHooks, build_model, make_env, policy_function
 from capctl.agents.lockstep import LockstepSAC, capture_rng
-from capctl.config import EnvSpec, load_matrix
+from capctl.config import load_matrix
 from capctl.evaluation.batch import evaluate_policy
-
-
-def _value(text: str, like):
-    if isinstance(like, tuple):
-        return tuple(text.split("+"))
-    return type(like)(text)
 
 
 def main() -> None:
@@ -46,26 +41,15 @@ def main() -> None:
 
     m = load_matrix()
     base_spec, base_algo = m.env_spec(args.exp), m.algorithm("sac")
-    env_fields = {f.name for f in dataclasses.fields(EnvSpec)}
-    algo_fields = {f.name for f in dataclasses.fields(base_algo)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     models, rngs, hooks, labels = [], [], [], []
     t0 = time.perf_counter()
     for v in args.variant:
         label, _, body = v.partition(":")
-        env_kw, algo_kw, seed = {}, {}, 0
-        for item in filter(None, body.split(",")):
-            key, _, value = item.partition("=")
-            if key == "seed":
-                seed = int(value)
-            elif key in env_fields:
-                env_kw[key] = _value(value, getattr(base_spec, key))
-            elif key in algo_fields:
-                algo_kw[key] = _value(value, getattr(base_algo, key))
-            else:
-                raise SystemExit(f"unknown field {key!r} in variant {v!r}")
-        spec = base_spec.with_overrides(**env_kw)
-        algo = dataclasses.replace(base_algo, **algo_kw)
+        items = [x for x in body.split(",") if x]
+        seed = int(next((x.partition("=")[2] for x in items if x.startswith("seed=")), 0))
+        spec, algo = apply_overrides([x for x in items if not x.startswith("seed=")], base_spec, base_algo,
+                                     sep="+")
         eval_spec = spec.with_overrides(eval_horizon_s=args.horizon)
         models.append(build_model(algo, make_env(spec), seed, trainer="lean"))
         rngs.append(capture_rng())

@@ -234,6 +234,21 @@ def _figure_out(out: Path | None) -> Path:
     return out if out is not None else Path(state.results) / "figures"
 
 
+def _draw(build) -> None:
+    """Make a figure with ``build()`` and say where it went; nothing to draw: the missing runs, exit 1."""
+    from capctl.report import tables
+
+    try:
+        fig = build()
+    except tables.NothingToReport as exc:
+        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
+        print_missing(exc.missing)
+        raise typer.Exit(code=1) from None
+    except CapctlError as exc:
+        fail(exc)
+    _print_figure(fig)
+
+
 def _print_figure(fig) -> None:
     console.print(f"figure: {fig.paths[0]}  ({', '.join(p.suffix[1:] for p in fig.paths[1:])} beside it)",
                   highlight=False, soft_wrap=True)
@@ -255,9 +270,9 @@ def plot_trace_cmd(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
 ) -> None:
     """alpha(t) from the six initial states: one evaluation, or one panel per experiment of a group."""
-    from capctl.report import plots, tables
+    from capctl.report import plots
 
-    try:
+    def build():
         if (run is None) == (exp_group is None):
             raise UserError("give either --run ID or --exp-group NAME")
         if exp_group is not None and exp_group not in plots.GROUPS:
@@ -269,16 +284,11 @@ def plot_trace_cmd(
             m.profile(profile)
         st = store()
         if run is not None:
-            fig = plots.trace_figure(st, m, run, _figure_out(out))
+            return plots.trace_figure(st, m, run, _figure_out(out))
         else:
-            fig = plots.group_figure(st, m, exp_group, role, profile, _figure_out(out))
-    except tables.NothingToReport as exc:
-        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
-        print_missing(exc.missing)
-        raise typer.Exit(code=1) from None
-    except CapctlError as exc:
-        fail(exc)
-    _print_figure(fig)
+            return plots.group_figure(st, m, exp_group, role, profile, _figure_out(out))
+
+    _draw(build)
 
 
 @plot_app.command("curves")
@@ -291,9 +301,9 @@ def plot_curves_cmd(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
 ) -> None:
     """Mean episode reward over timesteps: learner (true reward) vs expert, or an ablation."""
-    from capctl.report import plots, tables
+    from capctl.report import plots
 
-    try:
+    def build():
         keys = _exps(exp)
         if ablation is not None and ablation not in plots.CURVE_ABLATIONS and ablation != "reward":
             raise UserError(f"unknown ablation {ablation!r}; known: algo, learner, expert-buffer")
@@ -303,14 +313,9 @@ def plot_curves_cmd(
         if profile is not None:
             m.profile(profile)
         st = store()
-        fig = plots.curves_figure(st, m, keys, profile, ablation, window, _figure_out(out))
-    except tables.NothingToReport as exc:
-        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
-        print_missing(exc.missing)
-        raise typer.Exit(code=1) from None
-    except CapctlError as exc:
-        fail(exc)
-    _print_figure(fig)
+        return plots.curves_figure(st, m, keys, profile, ablation, window, _figure_out(out))
+
+    _draw(build)
 
 
 @plot_app.command("runs")
@@ -324,20 +329,14 @@ def plot_runs_cmd(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
 ) -> None:
     """Metrics of several runs over timesteps, colored by trainer (e.g. SB3 vs lean vs lockstep seeds)."""
-    from capctl.report import plots, tables
+    from capctl.report import plots
 
-    try:
+    def build():
         try:
             ids = [int(x) for x in run.split(",") if x.strip()]
         except ValueError:
             raise UserError(f"--run must be comma-separated integers, got {run!r}") from None
-        st = store()
-        fig = plots.runs_figure(st, ids, tuple(metric) if metric else plots.RUN_METRICS, window,
-                                _figure_out(out), name)
-    except tables.NothingToReport as exc:
-        console.print(str(exc), style="bold", highlight=False, markup=False, soft_wrap=True)
-        print_missing(exc.missing)
-        raise typer.Exit(code=1) from None
-    except CapctlError as exc:
-        fail(exc)
-    _print_figure(fig)
+        return plots.runs_figure(store(), ids, tuple(metric) if metric else plots.RUN_METRICS, window,
+                                 _figure_out(out), name)
+
+    _draw(build)
