@@ -188,13 +188,24 @@ def claim(store: Store, worker: str, stale_after_s: float = JOB_STALE_AFTER_S,
     with store.session() as s:
         candidates = list(s.scalars(q.limit(20)))
     for jid in candidates:
-        now = utcnow()
-        with store.session() as s:
-            got = s.execute(update(Job).where(Job.id == jid, Job.status == "queued").values(
-                status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
-            if got.rowcount == 1:
-                return s.get(Job, jid)
+        job = _take(store, jid, worker)
+        if job is not None:
+            return job
     return None
+
+
+def _take(store: Store, job_id: int, worker: str, want: Callable[[Job], bool] | None = None) -> Job | None:
+    """Atomically mark a queued job running for ``worker`` (None if another worker got it first, or
+    ``want`` refuses it)."""
+    with store.session() as s:
+        if want is not None:
+            job = s.get(Job, job_id)
+            if job is None or job.status != "queued" or not want(job):
+                return None
+        now = utcnow()
+        got = s.execute(update(Job).where(Job.id == job_id, Job.status == "queued").values(
+            status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
+        return s.get(Job, job_id) if got.rowcount == 1 else None
 
 
 def job_heartbeat(store: Store, job_id: int) -> None:
@@ -275,8 +286,7 @@ def _lockstep_key(job: Job) -> tuple | None:
     return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
 
 
-def claim_lockstep(store: Store, worker: str, first: Job, limit: int,
-                   stale_after_s: float = JOB_STALE_AFTER_S) -> list[Job]:
+def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Job]:
     """``first`` plus up to ``limit - 1`` more ready expert jobs that can train in lockstep with it."""
     key = _lockstep_key(first)
     group = [first]
@@ -287,16 +297,30 @@ def claim_lockstep(store: Store, worker: str, first: Job, limit: int,
     for jid in candidates:
         if len(group) >= limit:
             break
-        with store.session() as s:
-            job = s.get(Job, jid)
-            if job is None or job.status != "queued" or _lockstep_key(job) != key:
-                continue
-            now = utcnow()
-            got = s.execute(update(Job).where(Job.id == jid, Job.status == "queued").values(
-                status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
-            if got.rowcount == 1:
-                group.append(s.get(Job, jid))
+        job = _take(store, jid, worker, want=lambda j: _lockstep_key(j) == key)
+        if job is not None:
+            group.append(job)
     return group
+
+
+def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
+              work: Callable[[], Sequence[int | None]]) -> list[tuple[str, str]]:
+    """Run ``work`` (the run id of each job) with the jobs' heartbeats and record each job's outcome:
+    (new status, run or error text); an exception fails every job of the call."""
+    beats = [_Beat(store, j.id, heartbeat_s) for j in jobs]
+    for b in beats:
+        b.start()
+    try:
+        run_ids = work()
+    except Exception as exc:
+        err = "".join(traceback.format_exception_only(exc)).strip()
+        return [(fail(store, j.id, err), str(exc)) for j in jobs]
+    finally:
+        for b in beats:
+            b.stop.set()
+    for j, run_id in zip(jobs, run_ids):
+        finish(store, j.id, run_id)
+    return [("done", f"run {run_id}") for run_id in run_ids]
 
 
 def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbeat_s: float = 10.0
@@ -306,23 +330,15 @@ def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbe
 
     if len(group) == 1:
         return [execute(store, matrix, group[0], heartbeat_s)]
-    beats = [_Beat(store, j.id, heartbeat_s) for j in group]
-    for b in beats:
-        b.start()
     sp = group[0].spec
-    try:
+
+    def work() -> list[int]:
         outs = pipeline.train_experts_lockstep(
             store, matrix, pairs=[(j.spec["exp"], j.spec["seed"]) for j in group], algo=sp["algo"],
             reward=sp["reward"], profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto")
-    except Exception as exc:
-        err = "".join(traceback.format_exception_only(exc)).strip()
-        return [(fail(store, j.id, err), str(exc)) for j in group]
-    finally:
-        for b in beats:
-            b.stop.set()
-    for j, o in zip(group, outs):
-        finish(store, j.id, o.run_id)
-    return [("done", f"run {o.run_id}") for o in outs]
+        return [o.run_id for o in outs]
+
+    return _recorded(store, group, heartbeat_s, work)
 
 
 def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after_s: float = JOB_STALE_AFTER_S,
@@ -348,12 +364,11 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
                 return n
             time.sleep(poll_s)  # dependencies still running in other workers
             continue
-        group = claim_lockstep(store, worker, job, lockstep, stale_after_s) if lockstep > 1 else [job]
+        group = claim_lockstep(store, worker, job, lockstep) if lockstep > 1 else [job]
         for j in group:
             if on_event:
                 on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
-        results = execute_lockstep(store, matrix, group, heartbeat_s) if len(group) > 1 else \
-            [execute(store, matrix, job, heartbeat_s)]
+        results = execute_lockstep(store, matrix, group, heartbeat_s)
         for j, (status, detail) in zip(group, results):
             n += status == "done"
             if on_event:
@@ -362,16 +377,7 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
 
 def execute(store: Store, matrix: Matrix, job: Job, heartbeat_s: float = 10.0) -> tuple[str, str]:
     """Run a claimed job with heartbeats and record the outcome: (new status, run or error text)."""
-    beat = _Beat(store, job.id, heartbeat_s)
-    beat.start()
-    try:
-        run_id = run_job(store, matrix, job)
-    except Exception as exc:
-        return fail(store, job.id, "".join(traceback.format_exception_only(exc)).strip()), str(exc)
-    finally:
-        beat.stop.set()
-    finish(store, job.id, run_id)
-    return "done", f"run {run_id}"
+    return _recorded(store, [job], heartbeat_s, lambda: [run_job(store, matrix, job)])[0]
 
 
 def drained(store: Store) -> bool:
