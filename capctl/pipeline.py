@@ -290,6 +290,7 @@ def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[st
     cfgs = [expert_config(matrix, e, algo, reward, s, profile, timesteps, "lockstep") for e, s in pairs]
     outcomes: dict[int, TrainOutcome] = {}
     runs: list[_ExpertRun] = []
+    slots: list[int] = []  # which of ``pairs`` each of ``runs`` is
     rngs: list = []
     for k, cfg in enumerate(cfgs):
         fresh: list = []
@@ -299,12 +300,9 @@ def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[st
             outcomes[k] = r
             continue
         runs.append(r)
-        rngs.append(fresh[0] if fresh else None)
+        slots.append(k)
+        rngs.append(fresh[0] if fresh else None)  # None (resumed): LockstepSAC derives them
     if runs:
-        from capctl.agents.lockstep import RunRNG
-
-        rngs = [g if g is not None else RunRNG.from_seed(int(r.cfg["seed"]) * 1_000_003 + r.start)
-                for g, r in zip(rngs, runs)]
         grand = sum(r.total for r in runs)
         lock = LockstepSAC([r.model for r in runs], [r.total for r in runs], rngs, [r.hooks for r in runs])
         t0 = time.perf_counter()
@@ -317,14 +315,10 @@ def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[st
         dt = time.perf_counter() - t0
         if progress:
             progress(grand, grand)
-        done_steps = sum(r.total - r.start for r in runs)
-        it = iter(runs)
-        for k in range(len(cfgs)):
-            if k not in outcomes:
-                r = next(it)
-                r.env.close()
-                outcomes[k] = TrainOutcome(r.run_id, "finished", r.total,
-                                           done_steps / len(runs) / dt if dt > 0 else None)
+        rate = sum(r.total - r.start for r in runs) / len(runs) / dt if dt > 0 else None
+        for k, r in zip(slots, runs):
+            r.env.close()
+            outcomes[k] = TrainOutcome(r.run_id, "finished", r.total, rate)
     return [outcomes[k] for k in range(len(cfgs))]
 
 
@@ -491,10 +485,11 @@ def _load_policy(store: Store, run, model_dir: Path | None = None) -> Callable[[
 
 
 def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
-                     progress: Progress | None = None) -> list[tuple[int, dict[str, float]]]:
+                     progress: Progress | None = None) -> dict[int, dict[str, float]]:
     """Evaluate every verified checkpoint of an expert run (deterministic, the six states, ``horizon_s``)
     and record the mean metrics in the run's curve as ``eval_<H>s/<metric>`` at the checkpoint's
-    step: the paper's metrics as a learning curve. Checkpoints already recorded are not redone."""
+    step: the paper's metrics as a learning curve. Checkpoints already recorded are not redone.
+    Returns every recorded point, ``{step: {metric: value}}``."""
     from capctl.agents import experts
     from capctl.evaluation.batch import evaluate_policy
 
@@ -506,23 +501,25 @@ def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: fl
     spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
         eval_horizon_s=float(horizon_s))
     prefix = f"eval_{horizon_s:g}s/"
-    done = {step for step, name, _ in repo.metrics_of(store, run_id) if name.startswith(prefix)}
+    curve: dict[int, dict[str, float]] = {}
+    for step, name, v in repo.metrics_of(store, run_id):
+        if name.startswith(prefix):
+            curve.setdefault(int(step), {})[name[len(prefix):]] = v
     ckpts = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step)
     final = repo.latest_artifact(store, run_id, "model")
     if final is not None:  # the final model, not the checkpoint one update before it at the same step
         ckpts = [c for c in ckpts if c.step != final.step] + [final]
     algo = _algo_from(run.config["algo"])
-    out = []
     for k, art in enumerate(ckpts):
-        if art.step in done:
+        if art.step in curve:
             continue
         model = experts.load_model(algo, repo.verified_artifact_path(store, art))
-        mean = evaluate_policy(spec, experts.policy_function(model)).mean
-        repo.add_metrics(store, run_id, [(int(art.step), prefix + name, float(v)) for name, v in mean.items()])
-        out.append((int(art.step), mean))
+        mean = {name: float(v) for name, v in evaluate_policy(spec, experts.policy_function(model)).mean.items()}
+        repo.add_metrics(store, run_id, [(int(art.step), prefix + name, v) for name, v in mean.items()])
+        curve[int(art.step)] = mean
         if progress:
             progress(k + 1, len(ckpts))
-    return out
+    return curve
 
 
 def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None, episodes: int | None = None,

@@ -26,6 +26,7 @@ trainers resume.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -56,6 +57,12 @@ class RunRNG:
         g = th.Generator()
         g.manual_seed(seed)
         return cls(g, np.random.RandomState(seed))
+
+    @classmethod
+    def for_resumed(cls, model: SAC) -> RunRNG:
+        """Streams for a model that did not just come from its constructor (a resumed checkpoint):
+        derived from its seed and step count, so a resume is reproducible."""
+        return cls.from_seed(int(model.seed or 0) * 1_000_003 + int(model.num_timesteps))
 
 
 def capture_rng() -> RunRNG:
@@ -138,6 +145,13 @@ class _Stack:
                   .requires_grad_(requires_grad) for k in range(n_layers)]
         self.b = [th.stack([m[k].bias.detach() for m in modules_per_run]).contiguous().requires_grad_(requires_grad)
                   for k in range(n_layers)]
+
+    def select(self, runs: th.Tensor) -> _Stack:
+        """The stack of some of the runs (copies; for a forward pass without gradients)."""
+        sub = _Stack.__new__(_Stack)
+        sub.w = [w[runs] for w in self.w]
+        sub.b = [b[runs] for b in self.b]
+        return sub
 
     def tensors(self) -> list[th.Tensor]:
         """Weight, bias of each layer in turn (the order of SB3's ``parameters()``)."""
@@ -225,7 +239,7 @@ class LockstepSAC:
 
     ``models`` are built as for single runs (same seeds, same hyperparameters); ``rngs[i]`` is run
     i's private streams (:func:`capture_rng` right after building it gives a fresh run the draws it
-    would take alone); ``totals[i]`` its budget in env steps; ``hooks[i]`` its
+    would take alone; None: :meth:`RunRNG.for_resumed`); ``totals[i]`` its budget in env steps; ``hooks[i]`` its
     :class:`~capctl.agents.experts.TrainHooks`, called as a single run's are (its model synced before
     each checkpoint).
     """
@@ -235,12 +249,13 @@ class LockstepSAC:
         compatible(models)
         if len(models) != len(totals):
             raise ValueError("one budget per model")
-        rngs = list(rngs) if rngs is not None else [RunRNG.from_seed(int(m.seed or 0) + m.num_timesteps)
-                                                    for m in models]
+        rngs = list(rngs) if rngs is not None else [None] * len(models)
+        rngs = [g if g is not None else RunRNG.for_resumed(m) for g, m in zip(rngs, models)]
         hooks = list(hooks) if hooks is not None else [None] * len(models)
         self.runs = [_RunView(m, r, int(t), HookDispatcher(h) if h is not None else None)
                      for m, r, t, h in zip(models, rngs, totals, hooks)]
         self._stack()
+        self._batch_buffers()
 
     # -- stacking ------------------------------------------------------------------------------
     @property
@@ -293,7 +308,7 @@ class LockstepSAC:
             with th.no_grad():
                 for p, t in zip(self._actor_params(m), self.actor.tensors()):
                     p.copy_(_model_layout(t[i]))
-                for p, t in zip(self._critic_params(m), [t for c in self.critic for t in c.tensors()]):
+                for p, t in zip(self._critic_params(m), self._critic_tensors):
                     p.copy_(_model_layout(t[i]))
                 target_params = [p for q in m.critic_target.q_networks for p in self._linear_params(_mlp_layers(q))]
                 for p, t in zip(target_params, self._targets):
@@ -315,12 +330,13 @@ class LockstepSAC:
                                     "exp_avg_sq": _model_layout(sq[i]).reshape(p.shape)}
 
     # -- the two halves of a step --------------------------------------------------------------
-    def _actor(self, obs: th.Tensor, noise: th.Tensor, detach: bool = False) -> tuple[th.Tensor, th.Tensor]:
-        """LeanSAC's ``_actor_log_prob`` for all runs: (N, B, obs) -> actions (N, B, A), log-prob (N, B)."""
-        latent = self.actor.forward(obs, 0, self.n_latent, relu_last=True, detach=detach)
-        mean = self.actor.forward(latent, self.n_latent, self.n_latent + 1, relu_last=False, detach=detach)
-        log_std = th.clamp(self.actor.forward(latent, self.n_latent + 1, None, relu_last=False, detach=detach),
-                           LOG_STD_MIN, LOG_STD_MAX)
+    def _actor(self, obs: th.Tensor, noise: th.Tensor, actor: _Stack | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """LeanSAC's ``_actor_log_prob`` for all runs (or those of ``actor``, a :meth:`_Stack.select`):
+        (N, B, obs) -> actions (N, B, A), log-prob (N, B)."""
+        actor = self.actor if actor is None else actor
+        latent = actor.forward(obs, 0, self.n_latent, relu_last=True)
+        mean = actor.forward(latent, self.n_latent, self.n_latent + 1, relu_last=False)
+        log_std = th.clamp(actor.forward(latent, self.n_latent + 1, None, relu_last=False), LOG_STD_MIN, LOG_STD_MAX)
         scale = log_std.exp()
         gauss = mean + noise * scale
         actions = th.tanh(gauss)
@@ -329,7 +345,7 @@ class LockstepSAC:
         return actions, log_prob
 
     @staticmethod
-    def _q_min(stacks: Sequence[_Stack], obs: th.Tensor, actions: th.Tensor, detach: bool = False) -> list[th.Tensor]:
+    def _qs(stacks: Sequence[_Stack], obs: th.Tensor, actions: th.Tensor, detach: bool = False) -> list[th.Tensor]:
         x = th.cat([obs, actions], dim=-1)
         return [s.forward(x, relu_last=False, detach=detach) for s in stacks]
 
@@ -350,7 +366,8 @@ class LockstepSAC:
             a_dim = self.runs[policy_runs[0]].model.action_space.shape[0]
             noise = th.stack([th.empty((1, a_dim)).normal_(generator=self.runs[i].rng.torch) for i in policy_runs])
             with th.no_grad():
-                actions, _ = self._actor_sel(sel, obs, noise)
+                actor = None if len(policy_runs) == len(self.runs) else self.actor.select(sel)
+                actions, _ = self._actor(obs, noise, actor)
             actions = actions.numpy()
             for k, i in enumerate(policy_runs):
                 pol = self.runs[i].model.policy
@@ -358,16 +375,6 @@ class LockstepSAC:
                 buffer_action = pol.scale_action(unscaled)
                 out[i] = (pol.unscale_action(buffer_action), buffer_action)
         return [out[i] for i in active]
-
-    def _actor_sel(self, sel: th.Tensor, obs: th.Tensor, noise: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        if len(sel) == len(self.runs):
-            return self._actor(obs, noise)
-        sub = LockstepSAC.__new__(LockstepSAC)
-        sub.actor = _Stack.__new__(_Stack)
-        sub.actor.w = [w[sel] for w in self.actor.w]
-        sub.actor.b = [b[sel] for b in self.actor.b]
-        sub.n_latent = self.n_latent
-        return LockstepSAC._actor(sub, obs, noise)
 
     def _sample(self, i: int) -> None:
         """Run i's replay batch into row i of the stacked batch: SB3's ``ReplayBuffer.sample`` (the same
@@ -400,8 +407,6 @@ class LockstepSAC:
     def _train(self, runs: list[int]) -> None:
         """One gradient step for each run in ``runs`` (the others' parameters do not move)."""
         n = len(self.runs)
-        if getattr(self, "_np_obs", None) is None or self._np_obs.shape[0] != n:
-            self._batch_buffers()
         for i in runs:
             self._sample(i)
             g = self.runs[i].rng.torch
@@ -433,16 +438,16 @@ class LockstepSAC:
 
         with th.no_grad():
             next_actions, next_log_prob = self._actor(next_obs, noise2)
-            next_q = th.min(th.cat(self._q_min(self.target, next_obs, next_actions), dim=-1), dim=-1, keepdim=True)[0]
+            next_q = th.min(th.cat(self._qs(self.target, next_obs, next_actions), dim=-1), dim=-1, keepdim=True)[0]
             next_q = next_q - ent_coef * next_log_prob.unsqueeze(-1)
             target_q = rewards + (1 - dones) * gamma * next_q
-        current_q = self._q_min(self.critic, obs, acts)
+        current_q = self._qs(self.critic, obs, acts)
         critic_loss_runs = 0.5 * sum(((q - target_q) ** 2).mean(dim=(1, 2)) for q in current_q)
         self.critic_opt.zero_grad()
         total(critic_loss_runs).backward()
         self.critic_opt.step(lrs, runs)
 
-        q_pi = th.cat(self._q_min(self.critic, obs, actions_pi, detach=True), dim=-1)
+        q_pi = th.cat(self._qs(self.critic, obs, actions_pi, detach=True), dim=-1)
         min_q_pi = th.min(q_pi, dim=-1, keepdim=True)[0]
         actor_loss_runs = (ent_coef * log_prob - min_q_pi).mean(dim=(1, 2))
         self.actor_opt.zero_grad()
@@ -473,8 +478,6 @@ class LockstepSAC:
                 m._setup_learn(remaining, None, reset_num_timesteps=m.num_timesteps == 0, tb_log_name="lockstep",
                                progress_bar=False)
         active = [i for i, r in enumerate(self.runs) if r.model.num_timesteps < r.total]
-        import time
-
         t_progress = 0.0
         while active:
             steps = self._act(active)

@@ -115,12 +115,7 @@ def _checkpoints(run: int | None, horizon: float | None) -> None:
         repo.get_run(st, run)
         bar, update = progress_bar(f"evaluating checkpoints of run {run}")
         with bar:
-            pipeline.checkpoint_curve(st, m, run_id=run, horizon_s=h, progress=update)
-        rows: dict[int, dict[str, float]] = {}
-        prefix = f"eval_{h:g}s/"
-        for step, name, v in repo.metrics_of(st, run):
-            if name.startswith(prefix):
-                rows.setdefault(step, {})[name[len(prefix):]] = v
+            rows = pipeline.checkpoint_curve(st, m, run_id=run, horizon_s=h, progress=update)
     except CapctlError as exc:
         fail(exc)
     t = Table(title=f"run {run}: checkpoints over {h:g} s from the six states (deterministic)")
