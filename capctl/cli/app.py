@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from capctl.errors import CapctlError
+from capctl.errors import CapctlError, UserError
 
 app = typer.Typer(
     name="capctl",
@@ -102,6 +102,14 @@ def with_progress(label: str, work):
     except KeyboardInterrupt:
         err_console.print("interrupted: the run is marked interrupted; continue it with --resume")
         raise typer.Exit(code=130) from None
+
+
+def int_list(text: str, option: str) -> list[int]:
+    """An option's comma-separated integers (``0,1,2``); one clear error otherwise."""
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise UserError(f"{option} must be comma-separated integers, got {text!r}") from None
 
 
 def fail(exc: CapctlError) -> None:

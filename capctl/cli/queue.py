@@ -12,19 +12,12 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from capctl.cli.app import app, console, err_console, fail, matrix, state, store
+from capctl.cli.app import app, console, err_console, fail, int_list, matrix, state, store
 from capctl.errors import CapctlError, UserError
 
 
 def _list(text: str | None, default: tuple[str, ...] = ()) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()] if text else list(default)
-
-
-def _seeds(text: str) -> list[int]:
-    try:
-        return [int(s) for s in _list(text)]
-    except ValueError:
-        raise UserError(f"--seeds takes integers like 0,1,2; got {text!r}") from None
 
 
 def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: str, profile: str,
@@ -33,7 +26,8 @@ def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: st
 
     keys = queue.parse_experiments(m, exp)
     return queue.expand(st, m, experiments=keys, stages=_list(stages, queue.STAGES),
-                        ablations=_list(ablations), seeds=_seeds(seeds), profile=profile, max_attempts=max_attempts)
+                        ablations=_list(ablations), seeds=int_list(seeds, "--seeds"), profile=profile,
+                        max_attempts=max_attempts)
 
 
 @app.command("queue")

@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, err_console, fail, matrix, state, store
+from capctl.cli.app import app, console, err_console, fail, int_list, matrix, state, store
 from capctl.errors import CapctlError, UserError
 
 plot_app = typer.Typer(help="Figures: alpha(t) traces and learning curves.", no_args_is_help=True)
@@ -332,11 +332,7 @@ def plot_runs_cmd(
     from capctl.report import plots
 
     def build():
-        try:
-            ids = [int(x) for x in run.split(",") if x.strip()]
-        except ValueError:
-            raise UserError(f"--run must be comma-separated integers, got {run!r}") from None
-        return plots.runs_figure(store(), ids, tuple(metric) if metric else plots.RUN_METRICS, window,
-                                 _figure_out(out), name)
+        return plots.runs_figure(store(), int_list(run, "--run"), tuple(metric) if metric else plots.RUN_METRICS,
+                                 window, _figure_out(out), name)
 
     _draw(build)

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, matrix, store, with_progress
+from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
 from capctl.errors import CapctlError, UserError
 
 train_app = typer.Typer(help="Train experts.", no_args_is_help=True)
@@ -49,12 +49,17 @@ def expert_cmd(
             resume=resume, force=force, progress=update, trainer=trainer))
     except CapctlError as exc:
         fail(exc)
+    _say(out)
+
+
+def _say(out, who: str = "", per: str = "") -> None:
+    """One line on a training outcome (``who``: which of several, ``per``: what its rate is per)."""
     if out.status == "already-finished":
-        console.print(f"run {out.run_id} already trained this exact config ({out.timesteps:,} steps); "
+        console.print(f"{who}run {out.run_id} already trained this exact config ({out.timesteps:,} steps); "
                       "nothing to do (--force to train again)")
     else:
-        rate = f" at {out.steps_per_s:,.0f} steps/s" if out.steps_per_s else ""
-        console.print(f"run {out.run_id} finished: {out.timesteps:,} steps{rate}. "
+        rate = f" at {out.steps_per_s:,.0f} steps/s{per}" if out.steps_per_s else ""
+        console.print(f"{who}run {out.run_id} finished: {out.timesteps:,} steps{rate}. "
                       f"Evaluate it with: capctl evaluate --run {out.run_id}")
 
 
@@ -69,29 +74,20 @@ def _split(text: str, what: str) -> list[str]:
 
 def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep) -> None:
     from capctl import pipeline
-    from capctl.errors import UserError
 
     if not lockstep:
         raise UserError("several experiments or --seeds train together only with --lockstep")
     if trainer != "sb3":
         raise UserError("--lockstep is its own trainer: leave --trainer out")
     exps = _split(exp, "--exp")
-    try:
-        seed_list = [int(s) for s in _split(seeds, "--seeds")] if seeds is not None else [seed]
-    except ValueError:
-        raise UserError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
+    seed_list = int_list(",".join(_split(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
     for e in exps:  # validate every config before writing anything
         pipeline.expert_config(m, e, algo, reward, seed_list[0], profile, timesteps, "lockstep")
     st = store()
-    n = len(exps) * len(seed_list)
-    outs = with_progress(f"training {n} experts in lockstep / {algo}", lambda update: pipeline.train_experts_lockstep(
-        st, m, pairs=[(e, s) for e in exps for s in seed_list], algo=algo, reward=reward, profile=profile,
-        timesteps=timesteps, resume=resume, force=force, progress=update))
-    for e, s, out in zip([e for e in exps for _ in seed_list], seed_list * len(exps), outs):
-        if out.status == "already-finished":
-            console.print(f"exp {e} seed {s}: run {out.run_id} already trained this exact config "
-                          f"({out.timesteps:,} steps); nothing to do (--force to train again)")
-        else:
-            rate = f" at {out.steps_per_s:,.0f} steps/s per run" if out.steps_per_s else ""
-            console.print(f"exp {e} seed {s}: run {out.run_id} finished: {out.timesteps:,} steps{rate}. "
-                          f"Evaluate it with: capctl evaluate --run {out.run_id}")
+    pairs = [(e, s) for e in exps for s in seed_list]
+    outs = with_progress(f"training {len(pairs)} experts in lockstep / {algo}", lambda update:
+                         pipeline.train_experts_lockstep(st, m, pairs=pairs, algo=algo, reward=reward,
+                                                         profile=profile, timesteps=timesteps, resume=resume,
+                                                         force=force, progress=update))
+    for (e, s), out in zip(pairs, outs):
+        _say(out, f"exp {e} seed {s}: ", " per run")
