@@ -83,17 +83,13 @@ def test_pd_controller_law(spec1, pd_for, inertia):
 def _evaluate_pd(spec, pd, horizon_s):
     """Run the batched evaluation; in a clean experiment the observation's rate is the true rate,
     so the wrapper also records the largest true rate the policy ever saw."""
-    from capctl.sim.observation import OBS_COMPONENTS
+    from capctl.sim.observation import obs_slices
 
     seen = {"max_rate": 0.0}
-    at = 0
-    for name in spec.observation:
-        if name == "rate_measured":
-            break
-        at += OBS_COMPONENTS[name][0]
+    rate = obs_slices(spec.observation)["rate_measured"]
 
     def policy(obs):
-        seen["max_rate"] = max(seen["max_rate"], float(np.linalg.norm(obs[:, at:at + 3], axis=1).max()))
+        seen["max_rate"] = max(seen["max_rate"], float(np.linalg.norm(obs[:, rate], axis=1).max()))
         return pd(obs)
 
     res = evaluate_policy(spec, policy, horizon_s=horizon_s)

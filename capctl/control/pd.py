@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capctl.sim.observation import OBS_COMPONENTS
+from capctl.sim.observation import obs_slices
 from capctl.sim.quaternion import cross
 
 __all__ = ["RateCommandController"]
@@ -53,10 +53,7 @@ class RateCommandController:
         missing = {"rate_measured", "target_body"} - set(self.observation)
         if missing:
             raise ValueError(f"the PD controller needs {', '.join(sorted(missing))} in the observation")
-        offsets, at = {}, 0
-        for name in self.observation:
-            offsets[name] = slice(at, at + OBS_COMPONENTS[name][0])
-            at += OBS_COMPONENTS[name][0]
+        offsets = obs_slices(tuple(self.observation))
         self._w_slice, self._t_slice = offsets["rate_measured"], offsets["target_body"]
 
     def act(self, obs: np.ndarray) -> np.ndarray:

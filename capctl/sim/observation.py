@@ -8,7 +8,7 @@ target_body``. ``docs/learning.md`` measures what the choice does to SAC's learn
 
 from __future__ import annotations
 
-__all__ = ["OBS_COMPONENTS", "obs_dim"]
+__all__ = ["OBS_COMPONENTS", "obs_dim", "obs_slices"]
 
 #: name -> (size, meaning)
 OBS_COMPONENTS: dict[str, tuple[int, str]] = {
@@ -21,3 +21,12 @@ OBS_COMPONENTS: dict[str, tuple[int, str]] = {
 def obs_dim(components: tuple[str, ...]) -> int:
     """Length of the observation vector made of ``components``."""
     return sum(OBS_COMPONENTS[c][0] for c in components)
+
+
+def obs_slices(components: tuple[str, ...]) -> dict[str, slice]:
+    """Where each component sits in the observation vector made of ``components``."""
+    out, at = {}, 0
+    for name in components:
+        out[name] = slice(at, at + OBS_COMPONENTS[name][0])
+        at += OBS_COMPONENTS[name][0]
+    return out

@@ -44,6 +44,12 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.concatenate(([math.cos(angle / 2)], math.sin(angle / 2) * axis))
 
 
+def _perpendicular(v: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to unit vector ``v``."""
+    p = np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0])
+    return p / np.linalg.norm(p)
+
+
 def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The smallest rotation taking unit vector ``a`` onto unit vector ``b``."""
     c = float(a @ b)
@@ -51,8 +57,7 @@ def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if np.linalg.norm(axis) < 1e-12:
         if c > 0:
             return np.array([1.0, 0.0, 0.0, 0.0])
-        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        return _axis_angle(perp, math.pi)
+        return _axis_angle(_perpendicular(a), math.pi)
     return _axis_angle(axis, math.atan2(np.linalg.norm(axis), c))
 
 
@@ -70,8 +75,7 @@ def sample_near_target(rng: np.random.Generator, antenna: np.ndarray, target: np
     q_align = _shortest_arc(antenna, target)  # R a = t
     q_roll = _axis_angle(target, roll)  # about the inertial target: keeps R a = t
     # the tilt axis: a unit vector perpendicular to the target, at azimuth phi about it
-    p = np.cross(target, [1.0, 0.0, 0.0] if abs(target[0]) < 0.9 else [0.0, 1.0, 0.0])
-    p /= np.linalg.norm(p)
+    p = _perpendicular(target)
     q_tilt = _axis_angle(math.cos(phi) * p + math.sin(phi) * np.cross(target, p), alpha)
     return quat_mul(q_tilt, quat_mul(q_roll, q_align))
 
@@ -140,7 +144,6 @@ class AttitudeTask:
         self.antenna = np.asarray(spec.antenna_axis, float) / np.linalg.norm(spec.antenna_axis)
         self.target = np.asarray(spec.target_direction, float) / np.linalg.norm(spec.target_direction)
         self.max_rate = math.radians(spec.max_rate_deg_s)
-        self.obs_dim = obs_dim(spec.observation)
         self._rate_obs_scale = math.radians(spec.rate_obs_scale_deg_s)
         self.dt = model.opt.timestep * spec.frame_skip
         self._target_in_body = FixedVectorRotation(self.target, inverse=True)
