@@ -24,7 +24,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-__all__ = ["REPO_ROOT", "limit_torch_threads", "time_once", "median_time", "interleaved",
+__all__ = ["REPO_ROOT", "exp1_sac", "limit_torch_threads", "time_once", "median_time", "interleaved",
            "result_line", "machine_line", "abba", "report_pair"]
 
 
@@ -37,6 +37,18 @@ def limit_torch_threads() -> None:
             torch.set_num_interop_threads(1)
         except RuntimeError:  # only settable before any inter-op work has started
             pass
+
+
+def exp1_sac():
+    """Experiment 1's env spec and the paper's SAC preset from the repository's matrix, torch on one
+    thread: what the SAC trainer benchmarks train."""
+    import torch
+
+    from capctl.config import load_matrix
+
+    torch.set_num_threads(1)
+    m = load_matrix(REPO_ROOT / "experiments.toml")
+    return m.env_spec("1"), m.algorithm("sac")
 
 
 def time_once(fn: Callable[[], object]) -> float:

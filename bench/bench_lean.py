@@ -14,8 +14,6 @@ import argparse
 import _util
 
 from capctl.agents import experts  # noqa: E402
-from capctl.agents.lean_sac import LeanSAC  # noqa: E402
-from capctl.config import load_matrix  # noqa: E402
 
 TARGET = 1.5
 
@@ -26,19 +24,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=4)
     args = ap.parse_args(argv)
     print(_util.machine_line())
-    m = load_matrix(_util.REPO_ROOT / "experiments.toml")
-    spec = m.env_spec("1")
-    algo = m.algorithm("sac")
-    import torch
-
-    torch.set_num_threads(1)
+    spec, algo = _util.exp1_sac()
 
     def plain() -> None:
         experts.build_model(algo, experts.make_env(spec), seed=0, buffer_size=100_000).learn(args.timesteps)
 
     def lean() -> None:
-        kw = experts._algo_kwargs(algo, buffer_size=100_000, learning_starts=None)
-        LeanSAC("MlpPolicy", experts.make_env(spec), seed=0, device="cpu", verbose=0, **kw).learn(args.timesteps)
+        experts.build_model(algo, experts.make_env(spec), seed=0, buffer_size=100_000,
+                            trainer="lean").learn(args.timesteps)
 
     times = _util.abba({"plain": plain, "lean": lean}, args.repeats)
     _util.report_pair("LeanSAC training", times, args.timesteps, TARGET)

@@ -25,17 +25,8 @@ import _util
 
 from capctl.agents import experts  # noqa: E402
 from capctl.agents.lockstep import LockstepSAC, capture_rng  # noqa: E402
-from capctl.config import load_matrix  # noqa: E402
 
 TARGET_N8 = 2.5
-
-
-def _setup():
-    import torch
-
-    torch.set_num_threads(1)
-    m = load_matrix(_util.REPO_ROOT / "experiments.toml")
-    return m.env_spec("1"), m.algorithm("sac")
 
 
 def plain(spec, algo, steps: int, buffer: int) -> None:
@@ -51,7 +42,7 @@ def lockstep(spec, algo, steps: int, n: int, buffer: int) -> None:
 
 
 def child(mode: str, n: int, steps: int) -> None:
-    spec, algo = _setup()
+    spec, algo = _util.exp1_sac()
     if mode == "single":
         plain(spec, algo, steps, 1_000_000)
     else:
@@ -91,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.memory:
         memory(ns, args.timesteps)
         return 0
-    spec, algo = _setup()
+    spec, algo = _util.exp1_sac()
     rows = []
     for n in ns:
         t_plain, t_lock = [], []
