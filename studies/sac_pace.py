@@ -33,6 +33,18 @@ def _parse(value: str, like, sep: str = ","):
     return type(like)(value)
 
 
+def record(out: Path, res, lengths: list[float], **fields) -> None:
+    """Append one measurement (``fields`` plus the evaluation's mean metrics, the final error per
+    state and the mean length of the last 20 training episodes) to ``out`` and print it."""
+    row = {**fields, "horizon_s": round(float(res.time_s[-1]), 6),
+           **{k: round(float(v), 4) for k, v in res.mean.items()},
+           "final_deg": [round(f, 1) for f in res.alpha_deg[:, -1].tolist()],
+           "mean_episode_length": sum(lengths[-20:]) / max(1, len(lengths[-20:]))}
+    with out.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+    print(json.dumps(row), flush=True)
+
+
 def apply_overrides(items, spec: EnvSpec, algo, sep: str = ","):
     """``key=value`` items onto an env spec (``[env]`` fields) and an algorithm preset (its fields)."""
     env_fields = {f.name for f in dataclasses.fields(EnvSpec)}
@@ -82,16 +94,8 @@ def main() -> None:
     def on_checkpoint(model, step: int, full: bool = False) -> None:
         train_s = time.perf_counter() - t0
         res = evaluate_policy(spec if full else eval_spec, policy_function(model))
-        final = res.alpha_deg[:, -1].tolist()
-        mean = res.mean
-        row = {"label": args.label, "exp": args.exp, "seed": args.seed, "trainer": args.trainer,
-               "set": args.set, "timesteps": args.timesteps, "step": step, "train_s": round(train_s, 1),
-               "horizon_s": spec.eval_horizon_s if full else args.horizon,
-               **{k: round(float(v), 4) for k, v in mean.items()}, "final_deg": [round(f, 1) for f in final],
-               "mean_episode_length": sum(episodes[-20:]) / max(1, len(episodes[-20:]))}
-        with args.out.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        print(json.dumps(row), flush=True)
+        record(args.out, res, episodes, label=args.label, exp=args.exp, seed=args.seed, trainer=args.trainer,
+               set=args.set, timesteps=args.timesteps, step=step, train_s=round(train_s, 1))
 
     train(model, args.timesteps, TrainHooks(on_episode=on_episode, on_checkpoint=on_checkpoint,
                                             checkpoint_every=args.eval_every))

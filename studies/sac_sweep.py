@@ -16,11 +16,10 @@ A variant is ``LABEL:key=value,...`` with ``[env]`` fields (observation=a+b for 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
-from sac_pace import apply_overrides  # studies/ is on sys.path when this file runs
+from sac_pace import apply_overrides, record  # studies/ is on sys.path when this file runs
 
 from capctl.agents.experts import TrainHooks, build_model, make_env, policy_function
 from capctl.agents.lockstep import LockstepSAC, capture_rng
@@ -61,14 +60,9 @@ def main() -> None:
 
         def on_checkpoint(model, step, label=label, seed=seed, eval_spec=eval_spec, body=body, lengths=lengths):
             res = evaluate_policy(eval_spec, policy_function(model))
-            row = {"label": label, "exp": args.exp, "seed": seed, "trainer": "lockstep", "set": body.split(","),
-                   "timesteps": args.timesteps, "step": step, "train_s": round(time.perf_counter() - t0, 1),
-                   "horizon_s": args.horizon, **{k: round(float(x), 4) for k, x in res.mean.items()},
-                   "final_deg": [round(f, 1) for f in res.alpha_deg[:, -1].tolist()],
-                   "mean_episode_length": sum(lengths[-20:]) / max(1, len(lengths[-20:]))}
-            with args.out.open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            print(json.dumps(row), flush=True)
+            record(args.out, res, lengths, label=label, exp=args.exp, seed=seed, trainer="lockstep",
+                   set=body.split(","), timesteps=args.timesteps, step=step,
+                   train_s=round(time.perf_counter() - t0, 1))
 
         hooks.append(TrainHooks(on_episode=on_episode, on_checkpoint=on_checkpoint, checkpoint_every=args.eval_every))
     LockstepSAC(models, [args.timesteps] * len(models), rngs, hooks).learn()
