@@ -523,11 +523,17 @@ def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: fl
 
 
 def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None, episodes: int | None = None,
-            timesteps: int | None = None, seed: int = 0, force: bool = False) -> tuple[int, dict[str, Any], bool]:
-    """Roll out a finished expert (deterministically) into imitation's format; (run id, stats, reused)."""
-    from capctl.agents import imitate
+            timesteps: int | None = None, seed: int = 0, force: bool = False, controller: str | None = None,
+            profile: str = "quick") -> tuple[int, dict[str, Any], bool]:
+    """Roll out a finished expert (deterministically) into imitation's format; (run id, stats, reused).
 
+    ``controller="pd"`` rolls out the classical baseline instead (on the matrix's env of ``profile``):
+    demonstrations from a controller that already points, for studying the imitation step on its own.
+    Learners of such rollouts are never rows of the paper's tables (those imitate a SAC expert).
+    """
     e = matrix.experiment(exp)
+    if controller is not None:
+        return _controller_rollout(store, matrix, e, controller, profile, episodes, timesteps, seed, force)
     if run_id is not None:
         expert = repo.get_run(store, run_id)
         if expert.kind != "expert" or expert.status != "finished":
@@ -558,6 +564,39 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
                           experiment_id=exp_id, config=cfg, versions=package_versions(), git_commit=git_commit(),
                           seed=seed, algo=expert.algo, reward=expert.reward, profile=expert.profile,
                           parent_run_id=expert.id)
+    return rid, _record_rollout(store, rid, e, policy, spec, seed, episodes, timesteps), False
+
+
+def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profile: str, episodes: int | None,
+                        timesteps: int | None, seed: int, force: bool) -> tuple[int, dict[str, Any], bool]:
+    from capctl.evaluation.runner import make_controller
+
+    spec = matrix.env_spec(e.key, profile=profile)
+    ctrl = make_controller(spec, controller)  # unknown names: a UserError listing the known ones
+    if episodes is None and timesteps is None:
+        episodes = matrix.imitation_for(profile).rollout_episodes
+    if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
+        raise UserError("--episodes and --timesteps must be > 0")
+    cfg = {"kind": "rollout", "experiment": e.key, "expert_run": None, "controller": controller,
+           "episodes": episodes, "timesteps": timesteps, "seed": seed, "deterministic": True,
+           "env": env_spec_to_dict(spec)}
+    h = repo.config_hash(cfg)
+    if not force:
+        done = repo.find_run(store, h, "rollout", ["finished"])
+        art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
+        if done is not None and art is not None:
+            return done.id, dict(art.meta or {}), True
+    exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
+    rid = repo.create_run(store, name=f"{e.label}__rollout__{controller}__seed{seed}", kind="rollout",
+                          experiment_id=exp_id, config=cfg, versions=package_versions(), git_commit=git_commit(),
+                          seed=seed, algo=controller, reward=spec.reward_name, profile=profile)
+    return rid, _record_rollout(store, rid, e, ctrl.act, spec, seed, episodes, timesteps), False
+
+
+def _record_rollout(store: Store, rid: int, e, policy, spec, seed: int, episodes: int | None,
+                    timesteps: int | None) -> dict[str, Any]:
+    from capctl.agents import imitate
+
     rec = RunRecorder(store, rid)
     with rec.recording(lambda: 0):
         trajs, stats = imitate.generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
@@ -568,7 +607,7 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
         rec.metrics(0, {f"rollout/{k}": float(v) for k, v in meta.items()})
         repo.heartbeat(store, rid, stats.transitions)
     repo.end_run(store, rid, "finished", timesteps_done=stats.transitions)
-    return rid, meta, False
+    return meta
 
 
 # ------------------------------------------------------------------------------------ learners
@@ -587,26 +626,36 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         ro = repo.get_run(store, rollout_run)
         if ro.kind != "rollout" or ro.status != "finished":
             raise UserError(f"run {rollout_run} is a {ro.status} {ro.kind} run, not a finished rollout")
-    else:
-        ro = _latest_finished(store, "rollout", e.key, profile=profile)
+    else:  # the newest rollouts of a SAC expert (controller rollouts only when named)
+        ro = next((r for r in reversed(repo.list_runs(store, kind="rollout", experiment_key=e.key))
+                   if r.status == "finished" and r.profile == profile and r.parent_run_id is not None), None)
         if ro is None:
             raise UserError(f"no expert rollouts of a {profile}-profile expert for experiment {e.key}: make them "
                             f"with `capctl train expert --exp {e.key} --profile {profile}` then "
                             f"`capctl rollout --exp {e.key}` (or name other rollouts with --rollout ID)")
-    expert = repo.get_run(store, ro.parent_run_id)
-    algo_d = dict(expert.config["algo"]) if learner == "sac" else {**asdict(matrix.algorithm("ppo")),
-                                                                   "net_arch": list(matrix.algorithm("ppo").net_arch)}
-    if learner == "sac" and expert.algo != "sac":
+    expert = repo.get_run(store, ro.parent_run_id) if ro.parent_run_id is not None else None
+    if ro.config.get("experiment") != e.key:
+        raise UserError(f"rollout run {ro.id} is of experiment {ro.config.get('experiment')}, not {e.key}")
+    algo_d = dict(expert.config["algo"]) if learner == "sac" and expert is not None else {
+        **asdict(matrix.algorithm(learner)), "net_arch": list(matrix.algorithm(learner).net_arch)}
+    if learner == "sac" and expert is not None and expert.algo != "sac":
         algo_d = {**asdict(matrix.algorithm("sac")), "net_arch": list(matrix.algorithm("sac").net_arch)}
+    if expert is None:  # a controller's rollouts: the preset under this profile, as an expert would get it
+        for k in ("buffer_size", "learning_starts"):
+            if getattr(p, k) is not None and k in algo_d:
+                algo_d[k] = getattr(p, k)
     steps = timesteps if timesteps is not None else p.budget(e.timesteps)
     if steps <= 0:
         raise UserError("--timesteps must be > 0")
     im = matrix.imitation_for(profile)
     cfg = {"kind": "learner", "method": method, "learner": learner if method == "gail" else None,
-           "experiment": e.key, "rollout_run": ro.id, "expert_run": expert.id, "expert_buffer": expert_buffer,
+           "experiment": e.key, "rollout_run": ro.id, "expert_run": expert.id if expert is not None else None,
+           "expert_controller": ro.config.get("controller"), "expert_buffer": expert_buffer,
            "seed": seed, "profile": profile, "total_timesteps": steps if method == "gail" else None,
            "algo": algo_d, "imitation": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(im).items()},
-           "env": expert.config["env"], "checkpoint_every": min(p.checkpoint_every, steps)}
+           "env": ro.config["env"], "checkpoint_every": min(p.checkpoint_every, steps)}
+    if cfg["expert_controller"] is None:  # learners of SAC experts keep the identity they had before
+        del cfg["expert_controller"]
     return cfg, ro
 
 

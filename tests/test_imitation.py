@@ -139,3 +139,41 @@ def test_relabeling_changes_the_rewards_sac_trains_on(results):
                                     s.dones.numpy().ravel())
     np.testing.assert_array_equal(fast, expect)
     assert not g.trainer.reward_train.training  # kept in eval mode between discriminator updates
+
+
+def test_pd_rollouts_feed_a_learner_that_is_no_paper_row(tmp_path):
+    """Demonstrations from the PD baseline: its own actions, a learner that trains on them (recorded as
+    imitating "pd"), never picked by default and never a row of the paper's tables."""
+    from imitation.data import serialize
+
+    from capctl.config import load_matrix
+    from capctl.evaluation.runner import make_controller
+
+    d = tmp_path / "results"
+    r = _cli(d, "rollout", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--episodes", "2")
+    assert r.exit_code == 0, r.output
+    assert "--rollout" in r.output
+    con = _db(d)
+    ro = con.execute("select * from runs where kind='rollout'").fetchone()
+    assert ro["parent_run_id"] is None and ro["algo"] == "pd" and ro["profile"] == "smoke"
+    art = con.execute("select * from artifacts where run_id=? and kind='rollouts'", (ro["id"],)).fetchone()
+    trajs = serialize.load(d / art["path"])
+    pd = make_controller(load_matrix().env_spec("1", profile="smoke"), "pd")
+    for t in trajs:  # the recorded actions are the controller's on the recorded observations
+        np.testing.assert_allclose(t.acts, pd.act(t.obs[:-1]), rtol=0, atol=1e-6)
+    # the default rollouts of `imitate` are a SAC expert's: PD rollouts only when named
+    r = _cli(d, "imitate", "--exp", "1", "--profile", "smoke")
+    assert r.exit_code == 2 and "no expert rollouts" in r.output
+    r = _cli(d, "imitate", "--exp", "1", "--profile", "smoke", "--rollout", str(ro["id"]))
+    assert r.exit_code == 0, r.output
+    import json
+
+    lr = con.execute("select * from runs where kind='learner'").fetchone()
+    cfg = json.loads(lr["config"])
+    assert lr["status"] == "finished" and cfg["expert_controller"] == "pd" and cfg["expert_run"] is None
+    assert cfg["algo"]["buffer_size"] == load_matrix().profile("smoke").buffer_size
+    r = _cli(d, "report", "--table", "2", "--format", "csv")  # the learner was evaluated, yet is no row
+    assert "no row yet" in r.output and "no finished GAIL-SAC learner" in r.output
+    # bad input: both sources at once
+    r = _cli(d, "rollout", "--exp", "1", "--controller", "pd", "--run", "1")
+    assert r.exit_code == 2 and "not both" in r.output

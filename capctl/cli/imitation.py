@@ -19,26 +19,33 @@ def rollout_cmd(
     timesteps: Annotated[int | None, typer.Option("--timesteps", help="transitions to record (at least)")] = None,
     seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
     force: Annotated[bool, typer.Option("--force", help="roll out again even if stored")] = False,
+    controller: Annotated[str | None, typer.Option(
+        "--controller", help="roll out a classical controller instead of an expert run: pd")] = None,
+    profile: Annotated[str, typer.Option("--profile", "-p", help="with --controller: the env's profile")] = "quick",
 ) -> None:
     """Roll out a trained expert (deterministic) into imitation's trajectory format."""
     try:
         if episodes is not None and timesteps is not None:
             raise UserError("give --episodes or --timesteps, not both")
+        if controller is not None and run is not None:
+            raise UserError("give --run or --controller, not both")
         m = matrix()
         m.experiment(exp)
+        m.profile(profile)
         st = store()
         from capctl import pipeline
 
-        with console.status("rolling out the expert"):
+        with console.status(f"rolling out the {controller or 'expert'}"):
             rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
-                                                  timesteps=timesteps, seed=seed, force=force)
+                                                  timesteps=timesteps, seed=seed, force=force,
+                                                  controller=controller, profile=profile)
     except CapctlError as exc:
         fail(exc)
     what = "stored rollout run" if reused else "rollout run"
     console.print(f"{what} {rid}: {stats['episodes']} episodes, {stats['transitions']:,} transitions, "
                   f"mean return {stats['mean_return']:.1f}, mean length {stats['mean_length']:.0f} steps, "
                   f"mean duty cycle {stats['mean_duty_cycle']:.3f}")
-    console.print(f"next: capctl imitate --exp {exp}")
+    console.print(f"next: capctl imitate --exp {exp}" + (f" --rollout {rid}" if controller else ""))
 
 
 @app.command("imitate")

@@ -196,7 +196,7 @@ def _buffer_roles(cat: Catalog, exp: str, profile: str) -> list[tuple[Role, str]
     ks = sorted({r.config.get("expert_buffer") for r in cat.runs
                  if r.kind == "learner" and r.exp_key == exp and r.profile == profile
                  and r.config.get("method") == "gail" and r.config.get("learner") == "sac"
-                 and r.config.get("expert_buffer") is not None})
+                 and r.config.get("expert_buffer") is not None and r.config.get("expert_controller") is None})
     return [(Role(f"{k} expert transitions", "learner", expert_buffer=int(k)), LEARNER_REWARD) for k in ks]
 
 

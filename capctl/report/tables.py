@@ -187,6 +187,8 @@ class Catalog:
             return False
         if role.method == "gail" and c.get("learner") != role.learner:
             return False
+        if c.get("expert_controller") is not None:  # imitates a classical controller: not a paper row
+            return False
         ex = self.by_id.get(c.get("expert_run"))  # the learner imitates a SAC expert of the refined reward
         return ex is None or ((ex.config.get("algo") or {}).get("kind") == "sac"
                               and ex.config.get("reward") == "refined")
