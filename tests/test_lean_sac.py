@@ -77,15 +77,21 @@ def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
 
 
 def test_whole_training_follows_sb3(spec):
-    """With SB3's own Adam, a LeanSAC run is SB3's run: same actions collected, same parameters."""
+    """With SB3's own Adam, a LeanSAC run is SB3's run: same transitions collected (through the lean
+    trainers' FreshInfoVecEnv, across the episode boundary at step 200), same parameters."""
     torch.set_num_threads(1)
     kw = dict(seed=3, device="cpu", batch_size=64, learning_starts=100, buffer_size=2000, learning_rate=1e-3)
     # each model seeds torch's global generator when built: build and train one after the other
     ref = SAC("MlpPolicy", experts.make_env(spec), **kw)
     ref.learn(400)
-    lean = LeanSAC("MlpPolicy", experts.make_env(spec), policy_kwargs={"optimizer_kwargs": {"fused": False}}, **kw)
+    env = experts._vec(experts.make_env(spec), "lean")
+    assert isinstance(env, experts.FreshInfoVecEnv)
+    lean = LeanSAC("MlpPolicy", env, policy_kwargs={"optimizer_kwargs": {"fused": False}}, **kw)
     lean.learn(400)
-    np.testing.assert_array_equal(lean.replay_buffer.actions[:400], ref.replay_buffer.actions[:400])
+    assert ref.replay_buffer.dones[:400].any()  # an episode ended (and the env was reset) in between
+    for name in ("actions", "observations", "next_observations", "rewards", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(lean.replay_buffer, name)[:400], getattr(ref.replay_buffer, name)[:400],
+                                      err_msg=name)
     a, b = _state(ref), _state(lean)
     for k in a:
         torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-6, msg=k)

@@ -21,6 +21,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from capctl.config import AlgoSpec, EnvSpec
 from capctl.sim.env import CapstoneAttitudeEnv
@@ -45,6 +46,35 @@ def linear_schedule(start: float, end: float) -> Callable[[float], float]:
 def make_env(spec: EnvSpec) -> Monitor:
     """The training env: the task plus SB3's Monitor (episode reward and length in ``info``)."""
     return Monitor(CapstoneAttitudeEnv(spec=spec))
+
+
+class FreshInfoVecEnv(DummyVecEnv):
+    """SB3's ``DummyVecEnv`` without its ``deepcopy`` of the step infos (the lean trainers' env).
+
+    ``CapstoneAttitudeEnv`` (behind ``Monitor``) builds a fresh info dict of fresh arrays every
+    step, and the episode's perturbation constants are one read-only dict, so the copy protects
+    nothing here; it cost ~0.1 ms of every step's ~0.4 ms of env-side work (profile of the N = 8
+    lockstep trainer, ``docs/benchmarks.md``). Observations, rewards and dones are copied as SB3
+    copies them; everything else is ``DummyVecEnv.step_wait`` as SB3 2.2.1 has it.
+    """
+
+    def step_wait(self):
+        for i in range(self.num_envs):
+            obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = self.envs[i].step(self.actions[i])
+            self.buf_dones[i] = terminated or truncated
+            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                self.buf_infos[i]["terminal_observation"] = obs
+                obs, self.reset_infos[i] = self.envs[i].reset()
+            self._save_obs(i, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+
+
+def _vec(env, trainer: str):
+    """The lean trainers step a :class:`FreshInfoVecEnv`; SB3's own trainer keeps SB3's wrapping."""
+    if trainer == "lean" and env is not None and not isinstance(env, VecEnv):
+        return FreshInfoVecEnv([lambda: env])
+    return env
 
 
 def _algo_kwargs(algo: AlgoSpec, *, buffer_size: int | None, learning_starts: int | None) -> dict[str, Any]:
@@ -85,14 +115,14 @@ def build_model(algo: AlgoSpec, env, seed: int, *, buffer_size: int | None = Non
     kw = _algo_kwargs(algo, buffer_size=buffer_size, learning_starts=learning_starts)
     if algo.kind == "ddpg":
         kw["action_noise"] = NormalActionNoise(np.zeros(3), algo.action_noise_sigma * np.ones(3))
-    return _cls(algo, trainer)("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kw)
+    return _cls(algo, trainer)("MlpPolicy", _vec(env, trainer), seed=seed, device="cpu", verbose=0, **kw)
 
 
 def load_model(algo: AlgoSpec, path: Path, env=None, trainer: str = "sb3") -> BaseAlgorithm:
     """Load an SB3 zip (the caller has verified it against the database's sha256)."""
     torch.set_num_threads(1)
     sched = linear_schedule(algo.learning_rate_start, algo.learning_rate_end)
-    return _cls(algo, trainer).load(path, env=env, device="cpu",
+    return _cls(algo, trainer).load(path, env=_vec(env, trainer), device="cpu",
                                     custom_objects={"learning_rate": sched, "lr_schedule": sched})
 
 

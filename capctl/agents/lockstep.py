@@ -165,7 +165,7 @@ class _Stack:
                 w, b = w.detach(), b.detach()
             x = th.baddbmm(b.unsqueeze(1), x, w)
             if relu_last or k + 1 < len(ws):
-                x = th.relu(x)
+                x = x.relu_()  # in place: baddbmm's backward needs its inputs, not its output
         return x
 
 
