@@ -212,6 +212,12 @@ class ProfileSpec:
 
     ``timesteps`` replaces every experiment's budget; else ``timesteps_scale`` multiplies it.
     ``eval_horizon_s`` / ``max_episode_steps`` override the experiment's where set.
+
+    ``model_selection`` decides which weights an expert run hands on as its model: ``"final"``
+    (the last update's) or ``"best_validation"``: the checkpoint (or final model) whose
+    deterministic policy scores best from ``eval_states`` *validation* initial states, drawn from
+    ``validation_seed`` (never the evaluation states), over ``validation_horizon_s``
+    (highest duty cycle, then lowest RMS error). See ``docs/choices.md``.
     """
 
     name: str
@@ -227,6 +233,9 @@ class ProfileSpec:
     gen_train_timesteps: int | None = None
     demo_batch_size: int | None = None
     bc_epochs: int | None = None
+    model_selection: str = "final"
+    validation_seed: int = 7_000_001
+    validation_horizon_s: float = 300.0
 
     def budget(self, paper_timesteps: int) -> int:
         if self.timesteps is not None:
@@ -492,6 +501,7 @@ def _tname(t: Any) -> str:
             "bool": "true or false", "dict": "a table"}.get(t.__name__, t.__name__)
 
 
+MODEL_SELECTION = ("final", "best_validation")
 _POS = lambda v: v > 0  # noqa: E731
 _NONNEG = lambda v: v >= 0  # noqa: E731
 
@@ -618,9 +628,14 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
             if key in tab:
                 kw[key] = r.get(tab, key, int, kp, check=_POS if key != "learning_starts" else _NONNEG,
                                 expect="a positive integer")
-        for key in ("timesteps_scale", "eval_horizon_s"):
+        for key in ("timesteps_scale", "eval_horizon_s", "validation_horizon_s"):
             if key in tab:
                 kw[key] = r.get(tab, key, float, kp, check=_POS, expect="a number > 0")
+        if "model_selection" in tab:
+            kw["model_selection"] = r.get(tab, "model_selection", str, kp, check=lambda v: v in MODEL_SELECTION,
+                                          expect=" or ".join(repr(v) for v in MODEL_SELECTION))
+        if "validation_seed" in tab:
+            kw["validation_seed"] = r.get(tab, "validation_seed", int, kp, check=_NONNEG, expect="an integer >= 0")
         profiles[name] = ProfileSpec(name=name, **kw)
 
     # imitation
@@ -668,6 +683,13 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
                 raise r.fail(f"{kp}.id", f"duplicate experiment {e.key}")
             seen.add(e.key)
             exps.append(e)
+    used = set(range(env.eval_seed, env.eval_seed + env.eval_states + 1))  # the states' and their episodes' seeds
+    for name, prof in profiles.items():
+        if prof.model_selection != "final" and used & set(range(prof.validation_seed,
+                                                                prof.validation_seed + env.eval_states + 1)):
+            raise r.fail(f"profiles.{name}.validation_seed", f"{prof.validation_seed} would reuse the evaluation "
+                         f"seeds ({env.eval_seed}..{env.eval_seed + env.eval_states}): validation must not "
+                         "see the evaluation states")
     return Matrix(path=p.resolve(), env=env, rewards=rewards, perturbations=perts, algorithms=algos,
                   profiles=profiles, experiments=tuple(exps), imitation=imitation)
 

@@ -86,6 +86,9 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     cfg = {"kind": "expert", "experiment": e.key, "algo": algo_d, "reward": spec.reward_name,
             "env": env_spec_to_dict(spec), "total_timesteps": steps, "seed": seed, "profile": p.name,
             "checkpoint_every": min(p.checkpoint_every, steps)}
+    if p.model_selection != "final":  # recorded only when set, so runs of the final model keep their identity
+        cfg["selection"] = {"rule": p.model_selection, "seed": p.validation_seed,
+                            "horizon_s": p.validation_horizon_s}
     if trainer not in ("sb3", "lean", "lockstep"):
         raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
     if trainer != "sb3":  # recorded only when not SB3's own, so SB3 runs keep their identity
@@ -157,17 +160,82 @@ class _ExpertRun:
     rec: RunRecorder
     hooks: Any
     rdir: Path
+    spec: Any = None
 
     @property
     def total(self) -> int:
         return int(self.cfg["total_timesteps"])
 
     def finish(self) -> None:
-        """Save the final model (inside the recorder's context, so a failure here marks the run)."""
+        """Save the final model (inside the recorder's context, so a failure here marks the run).
+
+        With a ``selection`` in the config, the final weights become the ``final_model`` artifact and
+        the ``model`` artifact (what evaluate, rollout and imitate load) is the selected one."""
+        store, step = self.rec.store, int(self.model.num_timesteps)
         self.rec.flush()
-        final = self.rdir / "model.zip"
+        sel = self.cfg.get("selection")
+        if sel is None:
+            final = self.rdir / "model.zip"
+            self.model.save(final)
+            repo.add_artifact(store, self.run_id, "model", final, step=step)
+            return
+        final = self.rdir / "model_final.zip"
         self.model.save(final)
-        repo.add_artifact(self.rec.store, self.run_id, "model", final, step=int(self.model.num_timesteps))
+        repo.add_artifact(store, self.run_id, "final_model", final, step=step)
+        if step not in validation_scores(store, self.run_id, sel):
+            self.rec.metrics(step, validate(self.model, self.spec, sel))
+            self.rec.flush()
+        scores = validation_scores(store, self.run_id, sel)
+        ckpts = {int(c.step): c for c in repo.artifacts_of(store, self.run_id, "checkpoint") if c.step != step}
+        for best in ranked(scores):
+            if best == step:
+                src = final
+            elif best in ckpts:
+                try:
+                    src = repo.verified_artifact_path(store, ckpts[best])
+                except CapctlError as exc:
+                    warn(f"run {self.run_id}: not selecting the checkpoint at step {best}: {exc}")
+                    continue
+            else:
+                continue
+            break
+        chosen = self.rdir / "model.zip"
+        shutil.copyfile(src, chosen)
+        repo.add_artifact(store, self.run_id, "model", chosen, step=best,
+                          meta={"selection": sel["rule"], "selected_step": best, "final_step": step,
+                                "validation": scores[best]})
+        self.rec.metrics(step, {"select/selected_step": float(best)})
+        self.rec.flush()
+
+
+def _validation_prefix(sel: dict[str, Any]) -> str:
+    return f"val_{float(sel['horizon_s']):g}s/"
+
+
+def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
+    """The paper's four metrics of ``model``'s deterministic policy from the validation states of
+    ``sel`` (``eval_states`` states drawn from ``sel["seed"]``, over ``sel["horizon_s"]``), as
+    ``val_<H>s/<metric>`` curve entries. The training's random streams are not touched."""
+    from capctl.agents import experts
+    from capctl.evaluation.batch import evaluate_policy
+
+    vspec = spec.with_overrides(eval_seed=int(sel["seed"]), eval_horizon_s=float(sel["horizon_s"]))
+    res = evaluate_policy(vspec, experts.policy_function(model))
+    return {_validation_prefix(sel) + k: float(v) for k, v in res.mean.items()}
+
+
+def ranked(scores: dict[int, dict[str, float]]) -> list[int]:
+    """Steps from best to worst: highest validation duty cycle, then lowest RMS error, then latest."""
+    return sorted(scores, key=lambda k: (scores[k]["duty_cycle"], -scores[k]["rms_deg"], k), reverse=True)
+
+
+def validation_scores(store: Store, run_id: int, sel: dict[str, Any]) -> dict[int, dict[str, float]]:
+    """``{step: {metric: value}}`` of the validation entries recorded in a run's curve."""
+    prefix, out = _validation_prefix(sel), {}
+    for step, name, v in repo.metrics_of(store, run_id):
+        if name.startswith(prefix):
+            out.setdefault(int(step), {})[name[len(prefix):]] = v
+    return out
 
 
 def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume: bool | str, force: bool,
@@ -234,6 +302,8 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         repo.add_artifact(store, run_id, "checkpoint", zp, step=step)
         if hasattr(model, "save_replay_buffer"):
             rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl", model.save_replay_buffer, step)
+        if cfg.get("selection") is not None:
+            rec.metrics(step, validate(model, spec, cfg["selection"]))
         repo.heartbeat(store, run_id, step)
 
     hooks = experts.TrainHooks(
@@ -241,7 +311,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         on_episode=rec.metrics, on_checkpoint=on_checkpoint,
         on_heartbeat=lambda n: repo.heartbeat(store, run_id, n),
         checkpoint_every=cfg["checkpoint_every"])
-    return _ExpertRun(run_id, cfg, model, env, start, rec, hooks, rdir)
+    return _ExpertRun(run_id, cfg, model, env, start, rec, hooks, rdir, spec)
 
 
 def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
@@ -506,7 +576,7 @@ def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: fl
         if name.startswith(prefix):
             curve.setdefault(int(step), {})[name[len(prefix):]] = v
     ckpts = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step)
-    final = repo.latest_artifact(store, run_id, "model")
+    final = repo.latest_artifact(store, run_id, "final_model") or repo.latest_artifact(store, run_id, "model")
     if final is not None:  # the final model, not the checkpoint one update before it at the same step
         ckpts = [c for c in ckpts if c.step != final.step] + [final]
     algo = _algo_from(run.config["algo"])

@@ -204,3 +204,53 @@ def test_checkpoint_curve_records_the_papers_metrics_per_checkpoint(tmp_path):
     none = _cli(tmp_path, "plot", "runs", "--run", "1", "--metric", "eval_77s/duty_cycle")
     assert none.exit_code == 1 and "capctl evaluate --run 1 --checkpoints --horizon 77" in none.output
     assert _cli(tmp_path, "plot", "runs", "--run", "1,x").exit_code == 2
+
+
+def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
+    """``model_selection = "best_validation"``: every checkpoint and the final model scored from the
+    validation states, the best (duty, then RMS) handed on as the run's model, the final one kept."""
+    import hashlib
+    import json
+    import shutil
+
+    text = (ROOT / "experiments.toml").read_text()
+    assert "[profiles.smoke]\n" in text
+    toml = tmp_path / "experiments.toml"
+    toml.write_text(text.replace("[profiles.smoke]\n", '[profiles.smoke]\nmodel_selection = "best_validation"\n'
+                                 "validation_horizon_s = 5.0\n", 1))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+
+    def cli(*args):
+        return CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(tmp_path / "results"), *args])
+
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke")
+    assert r.exit_code == 0, r.output
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep")
+    assert r.exit_code == 0, r.output
+    con = _db(tmp_path)
+    for run_id in (1, 2, 3):
+        cfg = json.loads(con.execute("select config from runs where id=?", (run_id,)).fetchone()[0])
+        assert cfg["selection"] == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0}
+        val = {}
+        for x in con.execute("select step, name, value from metrics where run_id=? and name like 'val_5s/%'",
+                             (run_id,)):
+            val.setdefault(x["step"], {})[x["name"][len("val_5s/"):]] = x["value"]
+        assert sorted(val) == [300, 600] and all(set(v) == {"duty_cycle", "rms_deg", "max_deg", "min_deg"}
+                                                 for v in val.values())
+        best = max(val, key=lambda k: (val[k]["duty_cycle"], -val[k]["rms_deg"], k))
+        arts = {a["kind"]: a for a in con.execute("select * from artifacts where run_id=? and kind in "
+                                                  "('model', 'final_model')", (run_id,))}
+        assert arts["model"]["step"] == best and arts["final_model"]["step"] == 600
+        source = arts["final_model"] if best == 600 else con.execute(
+            "select * from artifacts where run_id=? and kind='checkpoint' and step=?", (run_id, best)).fetchone()
+        assert arts["model"]["sha256"] == source["sha256"]
+        data = (tmp_path / "results" / arts["model"]["path"]).read_bytes()
+        assert hashlib.sha256(data).hexdigest() == arts["model"]["sha256"]
+        assert json.loads(arts["model"]["meta"])["selected_step"] == best
+    # validation scores differ between checkpoints: the rule was exercised, not a tie of identical runs
+    assert len({round(x[0], 9) for x in con.execute("select value from metrics where name='val_5s/rms_deg'")}) > 1
+    # the selected model is what evaluate loads; the curve of checkpoints still ends at the final model
+    ev = cli("evaluate", "--run", "1", "--checkpoints", "--horizon", "5")
+    assert ev.exit_code == 0, ev.output
+    steps = sorted({x[0] for x in con.execute("select step from metrics where run_id=1 and name like 'eval_5s/%'")})
+    assert steps == [300, 600]
