@@ -31,6 +31,7 @@ class TrainOutcome:
     status: str  # "finished" | "already-finished"
     timesteps: int
     steps_per_s: float | None = None
+    selected: dict[str, Any] | None = None  # model_selection: the model artifact's meta
 
 
 @dataclass
@@ -206,6 +207,9 @@ class _ExpertRun:
                                 "validation": scores[best]})
         self.rec.metrics(step, {"select/selected_step": float(best)})
         self.rec.flush()
+        self.selected = {"selected_step": best, "final_step": step, "validation": scores[best]}
+
+    selected: dict[str, Any] | None = None
 
 
 def _validation_prefix(sel: dict[str, Any]) -> str:
@@ -338,7 +342,8 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
     if progress:
         progress(run.total, run.total)
     dt = time.perf_counter() - t0
-    return TrainOutcome(run.run_id, "finished", run.total, (run.total - run.start) / dt if dt > 0 else None)
+    return TrainOutcome(run.run_id, "finished", run.total, (run.total - run.start) / dt if dt > 0 else None,
+                        run.selected)
 
 
 def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[str, int]], algo: str = "sac",
@@ -388,7 +393,7 @@ def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[st
         rate = sum(r.total - r.start for r in runs) / len(runs) / dt if dt > 0 else None
         for k, r in zip(slots, runs):
             r.env.close()
-            outcomes[k] = TrainOutcome(r.run_id, "finished", r.total, rate)
+            outcomes[k] = TrainOutcome(r.run_id, "finished", r.total, rate, r.selected)
     return [outcomes[k] for k in range(len(cfgs))]
 
 

@@ -225,6 +225,7 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
 
     r = cli("train", "expert", "--exp", "1", "--profile", "smoke")
     assert r.exit_code == 0, r.output
+    assert "Its model: the" in r.output and "validation states" in r.output
     r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep")
     assert r.exit_code == 0, r.output
     con = _db(tmp_path)
