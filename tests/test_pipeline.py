@@ -250,6 +250,18 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
         assert json.loads(arts["model"]["meta"])["selected_step"] == best
     # validation scores differ between checkpoints: the rule was exercised, not a tie of identical runs
     assert len({round(x[0], 9) for x in con.execute("select value from metrics where name='val_5s/rms_deg'")}) > 1
+    # the validation roll-outs change no training step: the final weights are a plain run's
+    import torch
+    from stable_baselines3 import SAC
+
+    plain = _cli(tmp_path / "plain", "train", "expert", "--exp", "1", "--profile", "smoke")
+    assert plain.exit_code == 0, plain.output
+    pcon = _db(tmp_path / "plain")
+    (ppath,) = pcon.execute("select path from artifacts where kind='model'").fetchone()
+    (fpath,) = con.execute("select path from artifacts where run_id=1 and kind='final_model'").fetchone()
+    a = SAC.load(tmp_path / "plain" / "results" / ppath, device="cpu").policy.state_dict()
+    b = SAC.load(tmp_path / "results" / fpath, device="cpu").policy.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     # the selected model is what evaluate loads; the curve of checkpoints still ends at the final model
     ev = cli("evaluate", "--run", "1", "--checkpoints", "--horizon", "5")
     assert ev.exit_code == 0, ev.output
