@@ -532,8 +532,10 @@ def _latest_finished(store: Store, kind: str, exp_key: str, **where: Any):
     return runs[-1] if runs else None
 
 
-def _load_policy(store: Store, run, model_dir: Path | None = None) -> Callable[[np.ndarray], np.ndarray]:
-    """The batched deterministic policy of a finished expert or learner run (sha256-verified)."""
+def _load_policy(store: Store, run, model_dir: Path | None = None,
+                 checkpoint: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """The batched deterministic policy of a finished expert or learner run (sha256-verified); with
+    ``checkpoint``, that of its checkpoint at that step."""
     from capctl.agents import experts
 
     if run.config.get("method") == "bc":
@@ -552,7 +554,14 @@ def _load_policy(store: Store, run, model_dir: Path | None = None) -> Callable[[
         w = _Wrap()
         w.policy = policy
         return experts.policy_function(w)  # type: ignore[arg-type]
-    art = repo.latest_artifact(store, run.id, "model")
+    if checkpoint is not None:
+        ckpts = {int(c.step): c for c in repo.artifacts_of(store, run.id, "checkpoint")}
+        if checkpoint not in ckpts:
+            raise UserError(f"run {run.id} has no checkpoint at step {checkpoint}; it has: "
+                            f"{', '.join(str(k) for k in sorted(ckpts)) or 'none'}")
+        art = ckpts[checkpoint]
+    else:
+        art = repo.latest_artifact(store, run.id, "model")
     if art is None:
         raise CapctlError(f"run {run.id} has no recorded model artifact")
     return experts.policy_function(experts.load_model(_algo_from(run.config["algo"]),
@@ -599,12 +608,14 @@ def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: fl
 
 def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None, episodes: int | None = None,
             timesteps: int | None = None, seed: int = 0, force: bool = False, controller: str | None = None,
-            profile: str = "quick") -> tuple[int, dict[str, Any], bool]:
+            profile: str = "quick", checkpoint: int | None = None) -> tuple[int, dict[str, Any], bool]:
     """Roll out a finished expert (deterministically) into imitation's format; (run id, stats, reused).
 
     ``controller="pd"`` rolls out the classical baseline instead (on the matrix's env of ``profile``):
     demonstrations from a controller that already points, for studying the imitation step on its own.
     Learners of such rollouts are never rows of the paper's tables (those imitate a SAC expert).
+    ``checkpoint``: roll out the expert's checkpoint at that step instead of its model (recorded as
+    ``expert_step``).
     """
     e = matrix.experiment(exp)
     if controller is not None:
@@ -626,6 +637,8 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
         raise UserError("--episodes and --timesteps must be > 0")
     cfg = {"kind": "rollout", "experiment": e.key, "expert_run": expert.id, "episodes": episodes,
            "timesteps": timesteps, "seed": seed, "deterministic": True, "env": expert.config["env"]}
+    if checkpoint is not None:  # recorded only when given, so rollouts of the model keep their identity
+        cfg["expert_step"] = int(checkpoint)
     h = repo.config_hash(cfg)
     if not force:
         done = repo.find_run(store, h, "rollout", ["finished"])
@@ -633,9 +646,10 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
         if done is not None and art is not None:
             return done.id, dict(art.meta or {}), True
     spec = env_spec_from_dict(expert.config["env"], matrix.env.model_path.parent)
-    policy = _load_policy(store, expert, matrix.env.model_path.parent)
+    policy = _load_policy(store, expert, matrix.env.model_path.parent, checkpoint)
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
-    rid = repo.create_run(store, name=f"{e.label}__rollout__expert{expert.id}__seed{seed}", kind="rollout",
+    at = f"at{checkpoint}" if checkpoint is not None else ""
+    rid = repo.create_run(store, name=f"{e.label}__rollout__expert{expert.id}{at}__seed{seed}", kind="rollout",
                           experiment_id=exp_id, config=cfg, versions=package_versions(), git_commit=git_commit(),
                           seed=seed, algo=expert.algo, reward=expert.reward, profile=expert.profile,
                           parent_run_id=expert.id)

@@ -177,3 +177,30 @@ def test_pd_rollouts_feed_a_learner_that_is_no_paper_row(tmp_path):
     # bad input: both sources at once
     r = _cli(d, "rollout", "--exp", "1", "--controller", "pd", "--run", "1")
     assert r.exit_code == 2 and "not both" in r.output
+
+
+def test_rollout_of_a_named_checkpoint(results):
+    """``--checkpoint STEP`` rolls out that checkpoint of the expert (verified), recorded as expert_step."""
+    import json
+
+    from imitation.data import serialize
+    from stable_baselines3 import SAC
+
+    con = _db(results)
+    expert = con.execute("select * from runs where kind='expert'").fetchone()
+    ck = con.execute("select * from artifacts where run_id=? and kind='checkpoint' order by step",
+                     (expert["id"],)).fetchone()
+    r = _cli(results, "rollout", "--exp", "1", "--run", str(expert["id"]), "--checkpoint", str(ck["step"]),
+             "--episodes", "2")
+    assert r.exit_code == 0, r.output
+    ro = con.execute("select * from runs where kind='rollout' order by id desc").fetchone()
+    cfg = json.loads(ro["config"])
+    assert cfg["expert_step"] == ck["step"] and cfg["expert_run"] == expert["id"]
+    art = con.execute("select * from artifacts where run_id=? and kind='rollouts'", (ro["id"],)).fetchone()
+    model = SAC.load(results / ck["path"], device="cpu")
+    for t in serialize.load(results / art["path"]):
+        np.testing.assert_allclose(t.acts, model.predict(t.obs[:-1], deterministic=True)[0], rtol=0, atol=1e-6)
+    bad = _cli(results, "rollout", "--exp", "1", "--run", str(expert["id"]), "--checkpoint", "123")
+    assert bad.exit_code == 2 and "no checkpoint at step 123" in bad.output and str(ck["step"]) in bad.output
+    bad = _cli(results, "rollout", "--exp", "1", "--checkpoint", "300")
+    assert bad.exit_code == 2 and "needs --run" in bad.output

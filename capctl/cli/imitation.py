@@ -22,6 +22,8 @@ def rollout_cmd(
     controller: Annotated[str | None, typer.Option(
         "--controller", help="roll out a classical controller instead of an expert run: pd")] = None,
     profile: Annotated[str, typer.Option("--profile", "-p", help="with --controller: the env's profile")] = "quick",
+    checkpoint: Annotated[int | None, typer.Option(
+        "--checkpoint", help="roll out the expert's checkpoint at this step instead of its model")] = None,
 ) -> None:
     """Roll out a trained expert (deterministic) into imitation's trajectory format."""
     try:
@@ -29,6 +31,8 @@ def rollout_cmd(
             raise UserError("give --episodes or --timesteps, not both")
         if controller is not None and run is not None:
             raise UserError("give --run or --controller, not both")
+        if checkpoint is not None and run is None:
+            raise UserError("--checkpoint needs --run (the expert whose checkpoint to roll out)")
         m = matrix()
         m.experiment(exp)
         m.profile(profile)
@@ -38,7 +42,7 @@ def rollout_cmd(
         with console.status(f"rolling out the {controller or 'expert'}"):
             rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
                                                   timesteps=timesteps, seed=seed, force=force,
-                                                  controller=controller, profile=profile)
+                                                  controller=controller, profile=profile, checkpoint=checkpoint)
     except CapctlError as exc:
         fail(exc)
     what = "stored rollout run" if reused else "rollout run"
