@@ -286,7 +286,8 @@ RUN_METRICS = ("eval_300s/duty_cycle", "eval_300s/rms_deg", "train/episode_rewar
 
 def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = RUN_METRICS, window: int = 20,
                 out_dir: str | Path = "results/figures", name: str | None = None) -> Figure:
-    """One panel per metric over timesteps, one line per run, colored by trainer (SB3, lean, lockstep).
+    """One panel per metric over timesteps, one line per run, colored by trainer (SB3, lean, lockstep),
+    or by run when they all share one trainer.
 
     For comparing runs of one config trained differently (issue 7's learning-quality check) or
     seeds of one setting; ``eval_<H>s/*`` points come from ``capctl evaluate --run ID --checkpoints``.
@@ -322,11 +323,13 @@ def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = R
     fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), dpi=110, squeeze=False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     trainers = list(dict.fromkeys(r.config.get("trainer", "sb3") for r in rows.values() if r.id in run_ids))
+    order = [i for i in run_ids if i in rows]
     for ax, (metric, lines) in zip(axes.flat, panels):
         for run, steps, y in lines:
             tr = run.config.get("trainer", "sb3")
-            ax.plot(steps, y, lw=1.2, marker="o" if metric.startswith("eval_") else None, ms=3,
-                    color=colors[trainers.index(tr) % len(colors)], label=f"{tr}, seed {run.seed} (run {run.id})")
+            k = trainers.index(tr) if len(trainers) > 1 else order.index(run.id)
+            ax.plot(steps, y, lw=1.2, marker="o" if metric.startswith(("eval_", "val_")) else None, ms=3,
+                    color=colors[k % len(colors)], label=f"{tr}, seed {run.seed} (run {run.id})")
         if metric.endswith("duty_cycle"):
             ax.axhline(0.9, color="red", lw=0.8, ls="--")
             ax.set_ylim(-0.02, 1.02)
