@@ -639,12 +639,9 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
            "timesteps": timesteps, "seed": seed, "deterministic": True, "env": expert.config["env"]}
     if checkpoint is not None:  # recorded only when given, so rollouts of the model keep their identity
         cfg["expert_step"] = int(checkpoint)
-    h = repo.config_hash(cfg)
-    if not force:
-        done = repo.find_run(store, h, "rollout", ["finished"])
-        art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
-        if done is not None and art is not None:
-            return done.id, dict(art.meta or {}), True
+    stored = None if force else _stored_rollout(store, cfg)
+    if stored is not None:
+        return stored
     spec = env_spec_from_dict(expert.config["env"], matrix.env.model_path.parent)
     policy = _load_policy(store, expert, matrix.env.model_path.parent, checkpoint)
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
@@ -654,6 +651,13 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
                           seed=seed, algo=expert.algo, reward=expert.reward, profile=expert.profile,
                           parent_run_id=expert.id)
     return rid, _record_rollout(store, rid, e, policy, spec, seed, episodes, timesteps), False
+
+
+def _stored_rollout(store: Store, cfg: dict[str, Any]) -> tuple[int, dict[str, Any], bool] | None:
+    """(run id, stats, True) of a finished rollout of exactly ``cfg`` that kept its artifact, else None."""
+    done = repo.find_run(store, repo.config_hash(cfg), "rollout", ["finished"])
+    art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
+    return (done.id, dict(art.meta or {}), True) if art is not None else None
 
 
 def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profile: str, episodes: int | None,
@@ -669,12 +673,9 @@ def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profil
     cfg = {"kind": "rollout", "experiment": e.key, "expert_run": None, "controller": controller,
            "episodes": episodes, "timesteps": timesteps, "seed": seed, "deterministic": True,
            "env": env_spec_to_dict(spec)}
-    h = repo.config_hash(cfg)
-    if not force:
-        done = repo.find_run(store, h, "rollout", ["finished"])
-        art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
-        if done is not None and art is not None:
-            return done.id, dict(art.meta or {}), True
+    stored = None if force else _stored_rollout(store, cfg)
+    if stored is not None:
+        return stored
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
     rid = repo.create_run(store, name=f"{e.label}__rollout__{controller}__seed{seed}", kind="rollout",
                           experiment_id=exp_id, config=cfg, versions=package_versions(), git_commit=git_commit(),
