@@ -162,6 +162,7 @@ class _ExpertRun:
     hooks: Any
     rdir: Path
     spec: Any = None
+    selected: dict[str, Any] | None = None  # set by finish() when the config has a selection
 
     @property
     def total(self) -> int:
@@ -183,21 +184,17 @@ class _ExpertRun:
         final = self.rdir / "model_final.zip"
         self.model.save(final)
         repo.add_artifact(store, self.run_id, "final_model", final, step=step)
-        if step not in validation_scores(store, self.run_id, sel):
+        scores = validation_scores(store, self.run_id, sel)
+        if step not in scores:
             self.rec.metrics(step, validate(self.model, self.spec, sel))
             self.rec.flush()
-        scores = validation_scores(store, self.run_id, sel)
-        ckpts = {int(c.step): c for c in repo.artifacts_of(store, self.run_id, "checkpoint") if c.step != step}
-        for best in ranked(scores):
-            if best == step:
-                src = final
-            elif best in ckpts:
-                try:
-                    src = repo.verified_artifact_path(store, ckpts[best])
-                except CapctlError as exc:
-                    warn(f"run {self.run_id}: not selecting the checkpoint at step {best}: {exc}")
-                    continue
-            else:
+            scores = validation_scores(store, self.run_id, sel)
+        cands = model_candidates(store, self.run_id)
+        for best in ranked({k: v for k, v in scores.items() if k in cands}):
+            try:
+                src = repo.verified_artifact_path(store, cands[best])
+            except CapctlError as exc:
+                warn(f"run {self.run_id}: not selecting the model at step {best}: {exc}")
                 continue
             break
         chosen = self.rdir / "model.zip"
@@ -208,8 +205,6 @@ class _ExpertRun:
         self.rec.metrics(step, {"select/selected_step": float(best)})
         self.rec.flush()
         self.selected = {"selected_step": best, "final_step": step, "validation": scores[best]}
-
-    selected: dict[str, Any] | None = None
 
 
 def _validation_prefix(sel: dict[str, Any]) -> str:
@@ -235,11 +230,26 @@ def ranked(scores: dict[int, dict[str, float]]) -> list[int]:
 
 def validation_scores(store: Store, run_id: int, sel: dict[str, Any]) -> dict[int, dict[str, float]]:
     """``{step: {metric: value}}`` of the validation entries recorded in a run's curve."""
-    prefix, out = _validation_prefix(sel), {}
+    return _curve_points(store, run_id, _validation_prefix(sel))
+
+
+def _curve_points(store: Store, run_id: int, prefix: str) -> dict[int, dict[str, float]]:
+    """``{step: {metric: value}}`` of a run's curve entries named ``<prefix><metric>``."""
+    out: dict[int, dict[str, float]] = {}
     for step, name, v in repo.metrics_of(store, run_id):
         if name.startswith(prefix):
             out.setdefault(int(step), {})[name[len(prefix):]] = v
     return out
+
+
+def model_candidates(store: Store, run_id: int) -> dict[int, Any]:
+    """An expert run's weights by step: its checkpoints, and its final model in place of the
+    checkpoint one update before it at the same step (``final_model`` when the run selects one)."""
+    cands = {int(c.step): c for c in repo.artifacts_of(store, run_id, "checkpoint")}
+    final = repo.latest_artifact(store, run_id, "final_model") or repo.latest_artifact(store, run_id, "model")
+    if final is not None:
+        cands[int(final.step)] = final
+    return cands
 
 
 def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume: bool | str, force: bool,
@@ -585,14 +595,8 @@ def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: fl
     spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
         eval_horizon_s=float(horizon_s))
     prefix = f"eval_{horizon_s:g}s/"
-    curve: dict[int, dict[str, float]] = {}
-    for step, name, v in repo.metrics_of(store, run_id):
-        if name.startswith(prefix):
-            curve.setdefault(int(step), {})[name[len(prefix):]] = v
-    ckpts = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step)
-    final = repo.latest_artifact(store, run_id, "final_model") or repo.latest_artifact(store, run_id, "model")
-    if final is not None:  # the final model, not the checkpoint one update before it at the same step
-        ckpts = [c for c in ckpts if c.step != final.step] + [final]
+    curve = _curve_points(store, run_id, prefix)
+    ckpts = [art for _, art in sorted(model_candidates(store, run_id).items())]
     algo = _algo_from(run.config["algo"])
     for k, art in enumerate(ckpts):
         if art.step in curve:

@@ -35,9 +35,7 @@ def main() -> None:
         spec = env_spec_from_dict(run.config["env"], None)
         algo = pipeline._algo_from(run.config["algo"])
         final = repo.latest_artifact(store, run_id, "final_model") or repo.latest_artifact(store, run_id, "model")
-        cands = {int(c.step): c for c in repo.artifacts_of(store, run_id, "checkpoint")}
-        if final is not None:
-            cands[int(final.step)] = final  # the final model, not the checkpoint one update before it
+        cands = pipeline.model_candidates(store, run_id)
         done = pipeline.validation_scores(store, run_id, sel)
         for step, art in sorted(cands.items()):
             if step not in done:
