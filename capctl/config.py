@@ -218,6 +218,9 @@ class ProfileSpec:
     deterministic policy scores best from ``eval_states`` *validation* initial states, drawn from
     ``validation_seed`` (never the evaluation states), over ``validation_horizon_s``
     (highest duty cycle, then lowest RMS error). See ``docs/choices.md``.
+    ``validation_every`` (steps; 0: at the checkpoints only) also scores the policy between
+    checkpoints and keeps the weights of a step only while it is the best so far, as SB3's
+    ``EvalCallback`` keeps its best model.
     """
 
     name: str
@@ -236,6 +239,7 @@ class ProfileSpec:
     model_selection: str = "final"
     validation_seed: int = 7_000_001
     validation_horizon_s: float = 300.0
+    validation_every: int = 0
 
     def budget(self, paper_timesteps: int) -> int:
         if self.timesteps is not None:
@@ -636,6 +640,12 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
                                           expect=" or ".join(repr(v) for v in MODEL_SELECTION))
         if "validation_seed" in tab:
             kw["validation_seed"] = r.get(tab, "validation_seed", int, kp, check=_NONNEG, expect="an integer >= 0")
+        if "validation_every" in tab:
+            kw["validation_every"] = r.get(tab, "validation_every", int, kp, check=_NONNEG,
+                                           expect="an integer >= 0")
+            if kw["validation_every"] and kw.get("model_selection", "final") == "final":
+                raise r.fail(f"{kp}.validation_every", "validates for model_selection = \"best_validation\"; "
+                             "this profile hands on its final model")
         profiles[name] = ProfileSpec(name=name, **kw)
 
     # imitation

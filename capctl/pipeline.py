@@ -90,6 +90,8 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     if p.model_selection != "final":  # recorded only when set, so runs of the final model keep their identity
         cfg["selection"] = {"rule": p.model_selection, "seed": p.validation_seed,
                             "horizon_s": p.validation_horizon_s}
+        if p.validation_every:  # recorded only when set, so runs validated at checkpoints keep their identity
+            cfg["selection"]["every"] = p.validation_every
     if trainer not in ("sb3", "lean", "lockstep"):
         raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
     if trainer != "sb3":  # recorded only when not SB3's own, so SB3 runs keep their identity
@@ -243,13 +245,24 @@ def _curve_points(store: Store, run_id: int, prefix: str) -> dict[int, dict[str,
 
 
 def model_candidates(store: Store, run_id: int) -> dict[int, Any]:
-    """An expert run's weights by step: its checkpoints, and its final model in place of the
-    checkpoint one update before it at the same step (``final_model`` when the run selects one)."""
+    """An expert run's weights by step: its checkpoints, the best weights validated between them
+    (``validation_best``, with ``validation_every``), and its final model in place of the checkpoint
+    one update before it at the same step (``final_model`` when the run selects one)."""
     cands = {int(c.step): c for c in repo.artifacts_of(store, run_id, "checkpoint")}
+    for c in repo.artifacts_of(store, run_id, "validation_best"):
+        cands.setdefault(int(c.step), c)
     final = repo.latest_artifact(store, run_id, "final_model") or repo.latest_artifact(store, run_id, "model")
     if final is not None:
         cands[int(final.step)] = final
     return cands
+
+
+def _drop_artifacts_after(store: Store, run_id: int, kind: str, step: int) -> None:
+    """Remove a run's ``kind`` artifacts (rows and files) recorded after ``step`` (a resume's start)."""
+    for a in repo.artifacts_of(store, run_id, kind):
+        if a.step is not None and int(a.step) > step:
+            (store.results_dir / a.path).unlink(missing_ok=True)
+            repo.remove_artifact(store, a.id)
 
 
 def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume: bool | str, force: bool,
@@ -298,6 +311,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         if model is None:
             model = build()
         repo.delete_metrics_after(store, run_id, start)
+        _drop_artifacts_after(store, run_id, "validation_best", start)  # their scores went with the metrics
         repo.reopen_run(store, run_id)
     else:
         name = f"{e.label}__{algo}__{cfg['reward']}__seed{seed}__{profile}"
@@ -320,11 +334,23 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
             rec.metrics(step, validate(model, spec, cfg["selection"]))
         repo.heartbeat(store, run_id, step)
 
+    def on_validate(model, step: int) -> None:
+        """Score the policy between checkpoints; keep its weights only while they are the best so far."""
+        sel = cfg["selection"]
+        rec.metrics(step, validate(model, spec, sel))
+        rec.flush()
+        scores, cands = validation_scores(store, run_id, sel), model_candidates(store, run_id)
+        if ranked({k: v for k, v in scores.items() if k in cands or k == step})[0] == step:
+            rec.replace_artifact("validation_best", rdir / f"model_val_{step:09d}.zip", model.save, step)
+        repo.heartbeat(store, run_id, step)
+
+    every = int((cfg.get("selection") or {}).get("every", 0))
     hooks = experts.TrainHooks(
         on_progress=(lambda n: progress(n, total)) if progress else None,
         on_episode=rec.metrics, on_checkpoint=on_checkpoint,
         on_heartbeat=lambda n: repo.heartbeat(store, run_id, n),
-        checkpoint_every=cfg["checkpoint_every"])
+        on_validate=on_validate if every else None,
+        checkpoint_every=cfg["checkpoint_every"], validate_every=every)
     return _ExpertRun(run_id, cfg, model, env, start, rec, hooks, rdir, spec)
 
 

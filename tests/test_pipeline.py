@@ -267,3 +267,68 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
     assert ev.exit_code == 0, ev.output
     steps = sorted({x[0] for x in con.execute("select step from metrics where run_id=1 and name like 'eval_5s/%'")})
     assert steps == [300, 600]
+
+
+def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
+    """``validation_every``: the policy scored between checkpoints too; the weights of a step kept
+    while it is the best so far, so the run hands on the best of every validated step (single run
+    and lockstep), and those weights score what was recorded for them."""
+    import json
+    import shutil
+
+    from stable_baselines3 import SAC
+
+    from capctl.agents import experts
+    from capctl.config import load_matrix
+    from capctl.evaluation.batch import evaluate_policy
+
+    text = (ROOT / "experiments.toml").read_text()
+    toml = tmp_path / "experiments.toml"
+    toml.write_text(text.replace("[profiles.smoke]\n", '[profiles.smoke]\nmodel_selection = "best_validation"\n'
+                                 "validation_horizon_s = 5.0\nvalidation_every = 100\n", 1))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+
+    def cli(*args):
+        return CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(tmp_path / "results"), *args])
+
+    assert cli("train", "expert", "--exp", "1", "--profile", "smoke").exit_code == 0
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep")
+    assert r.exit_code == 0, r.output
+    vspec = load_matrix(toml).env_spec(1, profile="smoke").with_overrides(eval_seed=7000001, eval_horizon_s=5.0)
+    con = _db(tmp_path)
+    between = 0
+    for run_id in (1, 2, 3):
+        cfg = json.loads(con.execute("select config from runs where id=?", (run_id,)).fetchone()[0])
+        assert cfg["selection"]["every"] == 100
+        val = {}
+        for x in con.execute("select step, name, value from metrics where run_id=? and name like 'val_5s/%'",
+                             (run_id,)):
+            val.setdefault(x["step"], {})[x["name"][len("val_5s/"):]] = x["value"]
+        assert sorted(val) == [100, 200, 300, 400, 500, 600]
+        # every step scored its own weights (a lockstep run exports them before each validation)
+        assert len({round(v["rms_deg"], 9) for v in val.values()}) == 6
+        best = max(val, key=lambda k: (val[k]["duty_cycle"], -val[k]["rms_deg"], k))
+        model = con.execute("select * from artifacts where run_id=? and kind='model'", (run_id,)).fetchone()
+        kept = con.execute("select * from artifacts where run_id=? and kind='validation_best'", (run_id,)).fetchall()
+        assert model["step"] == best and len(kept) <= 1
+        if best % 300:
+            between += 1
+            assert kept and kept[0]["step"] == best and kept[0]["sha256"] == model["sha256"]
+        # the handed-on weights score, from the validation states, what was recorded for their step
+        pol = experts.policy_function(SAC.load(tmp_path / "results" / model["path"], device="cpu"))
+        res = evaluate_policy(vspec, pol).mean
+        if best != 600:  # the final model is one update past the checkpoint scored at its step
+            assert res["rms_deg"] == pytest.approx(val[best]["rms_deg"], rel=1e-9)
+            assert res["duty_cycle"] == pytest.approx(val[best]["duty_cycle"], abs=1e-12)
+    assert between >= 1, "no run picked weights between checkpoints: the test did not exercise validation_every"
+    bad = CliRunner().invoke(app, ["--experiments", str(_with(tmp_path, text, "validation_every = 100\n")),
+                                   "--results", str(tmp_path / "r2"), "experiments"])
+    assert bad.exit_code == 2 and "validation_every" in bad.output and "best_validation" in bad.output
+    assert not (tmp_path / "r2").exists()
+
+
+def _with(tmp_path, text: str, line: str) -> Path:
+    """A copy of the matrix with ``line`` added to the smoke profile (which hands on its final model)."""
+    p = tmp_path / "bad.toml"
+    p.write_text(text.replace("[profiles.smoke]\n", "[profiles.smoke]\n" + line, 1))
+    return p

@@ -134,7 +134,9 @@ class TrainHooks:
     on_episode: Callable[[int, dict[str, float]], None] | None = None  # step, {metric: value}
     on_checkpoint: Callable[[BaseAlgorithm, int], None] | None = None  # every checkpoint_every steps
     on_heartbeat: Callable[[int], None] | None = None  # every heartbeat_s seconds
+    on_validate: Callable[[BaseAlgorithm, int], None] | None = None  # every validate_every steps, not at checkpoints
     checkpoint_every: int = 0
+    validate_every: int = 0
     heartbeat_s: float = 10.0
     extra: dict = field(default_factory=dict)
 
@@ -150,6 +152,8 @@ class HookDispatcher:
 
     def step(self, model: BaseAlgorithm, n: int, infos, losses: Callable[[], dict[str, Any]],
              before_checkpoint: Callable[[], None] | None = None) -> None:
+        """``before_checkpoint`` brings ``model``'s weights up to date (the lockstep trainer's export)
+        before a checkpoint or a validation reads them."""
         h = self.h
         if h.on_episode is not None:
             for info in infos:
@@ -164,6 +168,10 @@ class HookDispatcher:
             if before_checkpoint is not None:
                 before_checkpoint()
             h.on_checkpoint(model, n)
+        elif h.on_validate is not None and h.validate_every and n % h.validate_every == 0:
+            if before_checkpoint is not None:
+                before_checkpoint()
+            h.on_validate(model, n)
         if h.on_progress is not None or h.on_heartbeat is not None:
             now = time.monotonic()
             if h.on_progress is not None and now - self._t_progress > 0.2:

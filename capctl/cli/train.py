@@ -64,7 +64,7 @@ def _say(out, who: str = "", per: str = "") -> None:
         if sel is not None:
             v = sel["validation"]
             which = (" Its model: the final one" if sel["selected_step"] == sel["final_step"] else
-                     f" Its model: the checkpoint at step {sel['selected_step']:,}") + (
+                     f" Its model: the weights at step {sel['selected_step']:,}") + (
                 f" (best from the validation states: duty {v['duty_cycle']:.3f}, RMS {v['rms_deg']:.1f} deg).")
         console.print(f"{who}run {out.run_id} finished: {out.timesteps:,} steps{rate}.{which} "
                       f"Evaluate it with: capctl evaluate --run {out.run_id}")
