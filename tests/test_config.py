@@ -71,6 +71,8 @@ def _broken(tmp_path: Path, old: str, new: str) -> Path:
         ('model_selection = "best_validation"', 'model_selection = "best"',
          r"profiles\.quick\.model_selection: expected 'final' or 'best_validation'"),
         ("validation_seed = 7000001", "validation_seed = 20250703", r"would reuse the evaluation seeds"),
+        ("validation_every = 10000", "validation_every = -5",
+         r"profiles\.quick\.validation_every: expected an integer >= 0"),
         ('observation = ["target_body"', 'observation = ["target_bdy"',
          r"env\.observation: expected a non-empty list"),
         ("init_near_target_fraction = 0.0", "init_near_target_fraction = 1.5", r"expected a number in \[0, 1\]"),
