@@ -211,18 +211,8 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
     validation states, the best (duty, then RMS) handed on as the run's model, the final one kept."""
     import hashlib
     import json
-    import shutil
 
-    text = (ROOT / "experiments.toml").read_text()
-    assert "[profiles.smoke]\n" in text
-    toml = tmp_path / "experiments.toml"
-    toml.write_text(text.replace("[profiles.smoke]\n", '[profiles.smoke]\nmodel_selection = "best_validation"\n'
-                                 "validation_horizon_s = 5.0\n", 1))
-    shutil.copytree(ROOT / "models", tmp_path / "models")
-
-    def cli(*args):
-        return CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(tmp_path / "results"), *args])
-
+    _, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n')
     r = cli("train", "expert", "--exp", "1", "--profile", "smoke")
     assert r.exit_code == 0, r.output
     assert "Its model: the" in r.output and "validation states" in r.output
@@ -274,7 +264,6 @@ def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
     while it is the best so far, so the run hands on the best of every validated step (single run
     and lockstep), and those weights score what was recorded for them."""
     import json
-    import shutil
 
     from stable_baselines3 import SAC
 
@@ -282,15 +271,8 @@ def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
     from capctl.config import load_matrix
     from capctl.evaluation.batch import evaluate_policy
 
-    text = (ROOT / "experiments.toml").read_text()
-    toml = tmp_path / "experiments.toml"
-    toml.write_text(text.replace("[profiles.smoke]\n", '[profiles.smoke]\nmodel_selection = "best_validation"\n'
-                                 "validation_horizon_s = 5.0\nvalidation_every = 100\n", 1))
-    shutil.copytree(ROOT / "models", tmp_path / "models")
-
-    def cli(*args):
-        return CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(tmp_path / "results"), *args])
-
+    toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n'
+                                         "validation_every = 100\n")
     assert cli("train", "expert", "--exp", "1", "--profile", "smoke").exit_code == 0
     r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep")
     assert r.exit_code == 0, r.output
@@ -321,14 +303,25 @@ def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
             assert res["rms_deg"] == pytest.approx(val[best]["rms_deg"], rel=1e-9)
             assert res["duty_cycle"] == pytest.approx(val[best]["duty_cycle"], abs=1e-12)
     assert between >= 1, "no run picked weights between checkpoints: the test did not exercise validation_every"
-    bad = CliRunner().invoke(app, ["--experiments", str(_with(tmp_path, text, "validation_every = 100\n")),
-                                   "--results", str(tmp_path / "r2"), "experiments"])
+    _, bad_cli = _smoke_variant(tmp_path / "bad", "validation_every = 100\n")  # smoke hands on its final model
+    bad = bad_cli("experiments")
     assert bad.exit_code == 2 and "validation_every" in bad.output and "best_validation" in bad.output
-    assert not (tmp_path / "r2").exists()
+    assert not (tmp_path / "bad" / "results").exists()
 
 
-def _with(tmp_path, text: str, line: str) -> Path:
-    """A copy of the matrix with ``line`` added to the smoke profile (which hands on its final model)."""
-    p = tmp_path / "bad.toml"
-    p.write_text(text.replace("[profiles.smoke]\n", "[profiles.smoke]\n" + line, 1))
-    return p
+def _smoke_variant(where: Path, lines: str):
+    """A copy of the matrix (and its model) under ``where`` with ``lines`` opening the smoke profile,
+    and a CLI runner on that copy with its results under ``where``."""
+    import shutil
+
+    text = (ROOT / "experiments.toml").read_text()
+    assert "[profiles.smoke]\n" in text
+    where.mkdir(parents=True, exist_ok=True)
+    toml = where / "experiments.toml"
+    toml.write_text(text.replace("[profiles.smoke]\n", "[profiles.smoke]\n" + lines, 1))
+    shutil.copytree(ROOT / "models", where / "models")
+
+    def cli(*args):
+        return CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(where / "results"), *args])
+
+    return toml, cli
