@@ -71,7 +71,7 @@ def _broken(tmp_path: Path, old: str, new: str) -> Path:
         ('model_selection = "best_validation"', 'model_selection = "best"',
          r"profiles\.quick\.model_selection: expected 'final' or 'best_validation'"),
         ("validation_seed = 7000001", "validation_seed = 20250703", r"would reuse the evaluation seeds"),
-        ("validation_every = 10000", "validation_every = -5",
+        ("validation_horizon_s = 300.0", "validation_horizon_s = 300.0\nvalidation_every = -5",
          r"profiles\.quick\.validation_every: expected an integer >= 0"),
         ('observation = ["target_body"', 'observation = ["target_bdy"',
          r"env\.observation: expected a non-empty list"),
