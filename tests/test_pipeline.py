@@ -325,3 +325,28 @@ def _smoke_variant(where: Path, lines: str):
         return CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(where / "results"), *args])
 
     return toml, cli
+
+
+def test_resume_drops_the_best_weights_kept_after_its_checkpoint(tmp_path):
+    """A resume from step S removes the ``validation_best`` weights recorded after S (rows and
+    files): their scores are deleted with the rest of the curve after S, so they could not be ranked."""
+    from capctl import pipeline
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    st = Store(f"sqlite:///{tmp_path / 'r.db'}", results_dir=tmp_path)
+    exp = repo.ensure_experiment(st, "1", 1, "default", "test", ())
+    run = repo.create_run(st, name="r", kind="expert", experiment_id=exp, config={"x": 1}, versions={},
+                          git_commit=None)
+    for step in (100, 400):
+        f = tmp_path / f"model_val_{step}.zip"
+        f.write_bytes(b"weights %d" % step)
+        repo.add_artifact(st, run, "validation_best", f, step=step)
+    ck = tmp_path / "checkpoint_400.zip"
+    ck.write_bytes(b"checkpoint")
+    repo.add_artifact(st, run, "checkpoint", ck, step=400)
+    pipeline._drop_artifacts_after(st, run, "validation_best", 300)
+    assert [a.step for a in repo.artifacts_of(st, run, "validation_best")] == [100]
+    assert (tmp_path / "model_val_100.zip").exists() and not (tmp_path / "model_val_400.zip").exists()
+    assert [a.step for a in repo.artifacts_of(st, run, "checkpoint")] == [400]  # other kinds untouched
+    st.dispose()
