@@ -259,10 +259,16 @@ def model_candidates(store: Store, run_id: int) -> dict[int, Any]:
 
 def _drop_artifacts_after(store: Store, run_id: int, kind: str, step: int) -> None:
     """Remove a run's ``kind`` artifacts (rows and files) recorded after ``step`` (a resume's start)."""
-    for a in repo.artifacts_of(store, run_id, kind):
-        if a.step is not None and int(a.step) > step:
-            (store.results_dir / a.path).unlink(missing_ok=True)
-            repo.remove_artifact(store, a.id)
+    _remove_artifacts(store, [a for a in repo.artifacts_of(store, run_id, kind)
+                              if a.step is not None and int(a.step) > step])
+
+
+def _remove_artifacts(store: Store, arts) -> None:
+    """Delete these artifacts' files (or folders) under the results directory, and their rows."""
+    for a in arts:
+        p = store.results_dir / a.path
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        repo.remove_artifact(store, a.id)
 
 
 def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume: bool | str, force: bool,
@@ -451,10 +457,7 @@ class RunRecorder:
 
     def replace_artifact(self, kind: str, path: Path, save: Callable[[Path], None], step: int) -> None:
         """Write a new artifact of this kind and drop the older ones (the big replay buffers)."""
-        for old in repo.artifacts_of(self.store, self.run_id, kind):
-            p = self.store.results_dir / old.path
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-            repo.remove_artifact(self.store, old.id)
+        _remove_artifacts(self.store, repo.artifacts_of(self.store, self.run_id, kind))
         save(path)
         repo.add_artifact(self.store, self.run_id, kind, path, step=step)
 
