@@ -303,6 +303,15 @@ def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
             assert res["rms_deg"] == pytest.approx(val[best]["rms_deg"], rel=1e-9)
             assert res["duty_cycle"] == pytest.approx(val[best]["duty_cycle"], abs=1e-12)
     assert between >= 1, "no run picked weights between checkpoints: the test did not exercise validation_every"
+    # the checkpoint curve evaluates the kept weights too: a point at their step beside the checkpoints
+    for run_id in (1, 2, 3):
+        ev = cli("evaluate", "--run", str(run_id), "--checkpoints", "--horizon", "5")
+        assert ev.exit_code == 0, ev.output
+        kept = {x[0] for x in con.execute("select step from artifacts where run_id=? and kind='validation_best'",
+                                          (run_id,))}
+        steps = {x[0] for x in con.execute("select step from metrics where run_id=? and name like 'eval_5s/%'",
+                                           (run_id,))}
+        assert steps == {300, 600} | kept
     _, bad_cli = _smoke_variant(tmp_path / "bad", "validation_every = 100\n")  # smoke hands on its final model
     bad = bad_cli("experiments")
     assert bad.exit_code == 2 and "validation_every" in bad.output and "best_validation" in bad.output

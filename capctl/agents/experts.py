@@ -151,8 +151,8 @@ class HookDispatcher:
         self._t_beat = time.monotonic()
 
     def step(self, model: BaseAlgorithm, n: int, infos, losses: Callable[[], dict[str, Any]],
-             before_checkpoint: Callable[[], None] | None = None) -> None:
-        """``before_checkpoint`` brings ``model``'s weights up to date (the lockstep trainer's export)
+             sync_weights: Callable[[], None] | None = None) -> None:
+        """``sync_weights`` brings ``model``'s weights up to date (the lockstep trainer's export)
         before a checkpoint or a validation reads them."""
         h = self.h
         if h.on_episode is not None:
@@ -165,12 +165,12 @@ class HookDispatcher:
                             vals[k] = float(v)
                     h.on_episode(n, vals)
         if h.on_checkpoint is not None and h.checkpoint_every and n % h.checkpoint_every == 0:
-            if before_checkpoint is not None:
-                before_checkpoint()
+            if sync_weights is not None:
+                sync_weights()
             h.on_checkpoint(model, n)
         elif h.on_validate is not None and h.validate_every and n % h.validate_every == 0:
-            if before_checkpoint is not None:
-                before_checkpoint()
+            if sync_weights is not None:
+                sync_weights()
             h.on_validate(model, n)
         if h.on_progress is not None or h.on_heartbeat is not None:
             now = time.monotonic()

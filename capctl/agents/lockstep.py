@@ -241,7 +241,7 @@ class LockstepSAC:
     i's private streams (:func:`capture_rng` right after building it gives a fresh run the draws it
     would take alone; None: :meth:`RunRNG.for_resumed`); ``totals[i]`` its budget in env steps; ``hooks[i]`` its
     :class:`~capctl.agents.experts.TrainHooks`, called as a single run's are (its model synced before
-    each checkpoint).
+    each checkpoint and each validation).
     """
 
     def __init__(self, models: Sequence[SAC], totals: Sequence[int], rngs: Sequence[RunRNG] | None = None,
@@ -489,7 +489,7 @@ class LockstepSAC:
                 m.num_timesteps += 1
                 if r.hooks is not None:
                     r.hooks.step(m, m.num_timesteps, infos, lambda r=r: r.losses,
-                                 before_checkpoint=lambda i=i: self.sync([i]))
+                                 sync_weights=lambda i=i: self.sync([i]))
                 m._update_info_buffer(infos, dones)
                 m._store_transition(m.replay_buffer, buffer_action, new_obs, rewards, dones, infos)
                 m._update_current_progress_remaining(m.num_timesteps, m._total_timesteps)
