@@ -1,8 +1,13 @@
-"""Issue 7's learning-quality table: every finished quick-profile expert of experiment 1 in the
-results database, by trainer and seed, with its checkpoint curve (``capctl evaluate --run ID
---checkpoints``) and its evaluation over T (``capctl evaluate --run ID``).
+"""Issue 7's learning-quality table: every finished expert of experiment 1 at one budget of one
+profile, by trainer (sb3, lean, lockstep) and seed: its validation duty cycle at checkpoints (the
+``val_300s/*`` scores a ``best_validation`` profile records while training), the step it hands on,
+and its evaluation over T (``capctl evaluate --run ID``); then, per trainer, how many seeds learn
+(duty >= 0.9 over T) and the mean +- sample std of duty and RMS.
 
-    python studies/quality_table.py [--db sqlite:///results/capctl.db]
+    python studies/quality_table.py [--db sqlite:///results/capctl.db] [--profile quick] [--timesteps 600000]
+
+Markdown on stdout, for ``docs/learning.md``. Runs without an evaluation over T are listed with
+the command that makes it.
 """
 
 from __future__ import annotations
@@ -14,40 +19,62 @@ from capctl.report import queries
 from capctl.store import repo
 from capctl.store.db import Store
 
+LEARNED = 0.9  # duty cycle over T from which a seed counts as having learned the task
+
+
+def _trainer(r: queries.RunRow) -> str:
+    return r.config.get("trainer") or "sb3"  # sb3 runs record no trainer (their config predates the choice)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--db", default="sqlite:///results/capctl.db")
     ap.add_argument("--profile", default="quick")
+    ap.add_argument("--timesteps", type=int, default=600_000, help="the runs' budget (total_timesteps)")
+    ap.add_argument("--every", type=int, default=100_000, help="a column every this many steps")
     args = ap.parse_args()
     st = Store(args.db, create=False)
     runs = [r for r in queries.runs(st, ["expert"]) if r.status == "finished" and r.profile == args.profile
-            and r.exp_key == "1"]
-    evals = {r.parent_run_id: r for r in queries.runs(st, ["evaluation"]) if r.parent_run_id is not None
-             and r.config.get("horizon_s") == 2500.0}
+            and r.exp_key == "1" and r.config.get("total_timesteps") == args.timesteps
+            and r.algo == "sac" and r.reward == "refined"]
+    evals: dict[int, queries.RunRow] = {}
+    for e in queries.runs(st, ["evaluation"]):  # oldest first: the newest evaluation over T wins
+        if e.status == "finished" and e.parent_run_id is not None and e.config.get("horizon_s") == 2500.0:
+            evals[e.parent_run_id] = e
     means = queries.eval_means(st, [e.id for e in evals.values()])
-    steps = (25_000, 50_000, 75_000, 100_000)
-    print("| trainer | seed | run | " + " | ".join(f"{s // 1000}k (300 s)" for s in steps) + " | T = 2500 s |")
-    print("| --- | ---: | ---: |" + " ---: |" * (len(steps) + 1))
-    by_trainer: dict[str, list[float]] = {}
-    for r in sorted(runs, key=lambda r: (r.config.get("trainer", "sb3"), r.seed)):
-        curve = {(step, name): v for step, name, v in repo.metrics_of(st, r.id) if name.startswith("eval_300s/")}
-        cells = [f"{curve[(s, 'eval_300s/duty_cycle')]:.3f} / {curve[(s, 'eval_300s/rms_deg')]:.1f}"
-                 if (s, "eval_300s/duty_cycle") in curve else "" for s in steps]
+    steps = list(range(args.every, args.timesteps + 1, args.every))
+    print("| trainer | seed | run | " + " | ".join(f"val {s // 1000}k" for s in steps)
+          + " | handed-on step | over T: duty / RMS |")
+    print("| --- | ---: | ---: |" + " ---: |" * (len(steps) + 2))
+    by_trainer: dict[str, list[tuple[float, float]]] = {}
+    missing = []
+    for r in sorted(runs, key=lambda r: (_trainer(r), r.seed, r.id)):
+        curve = {(step, name): v for step, name, v in repo.metrics_of(st, r.id)}
+        cells = [f"{curve[(s, 'val_300s/duty_cycle')]:.3f}" if (s, "val_300s/duty_cycle") in curve else ""
+                 for s in steps]
+        sel = [v for (s, name), v in curve.items() if name == "select/selected_step"]
+        cells.append(f"{int(sel[-1]):,}" if sel else "final")
         ev = evals.get(r.id)
         if ev is not None and ev.id in means:
             m = means[ev.id].means
-            duty = m.get("duty_cycle", m.get("duty cycle"))
-            rms = m.get("rms_deg", m.get("RMS"))
-            cells.append(f"{duty:.3f} / {rms:.1f}")
-            by_trainer.setdefault(r.config.get("trainer", "sb3"), []).append(rms)
+            cells.append(f"{m['duty cycle']:.3f} / {m['RMS']:.2f}")
+            by_trainer.setdefault(_trainer(r), []).append((m["duty cycle"], m["RMS"]))
         else:
             cells.append("")
-        print(f"| {r.config.get('trainer', 'sb3')} | {r.seed} | {r.id} | " + " | ".join(cells) + " |")
+            missing.append(r.id)
+        print(f"| {_trainer(r)} | {r.seed} | {r.id} | " + " | ".join(cells) + " |")
     print()
-    for t, rms in by_trainer.items():
-        sd = statistics.stdev(rms) if len(rms) > 1 else float("nan")
-        print(f"- {t}: RMS over T {statistics.mean(rms):.1f} +- {sd:.1f} deg (n = {len(rms)})")
+    for t, vals in sorted(by_trainer.items()):
+        duty, rms = [v[0] for v in vals], [v[1] for v in vals]
+
+        def sd(x: list[float]) -> float:
+            return statistics.stdev(x) if len(x) > 1 else float("nan")
+
+        print(f"- {t}: {sum(d >= LEARNED for d in duty)} of {len(duty)} seeds learn (duty >= {LEARNED} over T); "
+              f"duty {statistics.mean(duty):.3f} +- {sd(duty):.3f}, RMS {statistics.mean(rms):.2f} +- "
+              f"{sd(rms):.2f} deg (n = {len(duty)})")
+    for run_id in missing:
+        print(f"- run {run_id}: no evaluation over T yet: `capctl evaluate --run {run_id}`")
 
 
 if __name__ == "__main__":
