@@ -1,10 +1,11 @@
 """Issue 7's learning-quality table: every finished expert of experiment 1 at one budget of one
-profile, by trainer (sb3, lean, lockstep) and seed: its validation duty cycle at checkpoints (the
+profile, by trainer (sb3, lean, lockstep) and seed: its duty cycle at checkpoints (by default the
 ``val_300s/*`` scores a ``best_validation`` profile records while training), the step it hands on,
 and its evaluation over T (``capctl evaluate --run ID``); then, per trainer, how many seeds learn
 (duty >= 0.9 over T) and the mean +- sample std of duty and RMS.
 
     python studies/quality_table.py [--db sqlite:///results/capctl.db] [--profile quick] [--timesteps 600000]
+    python studies/quality_table.py --timesteps 100000 --every 25000 --curve eval_300s   # session 2's table
 
 Markdown on stdout, for ``docs/learning.md``. Runs without an evaluation over T are listed with
 the command that makes it.
@@ -32,6 +33,8 @@ def main() -> None:
     ap.add_argument("--profile", default="quick")
     ap.add_argument("--timesteps", type=int, default=600_000, help="the runs' budget (total_timesteps)")
     ap.add_argument("--every", type=int, default=100_000, help="a column every this many steps")
+    ap.add_argument("--curve", default="val_300s", help="the per-checkpoint scores: val_300s (recorded while "
+                    "training) or eval_300s (`capctl evaluate --run ID --checkpoints`)")
     args = ap.parse_args()
     st = Store(args.db, create=False)
     runs = [r for r in queries.runs(st, ["expert"]) if r.status == "finished" and r.profile == args.profile
@@ -43,14 +46,15 @@ def main() -> None:
             evals[e.parent_run_id] = e
     means = queries.eval_means(st, [e.id for e in evals.values()])
     steps = list(range(args.every, args.timesteps + 1, args.every))
-    print("| trainer | seed | run | " + " | ".join(f"val {s // 1000}k" for s in steps)
+    duty_key = f"{args.curve}/duty_cycle"
+    print("| trainer | seed | run | " + " | ".join(f"{args.curve} {s // 1000}k" for s in steps)
           + " | handed-on step | over T: duty / RMS |")
     print("| --- | ---: | ---: |" + " ---: |" * (len(steps) + 2))
     by_trainer: dict[str, list[tuple[float, float]]] = {}
     missing = []
     for r in sorted(runs, key=lambda r: (_trainer(r), r.seed, r.id)):
         curve = {(step, name): v for step, name, v in repo.metrics_of(st, r.id)}
-        cells = [f"{curve[(s, 'val_300s/duty_cycle')]:.3f}" if (s, "val_300s/duty_cycle") in curve else ""
+        cells = [f"{curve[(s, duty_key)]:.3f}" if (s, duty_key) in curve else ""
                  for s in steps]
         sel = [v for (s, name), v in curve.items() if name == "select/selected_step"]
         cells.append(f"{int(sel[-1]):,}" if sel else "final")
