@@ -249,21 +249,27 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
                               f"profile {prof})", missing)
     plt = _pyplot()
     nrows, ncols = _grid(len(panels))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(6.0 * ncols, 3.8 * nrows), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(6.0 * ncols, 4.6 * nrows), dpi=110, squeeze=False)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = ["-", "--", ":", "-."]
     for ax, (key, lines) in zip(axes.flat, panels):
         labels = list(dict.fromkeys(lbl for lbl, *_ in lines))
+        imitated = {run.config.get("expert_run") for _, run, *_ in lines if run.kind == "learner"}
+        nth: dict[str, int] = {}
         for lbl, run, _metric, steps, smooth in lines:
             c = colors[labels.index(lbl) % len(colors)]
+            k = nth[lbl] = nth.get(lbl, -1) + 1  # one colour per role, one line style per seed within it
             seed = f", seed {run.seed}" if run.seed is not None else ""
-            ax.plot(steps, smooth, lw=1.2, color=c, label=f"{lbl} (run {run.id}{seed})")
+            src = f", imitates run {run.config['expert_run']}" if run.config.get("expert_run") is not None else ""
+            ax.plot(steps, smooth, lw=2.2 if run.id in imitated else 1.2, color=c, ls=styles[k % len(styles)],
+                    label=f"{lbl} (run {run.id}{seed}{src})" + (": imitated" if run.id in imitated else ""))
         ax.set_title(f"Experiment {key}: {cat.matrix.experiment(key).description}", fontsize=8)
         ax.set_xlabel("timesteps")
         ax.set_ylabel("mean episode reward")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, loc="lower right")
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)  # off the lines
     fig.suptitle(short, fontsize=9)
     fig.tight_layout()
     tag = (ablation or "learner-vs-expert")
