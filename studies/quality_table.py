@@ -4,7 +4,8 @@ profile, by trainer (sb3, lean, lockstep) and seed: its duty cycle at checkpoint
 and its evaluation over T (``capctl evaluate --run ID``); then, per trainer, how many seeds learn
 (duty >= 0.9 over T) and the mean +- sample std of duty and RMS.
 
-    python studies/quality_table.py [--db sqlite:///results/capctl.db] [--profile quick] [--timesteps 600000]
+    python studies/quality_table.py [--db sqlite:///results/capctl.db] [--experiments experiments.toml]
+                                    [--profile quick] [--timesteps 600000]
     python studies/quality_table.py --timesteps 100000 --every 25000 --curve eval_300s   # session 2's table
 
 Markdown on stdout, for ``docs/learning.md``. Runs without an evaluation over T are listed with
@@ -16,7 +17,9 @@ from __future__ import annotations
 import argparse
 import statistics
 
+from capctl.config import load_matrix
 from capctl.report import queries
+from capctl.report.tables import EXPERT, Catalog
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -27,9 +30,14 @@ def _trainer(r: queries.RunRow) -> str:
     return r.config.get("trainer") or "sb3"  # sb3 runs record no trainer (their config predates the choice)
 
 
+def _sd(x: list[float]) -> float:
+    return statistics.stdev(x) if len(x) > 1 else float("nan")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--db", default="sqlite:///results/capctl.db")
+    ap.add_argument("--experiments", default="experiments.toml")
     ap.add_argument("--profile", default="quick")
     ap.add_argument("--timesteps", type=int, default=600_000, help="the runs' budget (total_timesteps)")
     ap.add_argument("--every", type=int, default=100_000, help="a column every this many steps")
@@ -37,14 +45,9 @@ def main() -> None:
                     "training) or eval_300s (`capctl evaluate --run ID --checkpoints`)")
     args = ap.parse_args()
     st = Store(args.db, create=False)
-    runs = [r for r in queries.runs(st, ["expert"]) if r.status == "finished" and r.profile == args.profile
-            and r.exp_key == "1" and r.config.get("total_timesteps") == args.timesteps
-            and r.algo == "sac" and r.reward == "refined"]
-    evals: dict[int, queries.RunRow] = {}
-    for e in queries.runs(st, ["evaluation"]):  # oldest first: the newest evaluation over T wins
-        if e.status == "finished" and e.parent_run_id is not None and e.config.get("horizon_s") == 2500.0:
-            evals[e.parent_run_id] = e
-    means = queries.eval_means(st, [e.id for e in evals.values()])
+    cat = Catalog(st, load_matrix(args.experiments))  # the reports' selection: SAC experts, evaluations at T
+    runs = [r for r in cat.candidates(EXPERT, "1", args.profile)
+            if r.status == "finished" and r.config.get("total_timesteps") == args.timesteps]
     steps = list(range(args.every, args.timesteps + 1, args.every))
     duty_key = f"{args.curve}/duty_cycle"
     print("| trainer | seed | run | " + " | ".join(f"{args.curve} {s // 1000}k" for s in steps)
@@ -54,13 +57,12 @@ def main() -> None:
     missing = []
     for r in sorted(runs, key=lambda r: (_trainer(r), r.seed, r.id)):
         curve = {(step, name): v for step, name, v in repo.metrics_of(st, r.id)}
-        cells = [f"{curve[(s, duty_key)]:.3f}" if (s, duty_key) in curve else ""
-                 for s in steps]
+        cells = [f"{curve[(s, duty_key)]:.3f}" if (s, duty_key) in curve else "" for s in steps]
         sel = [v for (s, name), v in curve.items() if name == "select/selected_step"]
         cells.append(f"{int(sel[-1]):,}" if sel else "final")
-        ev = evals.get(r.id)
-        if ev is not None and ev.id in means:
-            m = means[ev.id].means
+        ev = cat.evaluation_at_t(r)  # the newest finished evaluation at the run's own T
+        if ev is not None:
+            m = cat.means[ev.id].means
             cells.append(f"{m['duty cycle']:.3f} / {m['RMS']:.2f}")
             by_trainer.setdefault(_trainer(r), []).append((m["duty cycle"], m["RMS"]))
         else:
@@ -70,13 +72,9 @@ def main() -> None:
     print()
     for t, vals in sorted(by_trainer.items()):
         duty, rms = [v[0] for v in vals], [v[1] for v in vals]
-
-        def sd(x: list[float]) -> float:
-            return statistics.stdev(x) if len(x) > 1 else float("nan")
-
         print(f"- {t}: {sum(d >= LEARNED for d in duty)} of {len(duty)} seeds learn (duty >= {LEARNED} over T); "
-              f"duty {statistics.mean(duty):.3f} +- {sd(duty):.3f}, RMS {statistics.mean(rms):.2f} +- "
-              f"{sd(rms):.2f} deg (n = {len(duty)})")
+              f"duty {statistics.mean(duty):.3f} +- {_sd(duty):.3f}, RMS {statistics.mean(rms):.2f} +- "
+              f"{_sd(rms):.2f} deg (n = {len(duty)})")
     for run_id in missing:
         print(f"- run {run_id}: no evaluation over T yet: `capctl evaluate --run {run_id}`")
 
