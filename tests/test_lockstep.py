@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -141,6 +142,10 @@ def test_incompatible_models_are_refused(matrix):
     c = _build(matrix, 2, batch_size=32)
     with pytest.raises(ValueError, match="batch size"):
         compatible([a, c])
+    d = _build(matrix, 3)  # the actions of all runs are rescaled at once: one action space
+    d.action_space = gym.spaces.Box(-2.0, 2.0, d.action_space.shape, np.float32)
+    with pytest.raises(ValueError, match="action space"):
+        compatible([a, d])
 
 
 def test_cli_lockstep_records_each_run(tmp_path, monkeypatch):

@@ -100,6 +100,7 @@ def _shape_key(model: SAC) -> tuple:
         model.batch_size, model.learning_starts, model.target_update_interval,
         model.gradient_steps, model.train_freq.frequency, model.train_freq.unit.value,
         float(model.target_entropy),
+        tuple(np.ravel(model.action_space.low)), tuple(np.ravel(model.action_space.high)),
     )
 
 
@@ -121,7 +122,7 @@ def compatible(models: Sequence[SAC]) -> None:
             raise ValueError("lockstep does not support VecNormalize or memory-optimised replay buffers")
     keys = {_shape_key(m) for m in models}
     if len(keys) > 1:
-        raise ValueError("lockstep runs must share network shapes, batch size and learning_starts")
+        raise ValueError("lockstep runs must share network shapes, batch size, learning_starts and action space")
 
 
 def _stored(t: th.Tensor) -> th.Tensor:
@@ -183,20 +184,34 @@ class _Adam:
         self.exp_avg_sq = [m[1] for m in moments]
         self.steps = list(steps)  # per run
         self.betas, self.eps = betas, eps
+        # per tensor, its N per-run views, made once (unbinding every step cost ~1.5 % of an
+        # N = 8 update); the gradients' views are made again whenever autograd replaced a .grad
+        self._views = [[t.unbind(0) for t in ts] for ts in ([p.data for p in params], self.exp_avg, self.exp_avg_sq)]
+        self._grads: list[th.Tensor | None] = [None] * len(params)
+        self._grad_views: list[tuple[th.Tensor, ...]] = []
+
+    def _grad_views_now(self) -> list[tuple[th.Tensor, ...]]:
+        grads = [p.grad for p in self.params]
+        if any(g is not c for g, c in zip(grads, self._grads)):
+            self._grads = grads
+            self._grad_views = [g.unbind(0) for g in grads]
+        return self._grad_views
 
     def step(self, lrs: Sequence[float], runs: Sequence[int]) -> None:
         groups: dict[tuple[float, float], list[int]] = {}
         for i in runs:
             groups.setdefault((float(lrs[i]), self.steps[i]), []).append(i)
         n = self.params[0].shape[0]
+        p_views, m_views, v_views = self._views
+        g_views = self._grad_views_now()
         for (lr, step), idx in groups.items():
             # each run's own slices, tensor by tensor, exactly the tensors a single run's fused Adam
             # gets (one call over the stacked tensors would vectorise across runs and round differently)
             pick = (lambda views: views) if len(idx) == n else (lambda views, idx=idx: [views[i] for i in idx])
-            ps = [v for p in self.params for v in pick(p.data.unbind(0))]
-            gs = [v for p in self.params for v in pick(p.grad.unbind(0))]
-            ms = [v for m in self.exp_avg for v in pick(m.unbind(0))]
-            vs = [v for m in self.exp_avg_sq for v in pick(m.unbind(0))]
+            ps = [v for views in p_views for v in pick(views)]
+            gs = [v for views in g_views for v in pick(views)]
+            ms = [v for views in m_views for v in pick(views)]
+            vs = [v for views in v_views for v in pick(views)]
             st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
             th._fused_adam_(ps, gs, ms, vs, [], st, amsgrad=False, lr=lr, beta1=self.betas[0],
                             beta2=self.betas[1], weight_decay=0.0, eps=self.eps, maximize=False,
@@ -369,11 +384,11 @@ class LockstepSAC:
                 actor = None if len(policy_runs) == len(self.runs) else self.actor.select(sel)
                 actions, _ = self._actor(obs, noise, actor)
             actions = actions.numpy()
+            pol = self.runs[policy_runs[0]].model.policy  # one action space (compatible()); SB3's
+            buffer_actions = pol.scale_action(pol.unscale_action(actions.reshape(len(policy_runs), -1)))
+            env_actions = pol.unscale_action(buffer_actions)  # rescalings are elementwise: all rows at once
             for k, i in enumerate(policy_runs):
-                pol = self.runs[i].model.policy
-                unscaled = pol.unscale_action(actions[k].reshape((-1, *self.runs[i].model.action_space.shape)))
-                buffer_action = pol.scale_action(unscaled)
-                out[i] = (pol.unscale_action(buffer_action), buffer_action)
+                out[i] = (env_actions[k:k + 1], buffer_actions[k:k + 1])
         return [out[i] for i in active]
 
     def _sample(self, i: int) -> None:
