@@ -184,18 +184,9 @@ class _Adam:
         self.exp_avg_sq = [m[1] for m in moments]
         self.steps = list(steps)  # per run
         self.betas, self.eps = betas, eps
-        # per tensor, its N per-run views, made once (unbinding every step cost ~1.5 % of an
-        # N = 8 update); the gradients' views are made again whenever autograd replaced a .grad
+        # per tensor, its N per-run views, made once (unbinding every step cost ~1.5 % of an N = 8
+        # update); the gradients are new tensors every step (zero_grad sets them to None)
         self._views = [[t.unbind(0) for t in ts] for ts in ([p.data for p in params], self.exp_avg, self.exp_avg_sq)]
-        self._grads: list[th.Tensor | None] = [None] * len(params)
-        self._grad_views: list[tuple[th.Tensor, ...]] = []
-
-    def _grad_views_now(self) -> list[tuple[th.Tensor, ...]]:
-        grads = [p.grad for p in self.params]
-        if any(g is not c for g, c in zip(grads, self._grads)):
-            self._grads = grads
-            self._grad_views = [g.unbind(0) for g in grads]
-        return self._grad_views
 
     def step(self, lrs: Sequence[float], runs: Sequence[int]) -> None:
         groups: dict[tuple[float, float], list[int]] = {}
@@ -203,7 +194,7 @@ class _Adam:
             groups.setdefault((float(lrs[i]), self.steps[i]), []).append(i)
         n = self.params[0].shape[0]
         p_views, m_views, v_views = self._views
-        g_views = self._grad_views_now()
+        g_views = [p.grad.unbind(0) for p in self.params]
         for (lr, step), idx in groups.items():
             # each run's own slices, tensor by tensor, exactly the tensors a single run's fused Adam
             # gets (one call over the stacked tensors would vectorise across runs and round differently)
@@ -220,9 +211,10 @@ class _Adam:
                 self.steps[i] = step + 1.0
 
     def zero_grad(self) -> None:
-        grads = [p.grad for p in self.params if p.grad is not None]
-        if grads:
-            th._foreach_zero_(grads)
+        """As ``Optimizer.zero_grad()`` (set_to_none, what SB3 gets): backward then hands over its
+        gradients instead of adding them to zeroed ones (that add and zeroing cost ~4 % of an update)."""
+        for p in self.params:
+            p.grad = None
 
 
 def _opt_moments(opt: th.optim.Optimizer, params: Sequence[th.Tensor]) -> tuple[list[tuple], float]:
