@@ -232,13 +232,17 @@ def _opt_moments(opt: th.optim.Optimizer, params: Sequence[th.Tensor]) -> tuple[
 
 @dataclass
 class _RunView:
-    """What one run keeps beside the stacks: its model, generators, hooks and last losses."""
+    """What one run keeps beside the stacks: its model, generators, hooks and last losses (the stacked
+    losses of its last gradient step, row ``i`` its own: read only when logged)."""
 
     model: SAC
     rng: RunRNG
     total: int
     hooks: HookDispatcher | None = None
     losses: dict[str, th.Tensor] = field(default_factory=dict)
+
+    def last_losses(self, i: int) -> dict[str, th.Tensor]:
+        return {k: v[i] for k, v in self.losses.items()}
 
 
 class LockstepSAC:
@@ -473,7 +477,7 @@ class LockstepSAC:
         losses = {"train/actor_loss": actor_loss_runs.detach(), "train/critic_loss": critic_loss_runs.detach(),
                   "train/ent_coef": ent_coef.detach().reshape(n), "train/ent_coef_loss": ent_loss_runs.detach()}
         for i in runs:
-            self.runs[i].losses = {k: v[i] for k, v in losses.items()}
+            self.runs[i].losses = losses
 
     # -- the loop ------------------------------------------------------------------------------
     def learn(self, on_progress: Callable[[int], None] | None = None) -> list[SAC]:
@@ -495,7 +499,7 @@ class LockstepSAC:
                 new_obs, rewards, dones, infos = m.env.step(action)
                 m.num_timesteps += 1
                 if r.hooks is not None:
-                    r.hooks.step(m, m.num_timesteps, infos, lambda r=r: r.losses,
+                    r.hooks.step(m, m.num_timesteps, infos, lambda r=r, i=i: r.last_losses(i),
                                  sync_weights=lambda i=i: self.sync([i]))
                 m._update_info_buffer(infos, dones)
                 m._store_transition(m.replay_buffer, buffer_action, new_obs, rewards, dones, infos)
