@@ -97,6 +97,11 @@ def main(argv: list[str] | None = None) -> int:
 
         sp = args.timesteps / statistics.median(t_plain)
         sl = n * args.timesteps / statistics.median(t_lock)
+        # each plain run against the lockstep run next to it (same repeat): the spread is the noise
+        pairs = [n * tp / tl for tp, tl in zip(t_plain, t_lock)]
+        print(f"  N={n}: plain SB3 " + ", ".join(f"{args.timesteps / t:.0f}" for t in t_plain)
+              + " steps/s; lockstep per run " + ", ".join(f"{n * args.timesteps / t:.0f}" for t in t_lock)
+              + "; ratio per pair " + ", ".join(f"{r:.2f}" for r in pairs), flush=True)
         rows.append((n, sp, sl))
         if n == 8:
             _util.result_line("lockstep N= 8 per run vs plain SB3", sl, sp, TARGET_N8)
