@@ -328,6 +328,12 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         start = 0
     rdir = run_dir(store, run_id, f"{e.label}-{algo}")
     rec = RunRecorder(store, run_id)
+    sel = cfg.get("selection")
+    if start and sel is not None and start not in validation_scores(store, run_id, sel):
+        # the checkpoint resumed from lost its score (the process died between saving it and
+        # recording the score): score it now, or the selection could never hand it on
+        rec.metrics(start, validate(model, spec, sel))
+        rec.flush()
 
     def on_checkpoint(model, step: int) -> None:
         rec.flush()
@@ -336,13 +342,13 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         repo.add_artifact(store, run_id, "checkpoint", zp, step=step)
         if hasattr(model, "save_replay_buffer"):
             rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl", model.save_replay_buffer, step)
-        if cfg.get("selection") is not None:
-            rec.metrics(step, validate(model, spec, cfg["selection"]))
+        if sel is not None:
+            rec.metrics(step, validate(model, spec, sel))
+            rec.flush()  # the checkpoint and its score land together
         repo.heartbeat(store, run_id, step)
 
     def on_validate(model, step: int) -> None:
         """Score the policy between checkpoints; keep its weights only while they are the best so far."""
-        sel = cfg["selection"]
         rec.metrics(step, validate(model, spec, sel))
         rec.flush()
         scores, cands = validation_scores(store, run_id, sel), model_candidates(store, run_id)
@@ -350,7 +356,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
             rec.replace_artifact("validation_best", rdir / f"model_val_{step:09d}.zip", model.save, step)
         repo.heartbeat(store, run_id, step)
 
-    every = int((cfg.get("selection") or {}).get("every", 0))
+    every = int((sel or {}).get("every", 0))
     hooks = experts.TrainHooks(
         on_progress=(lambda n: progress(n, total)) if progress else None,
         on_episode=rec.metrics, on_checkpoint=on_checkpoint,

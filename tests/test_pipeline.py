@@ -318,6 +318,43 @@ def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
     assert not (tmp_path / "bad" / "results").exists()
 
 
+def test_resume_scores_a_checkpoint_whose_score_was_lost(tmp_path):
+    """A process killed between saving a checkpoint and recording its validation score: the resume
+    from that checkpoint scores it first, so the selection can still hand it on."""
+    from stable_baselines3 import SAC
+
+    from capctl.agents import experts
+    from capctl.config import load_matrix
+    from capctl.evaluation.batch import evaluate_policy
+
+    toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n')
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "capctl", "--experiments", str(toml), "--results", str(tmp_path / "results"),
+           "train", "expert", "--exp", "1", "--profile", "smoke"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert _wait_for(lambda: _checkpoints(tmp_path) >= 1), "no checkpoint was recorded"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    con = _db(tmp_path)
+    con.execute("delete from metrics where name like 'val_5s/%' and step = 300")  # the score that was lost
+    con.commit()
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--resume")
+    assert r.exit_code == 0, r.output
+    val = {x["step"]: x["value"] for x in con.execute("select step, value from metrics where run_id = 1 and "
+                                                      "name = 'val_5s/rms_deg'")}
+    assert sorted(val) == [300, 600]
+    ck = con.execute("select path from artifacts where run_id = 1 and kind = 'checkpoint' and step = 300").fetchone()
+    pol = experts.policy_function(SAC.load(tmp_path / "results" / ck["path"], device="cpu"))
+    vspec = load_matrix(toml).env_spec(1, profile="smoke").with_overrides(eval_seed=7000001, eval_horizon_s=5.0)
+    assert evaluate_policy(vspec, pol).mean["rms_deg"] == pytest.approx(val[300], rel=1e-9)  # its own weights
+    con.close()
+
+
 def _smoke_variant(where: Path, lines: str):
     """A copy of the matrix (and its model) under ``where`` with ``lines`` opening the smoke profile,
     and a CLI runner on that copy with its results under ``where``."""
