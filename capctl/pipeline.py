@@ -67,8 +67,12 @@ def run_dir(store: Store, run_id: int, name: str) -> Path:
 
 
 def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
-                  timesteps: int | None, trainer: str = "sb3") -> dict[str, Any]:
-    """The resolved config of an expert run: everything that decides its result."""
+                  timesteps: int | None, trainer: str | None = None) -> dict[str, Any]:
+    """The resolved config of an expert run: everything that decides its result.
+
+    ``trainer=None`` is the default trainer of the algorithm (:func:`default_trainer`): LeanSAC for
+    SAC, SB3's own update for DDPG.
+    """
     e = matrix.experiment(exp)
     a = matrix.algorithm(algo)
     if a.kind == "ppo":
@@ -92,6 +96,8 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
                             "horizon_s": p.validation_horizon_s}
         if p.validation_every:  # recorded only when set, so runs validated at checkpoints keep their identity
             cfg["selection"]["every"] = p.validation_every
+    if trainer is None:
+        trainer = default_trainer(a.kind)
     if trainer not in ("sb3", "lean", "lockstep"):
         raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
     if trainer != "sb3":  # recorded only when not SB3's own, so SB3 runs keep their identity
@@ -99,6 +105,12 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
             raise UserError(f"the {trainer} trainer is for SAC experts; DDPG trains with SB3's own update")
         cfg["trainer"] = trainer
     return cfg
+
+
+def default_trainer(algo_kind: str) -> str:
+    """The trainer of an expert run that names none: ``"lean"`` (LeanSAC, SB3's SAC update with less
+    overhead, tested equal to it: ``docs/lockstep.md``) for SAC; ``"sb3"`` for the others."""
+    return "lean" if algo_kind == "sac" else "sb3"
 
 
 def _imitation_from(cfg: dict[str, Any]):
@@ -368,7 +380,8 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
 
 def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", reward: str | None = None,
                  seed: int = 0, profile: str = "quick", timesteps: int | None = None, resume: bool | str = False,
-                 force: bool = False, progress: Progress | None = None, trainer: str = "sb3") -> TrainOutcome:
+                 force: bool = False, progress: Progress | None = None, trainer: str | None = None
+                 ) -> TrainOutcome:
     """Train (or resume) one expert; record the run, checkpoints, curve and final model.
 
     ``resume=True`` continues the newest interrupted run of this config (an error if there is none);

@@ -9,6 +9,7 @@ import pytest
 import torch
 from stable_baselines3 import SAC
 
+from capctl import pipeline
 from capctl.agents import experts
 from capctl.agents.lean_sac import LeanSAC
 from capctl.config import load_matrix
@@ -112,8 +113,18 @@ def test_cli_trains_with_the_lean_trainer_and_records_it(tmp_path):
     (cfg,) = con.execute("select json_extract(config, '$.trainer') from runs").fetchone()
     assert cfg == "lean"
     r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--profile", "smoke"])
-    assert r.exit_code == 0 and "finished" in r.output  # the SB3 trainer is another config: trained anew
+    assert r.exit_code == 0 and "already trained" in r.output, r.output  # lean is the default for SAC
+    r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--profile", "smoke",
+                                 "--trainer", "sb3"])
+    assert r.exit_code == 0 and "finished" in r.output  # SB3's own trainer is another config: trained anew
     assert con.execute("select count(*) from runs where kind='expert'").fetchone()[0] == 2
+    (cfg,) = con.execute("select json_extract(config, '$.trainer') from runs where id = 2").fetchone()
+    assert cfg is None  # SB3 runs record no trainer, as before the default changed
+    r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--trainer", "fast"])
+    assert r.exit_code == 2 and "unknown trainer 'fast'" in r.output
     r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--algo", "ddpg",
                                  "--trainer", "lean"])
     assert r.exit_code == 2 and "for SAC experts" in r.output
+    m = load_matrix()
+    assert "trainer" not in pipeline.expert_config(m, "1", "ddpg", None, 0, "smoke", None)  # DDPG: SB3's own
+    assert pipeline.expert_config(m, "1", "sac", None, 0, "smoke", None)["trainer"] == "lean"

@@ -157,6 +157,6 @@ def test_worker_trains_ready_experts_in_lockstep(store, results):
     assert sum(1 for ev, _, msg in events if ev == "start" and msg == "lockstep x3") == 3
     runs = repo.list_runs(store, kind="expert")
     assert len(runs) == 4 and {r.status for r in runs} == {"finished"}
-    # three trained together; the fourth, alone, with the single-run trainer
-    assert sorted(r.config.get("trainer", "sb3") for r in runs) == ["lockstep", "lockstep", "lockstep", "sb3"]
+    # three trained together; the fourth, alone, with the single-run default (LeanSAC)
+    assert sorted(r.config.get("trainer", "sb3") for r in runs) == ["lean", "lockstep", "lockstep", "lockstep"]
     assert {j.run_id for j in queue.jobs(store) if j.stage == "expert"} == {r.id for r in runs}

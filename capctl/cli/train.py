@@ -24,9 +24,9 @@ def expert_cmd(
     timesteps: Annotated[int | None, typer.Option("--timesteps", help="override the profile's budget")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="continue the interrupted run of this config")] = False,
     force: Annotated[bool, typer.Option("--force", help="train again even if an identical run finished")] = False,
-    trainer: Annotated[str, typer.Option("--trainer", help="sb3 (SB3's SAC.train) | lean (LeanSAC: the same "
-                                                            "update, less overhead; opt-in until issue 7's "
-                                                            "learning-quality check)")] = "sb3",
+    trainer: Annotated[str | None, typer.Option("--trainer", help="lean (LeanSAC: SB3's SAC update with less "
+                                                                   "overhead; the default for SAC) | sb3 (SB3's "
+                                                                   "own SAC.train; the default for DDPG)")] = None,
     lockstep: Annotated[bool, typer.Option("--lockstep", help="train every --exp x --seeds run in one process, "
                                                               "networks stacked (docs/lockstep.md)")] = False,
     seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "
@@ -84,7 +84,7 @@ def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, for
 
     if not lockstep:
         raise UserError("several experiments or --seeds train together only with --lockstep")
-    if trainer != "sb3":
+    if trainer is not None:
         raise UserError("--lockstep is its own trainer: leave --trainer out")
     exps = _split(exp, "--exp")
     seed_list = int_list(",".join(_split(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
