@@ -66,6 +66,31 @@ def test_one_update_equals_sb3(spec):
         torch.testing.assert_close(b[k], a[k], rtol=1e-6, atol=1e-7, msg=k)
 
 
+def _denormal_survives() -> bool:
+    """Whether a float32 product below the smallest normal number stays non-zero (no FTZ/DAZ)."""
+    return (torch.tensor([1e-30]) * torch.tensor([1e-10])).item() != 0.0
+
+
+def test_denormals_are_flushed_inside_the_update_only(spec):
+    from capctl.agents.lean_sac import denormals_flushed
+
+    assert _denormal_survives()
+    with denormals_flushed() as supported:
+        inside = _denormal_survives()
+    assert _denormal_survives()  # off again: the simulator computes as without capctl
+    if not supported:
+        pytest.skip("this CPU cannot flush denormals")
+    assert not inside
+    seen = []
+    _, lean = _pair(spec)
+    opt = lean.critic.optimizer
+    orig = opt.step
+    opt.step = lambda *a, **k: (seen.append(_denormal_survives()), orig(*a, **k))[1]
+    lean.train(gradient_steps=2, batch_size=64)
+    assert seen == [False, False]  # the update ran flushed...
+    assert _denormal_survives()  # ...and the process is as before
+
+
 def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
     _, lean = _pair(spec)
     lean.learn(100, reset_num_timesteps=False)

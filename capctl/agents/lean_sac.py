@@ -14,7 +14,10 @@ against ``target_entropy``, Polyak-averaged targets) with the per-operation over
   critic-weight gradients of the actor loss and then throws them away);
 * the actor's squashed-Gaussian sample and log-probability, and the critics' forward passes, are
   the same operations on the same layers in the same order (the same random draws too), without
-  building a ``torch.distributions.Normal`` and a chain of ``Module.__call__`` per step.
+  building a ``torch.distributions.Normal`` and a chain of ``Module.__call__`` per step;
+* denormal floats flushed to zero while the update runs (:func:`denormals_flushed`): after a few
+  hundred updates on this task some products fall below float32's smallest normal number, which
+  x86 CPUs compute in microcode, tens of times slower (TensorFlow and XLA flush them by default).
 
 Saved models are ordinary SB3 SAC zips (``SAC.load`` reads them). The test suite checks that one
 update from the same parameters, optimizer state and batch gives SB3's new parameters.
@@ -22,7 +25,9 @@ update from the same parameters, optimizer state and batch gives SB3's new param
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import torch as th
@@ -33,6 +38,27 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 from torch.nn import functional as F
+
+
+@contextlib.contextmanager
+def denormals_flushed() -> Iterator[bool]:
+    """Denormal floats flushed to zero (x86's FTZ and DAZ) on this thread while the block runs.
+
+    The update's values change only where a float32 result or input lies below 1.18e-38 (it becomes
+    0), far below any tolerance of the tests against SB3's update; the speed does not: each denormal
+    operand or result of a product costs a microcode assist (``docs/benchmarks.md``: a lockstep
+    update of N = 8 runs, 35 ms with them against 23-27 ms flushed, after ~700 updates). Off again
+    on the way out, so the simulator and everything else in the process compute as they would
+    without capctl (it assumes the process did not turn flushing on itself). Yields whether the CPU
+    supports it (``torch.set_flush_denormal``); where it does not, nothing changes.
+    """
+    on = th.set_flush_denormal(True)
+    try:
+        yield on
+    finally:
+        if on:
+            th.set_flush_denormal(False)
+
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 _SQUASH_EPS = 1e-6  # SB3's SquashedDiagGaussianDistribution.epsilon
@@ -144,9 +170,10 @@ class LeanSAC(SAC):
         return self.policy.unscale_action(buffer_action), buffer_action
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        if not self._fast_path():
-            return self._train_sb3_calls(gradient_steps, batch_size)
-        return self._train(gradient_steps, batch_size, self._actor_log_prob, self._q, self._sample_fast)
+        with denormals_flushed():
+            if not self._fast_path():
+                return self._train_sb3_calls(gradient_steps, batch_size)
+            return self._train(gradient_steps, batch_size, self._actor_log_prob, self._q, self._sample_fast)
 
     def _train_sb3_calls(self, gradient_steps: int, batch_size: int) -> None:
         return self._train(gradient_steps, batch_size, self.actor.action_log_prob,

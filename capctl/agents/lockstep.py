@@ -38,6 +38,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 
 from capctl.agents.experts import HookDispatcher, TrainHooks
+from capctl.agents.lean_sac import denormals_flushed
 
 __all__ = ["LockstepSAC", "RunRNG", "capture_rng", "compatible"]
 
@@ -509,7 +510,8 @@ class LockstepSAC:
                 if m.num_timesteps > 0 and m.num_timesteps > m.learning_starts:
                     train_runs.append(i)
             if train_runs:
-                self._train(train_runs)
+                with denormals_flushed():  # as LeanSAC's update (capctl.agents.lean_sac)
+                    self._train(train_runs)
             if on_progress is not None and time.monotonic() - t_progress > 0.2:
                 t_progress = time.monotonic()
                 on_progress(sum(r.model.num_timesteps for r in self.runs))
