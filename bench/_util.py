@@ -14,6 +14,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
              "VECLIB_MAXIMUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import contextlib  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
@@ -94,6 +95,28 @@ def abba(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, lis
         for name, fn in ([(a, fa), (b, fb)] if i % 2 == 0 else [(b, fb), (a, fa)]):
             out[name].append(time_once(fn))
     return out
+
+
+def rotated(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
+    """Time several candidates, each repeat in the order rotated by one (A B C, B C A, C A B, ...)."""
+    items = list(fns.items())
+    out: dict[str, list[float]] = {name: [] for name, _ in items}
+    for i in range(repeats):
+        for name, fn in items[i % len(items):] + items[:i % len(items)]:
+            out[name].append(time_once(fn))
+    return out
+
+
+@contextlib.contextmanager
+def denormals_flushed_process():
+    """Plain SB3 with denormals flushed for the whole run: how much of a speed-up is that alone."""
+    import torch
+
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def report_pair(label: str, times: Mapping[str, list[float]], steps: int, target: float) -> bool:

@@ -5,11 +5,15 @@ thread) learn ``--timesteps`` steps each in lockstep, and one plain SB3 ``SAC.le
 the same steps; the two are timed in alternating order in the same run (AB, BA, ...). Per-run
 steps/s of lockstep = N x steps / time. Issue 7's target: >= 2.5 x plain SB3 at N = 8.
 
+``--ftz-baseline``: each repeat also times plain SB3 with denormals flushed for its whole run (the
+lockstep update flushes them, ``capctl.agents.lean_sac.denormals_flushed``); the ratio against it
+is the part of the speed-up that is not the flush (reported, no target).
+
 Memory (``--memory``): peak RSS of one process training N runs in lockstep, divided by N, against
 the peak RSS of one process training one plain SB3 run (each in a fresh subprocess, the paper's
 replay buffer of 1e6, ``--timesteps`` steps).
 
-    python bench/bench_lockstep.py [--n 1,2,4,8,16] [--timesteps 3000] [--repeats 1]
+    python bench/bench_lockstep.py [--n 1,2,4,8,16] [--timesteps 3000] [--repeats 1] [--ftz-baseline]
     python bench/bench_lockstep.py --memory [--n 8]
 """
 
@@ -72,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--buffer", type=int, default=100_000)
     ap.add_argument("--memory", action="store_true")
+    ap.add_argument("--ftz-baseline", action="store_true", help="also time plain SB3 with denormals flushed")
     ap.add_argument("--child", choices=("single", "lockstep"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     ns = [int(x) for x in args.n.split(",")]
@@ -85,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     spec, algo = _util.exp1_sac()
     rows = []
     for n in ns:
-        t_plain, t_lock = [], []
+        t_plain, t_lock, t_ftz = [], [], []
         for r in range(args.repeats * 2):
             first_plain = r % 2 == 0
             for which in ("plain", "lock") if first_plain else ("lock", "plain"):
@@ -93,6 +98,9 @@ def main(argv: list[str] | None = None) -> int:
                     t_plain.append(_util.time_once(lambda: plain(spec, algo, args.timesteps, args.buffer)))
                 else:
                     t_lock.append(_util.time_once(lambda n=n: lockstep(spec, algo, args.timesteps, n, args.buffer)))
+            if args.ftz_baseline:
+                with _util.denormals_flushed_process():
+                    t_ftz.append(_util.time_once(lambda: plain(spec, algo, args.timesteps, args.buffer)))
         import statistics
 
         sp = args.timesteps / statistics.median(t_plain)
@@ -102,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  N={n}: plain SB3 " + ", ".join(f"{args.timesteps / t:.0f}" for t in t_plain)
               + " steps/s; lockstep per run " + ", ".join(f"{n * args.timesteps / t:.0f}" for t in t_lock)
               + "; ratio per pair " + ", ".join(f"{r:.2f}" for r in pairs), flush=True)
+        if t_ftz:
+            sf = args.timesteps / statistics.median(t_ftz)
+            print(f"  N={n}: plain SB3 with denormals flushed " + ", ".join(f"{args.timesteps / t:.0f}" for t in t_ftz)
+                  + f" steps/s; lockstep per run vs it (no target): ratio {sl / sf:.3f}", flush=True)
         rows.append((n, sp, sl))
         if n == 8:
             _util.result_line("lockstep N= 8 per run vs plain SB3", sl, sp, TARGET_N8)

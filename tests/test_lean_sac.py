@@ -53,10 +53,20 @@ def test_one_update_equals_sb3(spec):
     ref, lean = _pair(spec)
     before = _state(ref)
     assert all(torch.equal(before[k], v) for k, v in _state(lean).items())
+    wrapper_steps = []  # LeanSAC calls the fused kernel itself: the Optimizer.step wrapper stays unused
+    for opt in (lean.actor.optimizer, lean.critic.optimizer, lean.ent_coef_optimizer):
+        opt.step = lambda *a, _step=opt.step, **k: (wrapper_steps.append(1), _step(*a, **k))[1]
     for model in (ref, lean):
         np.random.seed(7)  # the same batch indices from identical buffers (LeanSAC gathers them itself)
         torch.manual_seed(123)  # the same actor noise
         model.train(gradient_steps=1, batch_size=64)
+    assert wrapper_steps == []
+    for name in ("actor", "critic"):  # the optimizers' own state advanced: what a checkpoint saves
+        sa, sb = (getattr(m, name).optimizer.state_dict()["state"] for m in (ref, lean))
+        assert sa.keys() == sb.keys()
+        for k in sa:
+            assert float(sb[k]["step"]) == float(sa[k]["step"])
+            torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=1e-5, atol=1e-12)
     a, b = _state(ref), _state(lean)
     changed = [k for k in a if not torch.equal(a[k], before[k])]
     assert any("critic_target" in k for k in changed) and any("actor" in k for k in changed)
@@ -83,9 +93,8 @@ def test_denormals_are_flushed_inside_the_update_only(spec):
     assert not inside
     seen = []
     _, lean = _pair(spec)
-    opt = lean.critic.optimizer
-    orig = opt.step
-    opt.step = lambda *a, **k: (seen.append(_denormal_survives()), orig(*a, **k))[1]
+    weight = next(lean.critic.parameters())
+    weight.register_hook(lambda g: seen.append(_denormal_survives()))  # runs in the update's backward
     lean.train(gradient_steps=2, batch_size=64)
     assert seen == [False, False]  # the update ran flushed...
     assert _denormal_survives()  # ...and the process is as before

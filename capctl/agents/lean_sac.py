@@ -8,7 +8,8 @@ against ``target_entropy``, Polyak-averaged targets) with the per-operation over
 * no ``.item()`` host round trips per gradient step: losses stay tensors and are converted only
   when the logger's values are read;
 * the train/eval mode switch (a recursive ``Module.train``) only when the mode really changes;
-* parameter lists built once;
+* parameter lists built once; Adam's fused kernel called on the optimizers' own state without the
+  ``Optimizer.step`` / ``zero_grad`` wrappers (``_FusedAdam``), ReLU in place;
 * the replay batch gathered straight from the buffer's arrays (SB3's own index draws);
 * the actor loss's pass through the critics with their parameters detached (SB3 computes the
   critic-weight gradients of the actor loss and then throws them away);
@@ -64,17 +65,65 @@ _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 _SQUASH_EPS = 1e-6  # SB3's SquashedDiagGaussianDistribution.epsilon
 
 
+def _act(layer: nn.Module, x: th.Tensor) -> th.Tensor:
+    """A non-linear layer; ReLU in place (on a linear layer's fresh output: the same values, one
+    allocation less; its backward needs only its result)."""
+    return F.relu_(x) if type(layer) is nn.ReLU else layer(x)
+
+
 def _mlp(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
     for layer in seq:
-        x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else layer(x)
+        x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else _act(layer, x)
     return x
 
 
 def _mlp_frozen(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
     """``_mlp`` with the layers' parameters detached: gradients flow to the input only."""
     for layer in seq:
-        x = F.linear(x, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear) else layer(x)
+        x = (F.linear(x, layer.weight.detach(), layer.bias.detach()) if isinstance(layer, nn.Linear)
+             else _act(layer, x))
     return x
+
+
+class _FusedAdam:
+    """``zero_grad`` and ``step`` of a fused, single-group torch Adam without the ``Optimizer``
+    wrapper's per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.4
+    ms of a ~4 ms update on one core): the kernel ``torch.optim.adam._fused_adam`` calls, on the
+    optimizer's own state tensors, with its step counters advanced as it advances them. The first
+    step (which creates the state), a gradient missing, or any option other than plain fused Adam
+    goes through ``opt.step()`` itself. Made afresh at each ``train`` call, so a loaded optimizer
+    state is always the one updated."""
+
+    def __init__(self, opt: th.optim.Optimizer) -> None:
+        self.opt = opt
+        self.group = opt.param_groups[0]
+        self.params: list[th.Tensor] = list(self.group["params"])
+        g = self.group
+        self.plain = (len(opt.param_groups) == 1 and g.get("fused") is True and not g.get("amsgrad")
+                      and not g.get("maximize") and not g.get("capturable") and not g.get("differentiable")
+                      and not g.get("decoupled_weight_decay") and not opt._optimizer_step_pre_hooks
+                      and not opt._optimizer_step_post_hooks)
+        self.state: tuple[list, list, list] | None = None
+        if self.plain and all(p in opt.state and "exp_avg" in opt.state[p] for p in self.params):
+            st = [opt.state[p] for p in self.params]
+            self.state = ([s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st])
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def step(self) -> None:
+        grads = [p.grad for p in self.params]
+        if self.state is None or any(g is None for g in grads):
+            self.opt.step()
+            self.__init__(self.opt)  # the state exists now
+            return
+        g = self.group
+        exp_avgs, exp_avg_sqs, steps = self.state
+        th._foreach_add_(steps, 1)
+        th._fused_adam_(self.params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=g["lr"],
+                        beta1=g["betas"][0], beta2=g["betas"][1], weight_decay=g["weight_decay"], eps=g["eps"],
+                        maximize=False, grad_scale=None, found_inf=None)
 
 __all__ = ["LeanSAC"]
 
@@ -202,6 +251,8 @@ class LeanSAC(SAC):
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
+        actor_opt, critic_opt = _FusedAdam(self.actor.optimizer), _FusedAdam(self.critic.optimizer)
+        ent_opt = _FusedAdam(self.ent_coef_optimizer) if self.ent_coef_optimizer is not None else None
         params, targets = self._param_lists()
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
 
@@ -215,9 +266,9 @@ class LeanSAC(SAC):
                 ent_coef = th.exp(self.log_ent_coef.detach())
                 ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
                 ent_coef_losses.append(ent_coef_loss.detach())
-                self.ent_coef_optimizer.zero_grad()
+                ent_opt.zero_grad()
                 ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
+                ent_opt.step()
             else:
                 ent_coef = self.ent_coef_tensor
             ent_coefs.append(ent_coef)
@@ -232,9 +283,9 @@ class LeanSAC(SAC):
             current_q = q_fn(self.critic, data.observations, data.actions)
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             critic_losses.append(critic_loss.detach())
-            self.critic.optimizer.zero_grad()
+            critic_opt.zero_grad()
             critic_loss.backward()
-            self.critic.optimizer.step()
+            critic_opt.step()
 
             # the critics' parameters detached: the actor's gradient is the same, and the critic-weight
             # gradient SB3 computes here (and zeroes before the next critic step) is skipped
@@ -242,9 +293,9 @@ class LeanSAC(SAC):
             min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_q_pi).mean()
             actor_losses.append(actor_loss.detach())
-            self.actor.optimizer.zero_grad()
+            actor_opt.zero_grad()
             actor_loss.backward()
-            self.actor.optimizer.step()
+            actor_opt.step()
 
             if gradient_step % self.target_update_interval == 0:
                 with th.no_grad():  # SB3's polyak_update, fused: t <- t * (1 - tau); t <- t + tau * p
