@@ -101,7 +101,7 @@ def test_denormals_are_flushed_inside_the_update_only(spec):
 
 
 def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
-    _, lean = _pair(spec)
+    ref, lean = _pair(spec)
     lean.learn(100, reset_num_timesteps=False)
     lean.save(tmp_path / "lean.zip")
     plain = SAC.load(tmp_path / "lean.zip", device="cpu")
@@ -109,6 +109,12 @@ def test_saved_model_loads_in_plain_sb3_and_acts_the_same(spec, tmp_path):
     np.testing.assert_array_equal(plain.predict(obs, deterministic=True)[0], lean.predict(obs, deterministic=True)[0])
     # the lazily converted losses read like SB3's floats
     assert isinstance(float(lean.logger.name_to_value["train/critic_loss"]), float)
+    # and the other way: an SB3 model's zip (per-tensor Adam) goes on as LeanSAC, with fused Adam
+    ref.save(tmp_path / "sb3.zip")
+    again = LeanSAC.load(tmp_path / "sb3.zip", device="cpu")
+    for opt in (again.actor.optimizer, again.critic.optimizer, again.ent_coef_optimizer):
+        assert opt.param_groups[0]["fused"] is True and opt.param_groups[0]["foreach"] is None
+    np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], ref.predict(obs, deterministic=True)[0])
 
 
 def test_whole_training_follows_sb3(spec):

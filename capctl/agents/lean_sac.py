@@ -165,6 +165,16 @@ class LeanSAC(SAC):
             fused = self.policy_kwargs.get("optimizer_kwargs", {}).get("fused", False)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=fused)
 
+    def set_parameters(self, *args, **kwargs) -> None:
+        """SB3's, then the optimizers made fused again unless ``policy_kwargs`` say otherwise: loading
+        an optimizer state copies the saved group options too, and a model saved by SB3's own SAC
+        (whose ``policy_kwargs`` name no optimizer options) says per-tensor Adam."""
+        super().set_parameters(*args, **kwargs)
+        if (self.policy_kwargs.get("optimizer_kwargs") or {}).get("fused", True):
+            for opt in (self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer):
+                for group in getattr(opt, "param_groups", []):
+                    group["fused"], group["foreach"] = True, None
+
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lean_params"]
 
