@@ -14,7 +14,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
              "VECLIB_MAXIMUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import contextlib  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
@@ -105,18 +104,6 @@ def rotated(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, 
         for name, fn in items[i % len(items):] + items[:i % len(items)]:
             out[name].append(time_once(fn))
     return out
-
-
-@contextlib.contextmanager
-def denormals_flushed_process():
-    """Plain SB3 with denormals flushed for the whole run: how much of a speed-up is that alone."""
-    import torch
-
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)
 
 
 def report_pair(label: str, times: Mapping[str, list[float]], steps: int, target: float) -> bool:

@@ -26,6 +26,7 @@ from pathlib import Path
 import _util
 
 from capctl.agents import experts  # noqa: E402
+from capctl.agents.lean_sac import denormals_flushed  # noqa: E402
 
 TARGET = 1.5
 
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         run("lean")
 
     def plain_ftz() -> None:
-        with _util.denormals_flushed_process():
+        with denormals_flushed():
             plain()
 
     if not args.ftz_baseline:

@@ -28,6 +28,7 @@ import sys
 import _util
 
 from capctl.agents import experts  # noqa: E402
+from capctl.agents.lean_sac import denormals_flushed  # noqa: E402
 from capctl.agents.lockstep import LockstepSAC, capture_rng  # noqa: E402
 
 TARGET_N8 = 2.5
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     t_lock.append(_util.time_once(lambda n=n: lockstep(spec, algo, args.timesteps, n, args.buffer)))
             if args.ftz_baseline:
-                with _util.denormals_flushed_process():
+                with denormals_flushed():
                     t_ftz.append(_util.time_once(lambda: plain(spec, algo, args.timesteps, args.buffer)))
         import statistics
 

@@ -85,6 +85,16 @@ def _mlp_frozen(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
     return x
 
 
+def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[th.Tensor],
+                exp_avg_sqs: list[th.Tensor], steps: list[th.Tensor], *, lr: float, betas: tuple[float, float],
+                eps: float, weight_decay: float = 0.0) -> None:
+    """PyTorch's fused CPU Adam kernel (what ``Adam(fused=True).step`` calls), in place; ``steps``
+    are the step counts the update uses (the kernel reads them, the caller advances them)."""
+    th._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr, beta1=betas[0],
+                    beta2=betas[1], weight_decay=weight_decay, eps=eps, maximize=False, grad_scale=None,
+                    found_inf=None)
+
+
 class _FusedAdam:
     """``zero_grad`` and ``step`` of a fused, single-group torch Adam without the ``Optimizer``
     wrapper's per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.4
@@ -104,6 +114,11 @@ class _FusedAdam:
                       and not g.get("decoupled_weight_decay") and not opt._optimizer_step_pre_hooks
                       and not opt._optimizer_step_post_hooks)
         self.state: tuple[list, list, list] | None = None
+        self._bind()
+
+    def _bind(self) -> None:
+        """The optimizer's state tensors, once it has them (after its first step)."""
+        opt = self.opt
         if self.plain and all(p in opt.state and "exp_avg" in opt.state[p] for p in self.params):
             st = [opt.state[p] for p in self.params]
             self.state = ([s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st])
@@ -116,14 +131,13 @@ class _FusedAdam:
         grads = [p.grad for p in self.params]
         if self.state is None or any(g is None for g in grads):
             self.opt.step()
-            self.__init__(self.opt)  # the state exists now
+            self._bind()  # the state exists now
             return
         g = self.group
         exp_avgs, exp_avg_sqs, steps = self.state
         th._foreach_add_(steps, 1)
-        th._fused_adam_(self.params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=g["lr"],
-                        beta1=g["betas"][0], beta2=g["betas"][1], weight_decay=g["weight_decay"], eps=g["eps"],
-                        maximize=False, grad_scale=None, found_inf=None)
+        fused_adam_(self.params, grads, exp_avgs, exp_avg_sqs, steps, lr=g["lr"], betas=g["betas"], eps=g["eps"],
+                    weight_decay=g["weight_decay"])
 
 __all__ = ["LeanSAC"]
 

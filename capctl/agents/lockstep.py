@@ -38,7 +38,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 
 from capctl.agents.experts import HookDispatcher, TrainHooks
-from capctl.agents.lean_sac import denormals_flushed
+from capctl.agents.lean_sac import denormals_flushed, fused_adam_
 
 __all__ = ["LockstepSAC", "RunRNG", "capture_rng", "compatible"]
 
@@ -205,9 +205,7 @@ class _Adam:
             ms = [v for views in m_views for v in pick(views)]
             vs = [v for views in v_views for v in pick(views)]
             st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
-            th._fused_adam_(ps, gs, ms, vs, [], st, amsgrad=False, lr=lr, beta1=self.betas[0],
-                            beta2=self.betas[1], weight_decay=0.0, eps=self.eps, maximize=False,
-                            grad_scale=None, found_inf=None)
+            fused_adam_(ps, gs, ms, vs, st, lr=lr, betas=self.betas, eps=self.eps)
             for i in idx:
                 self.steps[i] = step + 1.0
 
