@@ -97,8 +97,8 @@ def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[
 
 class _FusedAdam:
     """``zero_grad`` and ``step`` of a fused, single-group torch Adam without the ``Optimizer``
-    wrapper's per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.4
-    ms of a ~4 ms update on one core): the kernel ``torch.optim.adam._fused_adam`` calls, on the
+    wrapper's per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.5
+    ms of a 4.6 ms profiled update on one core): the kernel ``torch.optim.adam._fused_adam`` calls, on the
     optimizer's own state tensors, with its step counters advanced as it advances them. The first
     step (which creates the state), a gradient missing, or any option other than plain fused Adam
     goes through ``opt.step()`` itself. Made afresh at each ``train`` call, so a loaded optimizer
