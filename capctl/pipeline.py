@@ -509,13 +509,19 @@ def _safe_flush(flush: Callable[[], None]) -> None:
 # ------------------------------------------------------------------------------------ evaluation
 def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
              run_id: int | None = None, profile: str | None = None, horizon_s: float | None = None,
-             force: bool = False, progress: Progress | None = None) -> EvalOutcome:
-    """Evaluate a baseline controller (``exp`` + ``controller``) or a trained run (``run_id``)."""
+             force: bool = False, progress: Progress | None = None, step: int | None = None) -> EvalOutcome:
+    """Evaluate a baseline controller (``exp`` + ``controller``) or a trained run (``run_id``).
+
+    ``step``: evaluate the run's weights at that step (a checkpoint, or the final weights at the
+    run's last step, :func:`model_candidates`) instead of the model it hands on. Such an evaluation
+    records ``policy_step`` in its config; the reports never take it for the run's own."""
     from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
     from capctl.evaluation.runner import make_controller
 
     if (run_id is None) == (controller is None):
         raise UserError("give either --run ID or --controller NAME")
+    if step is not None and run_id is None:
+        raise UserError("--step needs --run ID: it picks one of that run's checkpoints")
     if run_id is not None:
         src = repo.get_run(store, run_id)
         if src.kind not in ("expert", "learner"):
@@ -526,7 +532,9 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         spec = env_spec_from_dict(src.config["env"], matrix.env.model_path.parent)
         if profile is not None and matrix.profile(profile).eval_horizon_s is not None:
             spec = spec.with_overrides(eval_horizon_s=matrix.profile(profile).eval_horizon_s)
-        label = f"run{run_id}"
+        label = f"run{run_id}" if step is None else f"run{run_id}at{step}"
+        if step is not None:
+            _weights_at(store, src, step)  # a clear error before anything is written
     else:
         if exp is None:
             raise UserError("--exp is required with --controller")
@@ -537,6 +545,8 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         spec = spec.with_overrides(eval_horizon_s=float(horizon_s))
     cfg = {"kind": "evaluation", "experiment": e.key, "controller": controller, "policy_run": run_id,
            "env": env_spec_to_dict(spec), "horizon_s": spec.eval_horizon_s, "deterministic": True}
+    if step is not None:  # recorded only when given, so evaluations of the handed-on model keep their identity
+        cfg["policy_step"] = int(step)
     h = repo.config_hash(cfg)
     if not force:
         done = repo.find_run(store, h, "evaluation", ["finished"])
@@ -546,7 +556,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
             trace = next((a for a in run.artifacts if a.kind == "trace"), None)
             return EvalOutcome(done.id, None, True, rows, store.results_dir / trace.path if trace else None)
     if run_id is not None:
-        policy = _load_policy(store, src, matrix.env.model_path.parent)
+        policy = _load_policy(store, src, matrix.env.model_path.parent, step=step)
     else:
         policy = make_controller(spec, controller).act
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
@@ -590,12 +600,30 @@ def _latest_finished(store: Store, kind: str, exp_key: str, **where: Any):
     return runs[-1] if runs else None
 
 
-def _load_policy(store: Store, run, model_dir: Path | None = None,
-                 checkpoint: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
+def _weights_at(store: Store, run, step: int):
+    """The artifact holding a run's weights at ``step`` (:func:`model_candidates`), or a UserError
+    that lists the steps it has."""
+    if run.config.get("method") == "bc":
+        raise UserError(f"run {run.id} is a BC learner: it has one policy and no checkpoints; "
+                        "evaluate it without --step")
+    cands = model_candidates(store, run.id)
+    if step not in cands:
+        raise UserError(f"run {run.id} has no weights at step {step}; it has: "
+                        f"{', '.join(str(k) for k in sorted(cands)) or 'none'}")
+    return cands[step]
+
+
+def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: int | None = None,
+                 step: int | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """The batched deterministic policy of a finished expert or learner run (sha256-verified); with
-    ``checkpoint``, that of its checkpoint at that step."""
+    ``checkpoint``, that of its checkpoint at that step; with ``step``, its weights at that step
+    (a checkpoint, or the final weights at the last step: :func:`model_candidates`)."""
     from capctl.agents import experts
 
+    if step is not None:
+        art = _weights_at(store, run, step)
+        return experts.policy_function(experts.load_model(_algo_from(run.config["algo"]),
+                                                          repo.verified_artifact_path(store, art)))
     if run.config.get("method") == "bc":
         from capctl.agents import imitate
 

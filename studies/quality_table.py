@@ -1,7 +1,8 @@
 """Issue 7's learning-quality table: every finished expert of experiment 1 at one budget of one
 profile, by trainer (sb3, lean, lockstep) and seed: its duty cycle at checkpoints (by default the
 ``val_300s/*`` scores a ``best_validation`` profile records while training), the step it hands on,
-and its evaluation over T (``capctl evaluate --run ID``); then, per trainer, how many seeds learn
+its evaluation over T (``capctl evaluate --run ID``) and that of its final weights (``capctl evaluate
+--run ID --step LAST``, for runs that select a checkpoint); then, per trainer, how many seeds learn
 (duty >= 0.9 over T) and the mean +- sample std of duty and RMS.
 
     python studies/quality_table.py [--db sqlite:///results/capctl.db] [--experiments experiments.toml]
@@ -51,10 +52,11 @@ def main() -> None:
     steps = list(range(args.every, args.timesteps + 1, args.every))
     duty_key = f"{args.curve}/duty_cycle"
     print("| trainer | seed | run | " + " | ".join(f"{args.curve} {s // 1000}k" for s in steps)
-          + " | handed-on step | over T: duty / RMS |")
-    print("| --- | ---: | ---: |" + " ---: |" * (len(steps) + 2))
+          + " | handed-on step | over T: duty / RMS | final weights over T: duty / RMS |")
+    print("| --- | ---: | ---: |" + " ---: |" * (len(steps) + 3))
     by_trainer: dict[str, list[tuple[float, float]]] = {}
     missing = []
+    missing_final: list[queries.RunRow] = []
     for r in sorted(runs, key=lambda r: (_trainer(r), r.seed, r.id)):
         curve = {(step, name): v for step, name, v in repo.metrics_of(st, r.id)}
         cells = [f"{curve[(s, duty_key)]:.3f}" if (s, duty_key) in curve else "" for s in steps]
@@ -68,6 +70,14 @@ def main() -> None:
         else:
             cells.append("")
             missing.append(r.id)
+        fin = _final_weights_evaluation(cat, r)
+        if fin is not None:
+            m = cat.means[fin.id].means
+            cells.append(f"{m['duty cycle']:.3f} / {m['RMS']:.2f}")
+        else:
+            cells.append("")
+            if sel:
+                missing_final.append(r)
         print(f"| {_trainer(r)} | {r.seed} | {r.id} | " + " | ".join(cells) + " |")
     print()
     for t, vals in sorted(by_trainer.items()):
@@ -77,6 +87,18 @@ def main() -> None:
               f"{_sd(rms):.2f} deg (n = {len(duty)})")
     for run_id in missing:
         print(f"- run {run_id}: no evaluation over T yet: `capctl evaluate --run {run_id}`")
+    for r in missing_final:
+        print(f"- run {r.id}: its final weights not evaluated over T: "
+              f"`capctl evaluate --run {r.id} --step {r.timesteps_done}`")
+
+
+def _final_weights_evaluation(cat: Catalog, run: queries.RunRow) -> queries.RunRow | None:
+    """The newest finished evaluation of a run's final weights (``capctl evaluate --step``) at its T."""
+    t = cat.run_horizon(run)
+    evs = [e for e in cat.runs if e.kind == "evaluation" and e.parent_run_id == run.id and e.status == "finished"
+           and e.id in cat.means and e.config.get("policy_step") == run.timesteps_done
+           and (t is None or abs(float(e.config.get("horizon_s", -1)) - t) < 1e-9)]
+    return max(evs, key=lambda e: e.id) if evs else None
 
 
 if __name__ == "__main__":

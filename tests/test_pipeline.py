@@ -195,6 +195,28 @@ def test_checkpoint_curve_records_the_papers_metrics_per_checkpoint(tmp_path):
     assert con.execute("select count(*) from metrics where name like 'eval_5s/%'").fetchone()[0] == len(rows)
     bad = _cli(tmp_path, "evaluate", "--checkpoints")
     assert bad.exit_code == 2 and "needs --run" in bad.output
+    # one checkpoint over the same horizon (--step): the curve's number, stored, never the run's own
+    one = _cli(tmp_path, "evaluate", "--run", "1", "--step", "300", "--horizon", "5", "--no-plot")
+    assert one.exit_code == 0, one.output
+    assert "at step 300" in one.output
+    (sid,) = con.execute("select id from runs where kind='evaluation' and config like '%policy_step%'").fetchone()
+    got = con.execute("select avg(rms_deg), avg(duty_cycle) from eval_results where run_id=?", (sid,)).fetchone()
+    want = {x["name"]: x["value"] for x in rows if x["step"] == 300}
+    assert abs(got[0] - want["eval_5s/rms_deg"]) < 1e-9 and abs(got[1] - want["eval_5s/duty_cycle"]) < 1e-9
+    assert got[0] != rms  # the checkpoint is not the final model
+    assert "stored evaluation run" in _cli(tmp_path, "evaluate", "--run", "1", "--step", "300", "--horizon", "5",
+                                           "--no-plot").output
+    from capctl.config import load_matrix
+    from capctl.report.tables import Catalog
+    from capctl.store.db import Store
+
+    cat = Catalog(Store(f"sqlite:///{tmp_path / 'results' / 'capctl.db'}", create=False),
+                  load_matrix(ROOT / "experiments.toml"))
+    assert sid not in {e.id for e in cat.evaluations(1)}  # the reports never take it for run 1's evaluation
+    for args, msg in ((["--run", "1", "--step", "123"], "it has: 300, 600"), (["--step", "300"], "needs --run"),
+                      (["--run", "1", "--step", "300", "--checkpoints"], "not both")):
+        b = _cli(tmp_path, "evaluate", *args, "--horizon", "5", "--no-plot")
+        assert b.exit_code == 2 and msg in b.output and "Traceback" not in b.output, b.output
     # the picture of it
     fig = _cli(tmp_path, "plot", "runs", "--run", "1", "--metric", "eval_5s/duty_cycle", "--metric",
                "train/episode_reward", "--name", "ck")

@@ -26,12 +26,19 @@ def evaluate_cmd(
     checkpoints: Annotated[bool, typer.Option("--checkpoints", help="with --run: evaluate every checkpoint over "
                                                                     "--horizon (default 300 s) into the run's curve")
                            ] = False,
+    step: Annotated[int | None, typer.Option("--step", help="with --run: evaluate the run's weights at this step "
+                                             "(a checkpoint, or its last step for the final weights) instead "
+                                             "of the model it hands on")] = None,
 ) -> None:
     """Evaluate a trained policy (deterministic) or a baseline controller from the six initial states."""
     if checkpoints:
+        if step is not None:
+            fail(UserError("give either --checkpoints (every step) or --step N (one), not both"))
         _checkpoints(run, horizon)
         return
     try:
+        if step is not None and run is None:
+            raise UserError("--step needs --run ID: it picks one of that run's checkpoints")
         if run is None and controller is None:
             controller = "pd"
         if controller is not None and controller not in CONTROLLERS:
@@ -57,12 +64,13 @@ def evaluate_cmd(
         bar, update = progress_bar("evaluating")
         with bar:
             out = pipeline.evaluate(st, m, exp=exp, controller=controller, run_id=run, profile=profile,
-                                    horizon_s=horizon, force=force, progress=update)
+                                    horizon_s=horizon, force=force, progress=update, step=step)
         ev = repo.get_run(st, out.run_id)
     except CapctlError as exc:
         fail(exc)
     title = (f"Experiment {ev.experiment.key} ({ev.experiment.description}), "
-             f"{'run ' + str(run) if run else controller}, T = {ev.config['horizon_s']:g} s")
+             f"{'run ' + str(run) if run else controller}"
+             f"{'' if step is None else f' at step {step:,}'}, T = {ev.config['horizon_s']:g} s")
     print_rows(out.per_state, title)
     if out.reused:
         console.print(f"[dim]stored evaluation run {out.run_id} (identical config); --force to evaluate again[/]")
@@ -77,7 +85,7 @@ def evaluate_cmd(
         art = next(a for a in ev.artifacts if a.kind == "trace")
         with np.load(repo.verified_artifact_path(st, art)) as z:
             t, a = z["time_s"], z["alpha_deg"]
-        label = f"run{run}" if run else controller
+        label = (f"run{run}" if step is None else f"run{run}at{step}") if run else controller
         stem = Path(state.results) / "figures" / f"{m.experiment(ev.experiment.key).label}_{label}_trace"
         paths = plot_trace(t, a, stem, title=f"Experiment {ev.experiment.key}: {ev.experiment.description} ({label})")
         console.print(f"figure: {paths[0]}  ({paths[1].suffix[1:]} beside it)")

@@ -152,7 +152,9 @@ class Catalog:
         self.means = queries.eval_means(store)
         self._evals: dict[int | None, list[RunRow]] = {}
         for r in self.runs:
-            if r.kind == "evaluation" and r.status == "finished" and r.id in self.means:
+            # an evaluation of one checkpoint (``capctl evaluate --step``) is not the run's own
+            if (r.kind == "evaluation" and r.status == "finished" and r.id in self.means
+                    and r.config.get("policy_step") is None):
                 self._evals.setdefault(r.parent_run_id, []).append(r)
         for v in self._evals.values():
             v.sort(key=lambda r: -r.id)
