@@ -204,3 +204,36 @@ def test_rollout_of_a_named_checkpoint(results):
     assert bad.exit_code == 2 and "no checkpoint at step 123" in bad.output and str(ck["step"]) in bad.output
     bad = _cli(results, "rollout", "--exp", "1", "--checkpoint", "300")
     assert bad.exit_code == 2 and "needs --run" in bad.output
+
+
+def test_evaluate_a_learners_checkpoint_by_step(results):
+    """``capctl evaluate --run ID --step N`` on a GAIL-SAC learner: the checkpoint's own numbers; BC refused."""
+    from stable_baselines3 import SAC
+
+    from capctl.agents import experts
+    from capctl.config import env_spec_from_dict
+    from capctl.evaluation.batch import evaluate_policy
+
+    con = _db(results)
+    if con.execute("select count(*) from runs where kind='learner' and algo='sac'").fetchone()[0] == 0:
+        assert _cli(results, "imitate", "--exp", "1", "--profile", "smoke").exit_code == 0
+    (lid,) = con.execute("select id from runs where kind='learner' and algo='sac' order by id").fetchone()
+    step, path = con.execute("select step, path from artifacts where run_id=? and kind='checkpoint' order by step",
+                             (lid,)).fetchone()
+    r = _cli(results, "evaluate", "--run", str(lid), "--step", str(step), "--horizon", "5", "--no-plot")
+    assert r.exit_code == 0, r.output
+    (eid,) = con.execute("select id from runs where kind='evaluation' and parent_run_id=? and config like "
+                         "'%policy_step%'", (lid,)).fetchone()
+    got = con.execute("select avg(rms_deg) from eval_results where run_id=?", (eid,)).fetchone()[0]
+    import json
+
+    cfg = json.loads(con.execute("select config from runs where id=?", (lid,)).fetchone()[0])
+    spec = env_spec_from_dict(cfg["env"]).with_overrides(eval_horizon_s=5.0)
+    want = evaluate_policy(spec, experts.policy_function(SAC.load(results / path, device="cpu"))).mean["rms_deg"]
+    assert got == pytest.approx(want, abs=1e-9)
+    bc = con.execute("select id from runs where kind='learner' and algo='bc'").fetchone()
+    if bc is None:
+        assert _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--method", "bc").exit_code == 0
+        bc = con.execute("select id from runs where kind='learner' and algo='bc'").fetchone()
+    b = _cli(results, "evaluate", "--run", str(bc[0]), "--step", "1", "--horizon", "5", "--no-plot")
+    assert b.exit_code == 2 and "BC learner" in b.output
