@@ -533,8 +533,6 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         if profile is not None and matrix.profile(profile).eval_horizon_s is not None:
             spec = spec.with_overrides(eval_horizon_s=matrix.profile(profile).eval_horizon_s)
         label = f"run{run_id}" if step is None else f"run{run_id}at{step}"
-        if step is not None:
-            _weights_at(store, src, step)  # a clear error before anything is written
     else:
         if exp is None:
             raise UserError("--exp is required with --controller")
@@ -622,9 +620,7 @@ def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: i
 
     if step is not None:
         art = _weights_at(store, run, step)
-        return experts.policy_function(experts.load_model(_algo_from(run.config["algo"]),
-                                                          repo.verified_artifact_path(store, art)))
-    if run.config.get("method") == "bc":
+    elif run.config.get("method") == "bc":
         from capctl.agents import imitate
 
         art = repo.latest_artifact(store, run.id, "policy")
@@ -640,7 +636,7 @@ def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: i
         w = _Wrap()
         w.policy = policy
         return experts.policy_function(w)  # type: ignore[arg-type]
-    if checkpoint is not None:
+    elif checkpoint is not None:
         ckpts = {int(c.step): c for c in repo.artifacts_of(store, run.id, "checkpoint")}
         if checkpoint not in ckpts:
             raise UserError(f"run {run.id} has no checkpoint at step {checkpoint}; it has: "

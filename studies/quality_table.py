@@ -70,7 +70,7 @@ def main() -> None:
         else:
             cells.append("")
             missing.append(r.id)
-        fin = _final_weights_evaluation(cat, r)
+        fin = cat.evaluation_at_t(r, step=r.timesteps_done)  # the final weights (capctl evaluate --step)
         if fin is not None:
             m = cat.means[fin.id].means
             cells.append(f"{m['duty cycle']:.3f} / {m['RMS']:.2f}")
@@ -90,15 +90,6 @@ def main() -> None:
     for r in missing_final:
         print(f"- run {r.id}: its final weights not evaluated over T: "
               f"`capctl evaluate --run {r.id} --step {r.timesteps_done}`")
-
-
-def _final_weights_evaluation(cat: Catalog, run: queries.RunRow) -> queries.RunRow | None:
-    """The newest finished evaluation of a run's final weights (``capctl evaluate --step``) at its T."""
-    t = cat.run_horizon(run)
-    evs = [e for e in cat.runs if e.kind == "evaluation" and e.parent_run_id == run.id and e.status == "finished"
-           and e.id in cat.means and e.config.get("policy_step") == run.timesteps_done
-           and (t is None or abs(float(e.config.get("horizon_s", -1)) - t) < 1e-9)]
-    return max(evs, key=lambda e: e.id) if evs else None
 
 
 if __name__ == "__main__":

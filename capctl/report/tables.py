@@ -150,12 +150,12 @@ class Catalog:
         self.runs = queries.runs(store)
         self.by_id = {r.id: r for r in self.runs}
         self.means = queries.eval_means(store)
-        self._evals: dict[int | None, list[RunRow]] = {}
+        # by (evaluated run, policy_step): None for the run's own model, a step for the weights at
+        # that step (``capctl evaluate --step``), which is never taken for the run's own
+        self._evals: dict[tuple[int | None, int | None], list[RunRow]] = {}
         for r in self.runs:
-            # an evaluation of one checkpoint (``capctl evaluate --step``) is not the run's own
-            if (r.kind == "evaluation" and r.status == "finished" and r.id in self.means
-                    and r.config.get("policy_step") is None):
-                self._evals.setdefault(r.parent_run_id, []).append(r)
+            if r.kind == "evaluation" and r.status == "finished" and r.id in self.means:
+                self._evals.setdefault((r.parent_run_id, r.config.get("policy_step")), []).append(r)
         for v in self._evals.values():
             v.sort(key=lambda r: -r.id)
 
@@ -203,14 +203,16 @@ class Catalog:
         h = (run.config.get("env") or {}).get("eval_horizon_s")
         return None if h is None else float(h)
 
-    def evaluations(self, run_id: int | None) -> list[RunRow]:
-        """Finished evaluations (with results) of a run, newest first; ``None``: the baseline controllers'."""
-        return list(self._evals.get(run_id, []))
+    def evaluations(self, run_id: int | None, step: int | None = None) -> list[RunRow]:
+        """Finished evaluations (with results) of a run, newest first; ``None``: the baseline controllers'.
+        With ``step``: those of its weights at that step instead of its own model."""
+        return list(self._evals.get((run_id, step), []))
 
-    def evaluation_at_t(self, run: RunRow) -> RunRow | None:
-        """The newest finished evaluation of a run at the run's own horizon T."""
+    def evaluation_at_t(self, run: RunRow, step: int | None = None) -> RunRow | None:
+        """The newest finished evaluation of a run (with ``step``: of its weights at that step) at
+        the run's own horizon T."""
         t = self.run_horizon(run)
-        for ev in self.evaluations(run.id):
+        for ev in self.evaluations(run.id, step):
             if t is None or _close(ev.config.get("horizon_s"), t):
                 return ev
         return None
