@@ -3,7 +3,8 @@ profile, by trainer (sb3, lean, lockstep) and seed: its duty cycle at checkpoint
 ``val_300s/*`` scores a ``best_validation`` profile records while training), the step it hands on,
 its evaluation over T (``capctl evaluate --run ID``) and that of its final weights (``capctl evaluate
 --run ID --step LAST``, for runs that select a checkpoint); then, per trainer, how many seeds learn
-(duty >= 0.9 over T) and the mean +- sample std of duty and RMS.
+(duty >= 0.9 over T) and the mean +- sample std of duty and RMS, and each trainer against SB3's
+own (Welch's t-test on the duty over T, ``scipy.stats.ttest_ind(equal_var=False)``).
 
     python studies/quality_table.py [--db sqlite:///results/capctl.db] [--experiments experiments.toml]
                                     [--profile quick] [--timesteps 600000]
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import statistics
+
+from scipy import stats
 
 from capctl.config import load_matrix
 from capctl.report import queries
@@ -85,6 +88,12 @@ def main() -> None:
         print(f"- {t}: {sum(d >= LEARNED for d in duty)} of {len(duty)} seeds learn (duty >= {LEARNED} over T); "
               f"duty {statistics.mean(duty):.3f} +- {_sd(duty):.3f}, RMS {statistics.mean(rms):.2f} +- "
               f"{_sd(rms):.2f} deg (n = {len(duty)})")
+    base = by_trainer.get("sb3", [])
+    for t, vals in sorted(by_trainer.items()):
+        if t == "sb3" or len(vals) < 2 or len(base) < 2:
+            continue
+        res = stats.ttest_ind([v[0] for v in vals], [v[0] for v in base], equal_var=False)
+        print(f"- {t} against sb3, duty over T: Welch t = {res.statistic:.2f}, p = {res.pvalue:.2f}")
     for run_id in missing:
         print(f"- run {run_id}: no evaluation over T yet: `capctl evaluate --run {run_id}`")
     for r in missing_final:
