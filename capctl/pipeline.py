@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 import signal
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Container, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -41,6 +41,7 @@ class EvalOutcome:
     reused: bool
     per_state: list[dict[str, Any]]
     trace_path: Path | None
+    label: str  # what was evaluated: ``run7``, ``run7at300000`` (``step``) or the controller's name
 
 
 @contextmanager
@@ -552,7 +553,8 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
             run = repo.get_run(store, done.id)
             rows = [_row_dict(r) for r in run.evaluations]
             trace = next((a for a in run.artifacts if a.kind == "trace"), None)
-            return EvalOutcome(done.id, None, True, rows, store.results_dir / trace.path if trace else None)
+            return EvalOutcome(done.id, None, True, rows, store.results_dir / trace.path if trace else None,
+                               label)
     if run_id is not None:
         policy = _load_policy(store, src, matrix.env.model_path.parent, step=step)
     else:
@@ -581,7 +583,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     np.savez_compressed(trace, time_s=res.time_s, alpha_deg=res.alpha_deg.astype(np.float32))
     repo.add_artifact(store, eval_id, "trace", trace, meta={"wall_s": res.wall_s, "n_steps": res.n_steps})
     repo.finish_run(store, eval_id, res.n_steps)
-    return EvalOutcome(eval_id, res, False, rows, trace)
+    return EvalOutcome(eval_id, res, False, rows, trace, label)
 
 
 def _row_dict(r) -> dict[str, Any]:
@@ -650,12 +652,13 @@ def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: i
                                                       repo.verified_artifact_path(store, art)))
 
 
-def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
-                     progress: Progress | None = None) -> dict[int, dict[str, float]]:
-    """Evaluate every verified checkpoint of an expert run (deterministic, the six states, ``horizon_s``)
-    and record the mean metrics in the run's curve as ``eval_<H>s/<metric>`` at the checkpoint's
-    step: the paper's metrics as a learning curve. Checkpoints already recorded are not redone.
-    Returns every recorded point, ``{step: {metric: value}}``."""
+def checkpoint_evaluations(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
+                           skip: Container[int] = (), progress: Progress | None = None
+                           ) -> Iterator[tuple[int, EvaluationResult]]:
+    """``(step, result)`` for every verified checkpoint and the final weights of an expert run
+    (:func:`model_candidates`, by step), each evaluated deterministically from the six states over
+    ``horizon_s``; steps in ``skip`` are passed over. The run and horizon are checked here, before
+    the first evaluation; nothing is written. ``progress(k, n)`` once the caller has taken each result."""
     from capctl.agents import experts
     from capctl.evaluation.batch import evaluate_policy
 
@@ -666,19 +669,34 @@ def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: fl
         raise UserError("--horizon must be > 0")
     spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
         eval_horizon_s=float(horizon_s))
-    prefix = f"eval_{horizon_s:g}s/"
-    curve = _curve_points(store, run_id, prefix)
     ckpts = [art for _, art in sorted(model_candidates(store, run_id).items())]
     algo = _algo_from(run.config["algo"])
-    for k, art in enumerate(ckpts):
-        if art.step in curve:
-            continue
-        model = experts.load_model(algo, repo.verified_artifact_path(store, art))
-        mean = {name: float(v) for name, v in evaluate_policy(spec, experts.policy_function(model)).mean.items()}
-        repo.add_metrics(store, run_id, [(int(art.step), prefix + name, v) for name, v in mean.items()])
-        curve[int(art.step)] = mean
-        if progress:
-            progress(k + 1, len(ckpts))
+
+    def results() -> Iterator[tuple[int, EvaluationResult]]:
+        for k, art in enumerate(ckpts):
+            if art.step in skip:
+                continue
+            model = experts.load_model(algo, repo.verified_artifact_path(store, art))
+            yield int(art.step), evaluate_policy(spec, experts.policy_function(model))
+            if progress:  # once the caller has taken the result (checkpoint_curve: recorded it)
+                progress(k + 1, len(ckpts))
+
+    return results()
+
+
+def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
+                     progress: Progress | None = None) -> dict[int, dict[str, float]]:
+    """Evaluate every verified checkpoint of an expert run (deterministic, the six states, ``horizon_s``)
+    and record the mean metrics in the run's curve as ``eval_<H>s/<metric>`` at the checkpoint's
+    step: the paper's metrics as a learning curve. Checkpoints already recorded are not redone.
+    Returns every recorded point, ``{step: {metric: value}}``."""
+    prefix = f"eval_{horizon_s:g}s/"
+    curve = _curve_points(store, run_id, prefix)
+    for step, res in checkpoint_evaluations(store, matrix, run_id=run_id, horizon_s=horizon_s, skip=set(curve),
+                                            progress=progress):
+        mean = {name: float(v) for name, v in res.mean.items()}
+        repo.add_metrics(store, run_id, [(step, prefix + name, v) for name, v in mean.items()])
+        curve[step] = mean
     return curve
 
 

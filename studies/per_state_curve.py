@@ -13,10 +13,7 @@ from __future__ import annotations
 import argparse
 
 from capctl import pipeline
-from capctl.agents import experts
-from capctl.config import env_spec_from_dict, load_matrix
-from capctl.evaluation.batch import evaluate_policy
-from capctl.store import repo
+from capctl.config import load_matrix
 from capctl.store.db import Store, default_db_url
 
 
@@ -28,17 +25,10 @@ def main() -> None:
     ap.add_argument("--db", default=None, help="SQLAlchemy URL (default: CAPCTL_DB or results/capctl.db)")
     args = ap.parse_args()
     st = Store(args.db or default_db_url(), create=False)
-    matrix = load_matrix()
-    run = repo.get_run(st, args.run)
-    spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
-        eval_horizon_s=args.horizon)
-    algo = pipeline._algo_from(run.config["algo"])
-    print(f"run {run.id}: duty / min deg over {args.horizon:g} s from evaluation states 1-6")
-    for step, art in sorted(pipeline.model_candidates(st, run.id).items()):
-        if step < args.from_step:
-            continue
-        model = experts.load_model(algo, repo.verified_artifact_path(st, art))
-        res = evaluate_policy(spec, experts.policy_function(model))
+    early = {s for s in pipeline.model_candidates(st, args.run) if s < args.from_step}
+    print(f"run {args.run}: duty / min deg over {args.horizon:g} s from evaluation states 1-6")
+    for step, res in pipeline.checkpoint_evaluations(st, load_matrix(), run_id=args.run, horizon_s=args.horizon,
+                                                     skip=early):
         cells = "  ".join(f"{p['duty_cycle']:.2f} / {p['min_deg']:3.0f}" for p in res.per_state)
         print(f"{step:>9,}  {cells}", flush=True)
 

@@ -85,9 +85,9 @@ def evaluate_cmd(
         art = next(a for a in ev.artifacts if a.kind == "trace")
         with np.load(repo.verified_artifact_path(st, art)) as z:
             t, a = z["time_s"], z["alpha_deg"]
-        label = (f"run{run}" if step is None else f"run{run}at{step}") if run else controller
-        stem = Path(state.results) / "figures" / f"{m.experiment(ev.experiment.key).label}_{label}_trace"
-        paths = plot_trace(t, a, stem, title=f"Experiment {ev.experiment.key}: {ev.experiment.description} ({label})")
+        stem = Path(state.results) / "figures" / f"{m.experiment(ev.experiment.key).label}_{out.label}_trace"
+        paths = plot_trace(t, a, stem,
+                           title=f"Experiment {ev.experiment.key}: {ev.experiment.description} ({out.label})")
         console.print(f"figure: {paths[0]}  ({paths[1].suffix[1:]} beside it)")
 
 
