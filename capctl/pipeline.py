@@ -508,6 +508,16 @@ def _safe_flush(flush: Callable[[], None]) -> None:
 
 
 # ------------------------------------------------------------------------------------ evaluation
+def evaluation_config(exp_key: str, spec, *, controller: str | None = None, run_id: int | None = None,
+                      step: int | None = None) -> dict[str, Any]:
+    """The resolved config (the identity) of an evaluation of ``controller`` or of run ``run_id`` on ``spec``."""
+    cfg = {"kind": "evaluation", "experiment": exp_key, "controller": controller, "policy_run": run_id,
+           "env": env_spec_to_dict(spec), "horizon_s": spec.eval_horizon_s, "deterministic": True}
+    if step is not None:  # recorded only when given, so evaluations of the handed-on model keep their identity
+        cfg["policy_step"] = int(step)
+    return cfg
+
+
 def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
              run_id: int | None = None, profile: str | None = None, horizon_s: float | None = None,
              force: bool = False, progress: Progress | None = None, step: int | None = None) -> EvalOutcome:
@@ -542,10 +552,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         label = controller
     if horizon_s is not None:
         spec = spec.with_overrides(eval_horizon_s=float(horizon_s))
-    cfg = {"kind": "evaluation", "experiment": e.key, "controller": controller, "policy_run": run_id,
-           "env": env_spec_to_dict(spec), "horizon_s": spec.eval_horizon_s, "deterministic": True}
-    if step is not None:  # recorded only when given, so evaluations of the handed-on model keep their identity
-        cfg["policy_step"] = int(step)
+    cfg = evaluation_config(e.key, spec, controller=controller, run_id=run_id, step=step)
     h = repo.config_hash(cfg)
     if not force:
         done = repo.find_run(store, h, "evaluation", ["finished"])
@@ -729,10 +736,8 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
         episodes = matrix.imitation_for(expert.profile or "quick").rollout_episodes
     if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
         raise UserError("--episodes and --timesteps must be > 0")
-    cfg = {"kind": "rollout", "experiment": e.key, "expert_run": expert.id, "episodes": episodes,
-           "timesteps": timesteps, "seed": seed, "deterministic": True, "env": expert.config["env"]}
-    if checkpoint is not None:  # recorded only when given, so rollouts of the model keep their identity
-        cfg["expert_step"] = int(checkpoint)
+    cfg = rollout_config(e.key, expert.id, expert.config["env"], episodes=episodes, timesteps=timesteps, seed=seed,
+                         checkpoint=checkpoint)
     stored = None if force else _stored_rollout(store, cfg)
     if stored is not None:
         return stored
@@ -745,6 +750,16 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
                           seed=seed, algo=expert.algo, reward=expert.reward, profile=expert.profile,
                           parent_run_id=expert.id)
     return rid, _record_rollout(store, rid, e, policy, spec, seed, episodes, timesteps), False
+
+
+def rollout_config(exp_key: str, expert_run: int, env: dict[str, Any], *, episodes: int | None,
+                   timesteps: int | None, seed: int, checkpoint: int | None = None) -> dict[str, Any]:
+    """The resolved config (the identity) of a rollout of expert run ``expert_run``."""
+    cfg = {"kind": "rollout", "experiment": exp_key, "expert_run": expert_run, "episodes": episodes,
+           "timesteps": timesteps, "seed": seed, "deterministic": True, "env": env}
+    if checkpoint is not None:  # recorded only when given, so rollouts of the model keep their identity
+        cfg["expert_step"] = int(checkpoint)
+    return cfg
 
 
 def _stored_rollout(store: Store, cfg: dict[str, Any]) -> tuple[int, dict[str, Any], bool] | None:
