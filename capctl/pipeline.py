@@ -655,8 +655,22 @@ def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: i
         art = repo.latest_artifact(store, run.id, "model")
     if art is None:
         raise CapctlError(f"run {run.id} has no recorded model artifact")
-    return experts.policy_function(experts.load_model(_algo_from(run.config["algo"]),
-                                                      repo.verified_artifact_path(store, art)))
+    return experts.policy_function(_load_weights(store, run, art))
+
+
+def _load_weights(store: Store, run, art):
+    """The model in an expert's or learner's weights artifact (sha256-verified): an SB3 zip, or the
+    weights-only file a results bundle ships instead (:mod:`capctl.agents.slim`)."""
+    from capctl.agents import experts
+
+    path, algo = repo.verified_artifact_path(store, art), _algo_from(run.config["algo"])
+    if (art.meta or {}).get("format") is not None:
+        from capctl.agents import slim
+
+        if art.meta["format"] != slim.FORMAT:
+            raise CapctlError(f"artifact {art.id} ({art.path}) is in an unknown format {art.meta['format']!r}")
+        return slim.load_model(algo, path)
+    return experts.load_model(algo, path)
 
 
 def checkpoint_evaluations(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
@@ -677,13 +691,12 @@ def checkpoint_evaluations(store: Store, matrix: Matrix, *, run_id: int, horizon
     spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
         eval_horizon_s=float(horizon_s))
     ckpts = [art for _, art in sorted(model_candidates(store, run_id).items())]
-    algo = _algo_from(run.config["algo"])
 
     def results() -> Iterator[tuple[int, EvaluationResult]]:
         for k, art in enumerate(ckpts):
             if art.step in skip:
                 continue
-            model = experts.load_model(algo, repo.verified_artifact_path(store, art))
+            model = _load_weights(store, run, art)
             yield int(art.step), evaluate_policy(spec, experts.policy_function(model))
             if progress:  # once the caller has taken the result (checkpoint_curve: recorded it)
                 progress(k + 1, len(ckpts))

@@ -6,6 +6,7 @@ one line on stderr with exit code 2 (bad input) or 1 (failure), never a tracebac
 
 from __future__ import annotations
 
+from capctl.cli import bundle as _bundle  # noqa: E402,F401  (registers export, import)
 from capctl.cli.app import app, main
 
 __all__ = ["app", "main"]

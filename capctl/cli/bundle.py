@@ -1,0 +1,82 @@
+"""``capctl export`` and ``capctl import``: results bundles (docs/bundles.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capctl.cli.app import app, console, fail, int_list, state
+from capctl.errors import CapctlError, UserError
+
+
+def _mb(n: int) -> str:
+    return f"{n / 2**20:.2f} MB"
+
+
+def _kinds(d: dict[str, int]) -> str:
+    return ", ".join(f"{n} {k}" for k, n in sorted(d.items())) or "none"
+
+
+@app.command("export")
+def export_cmd(
+    out: Annotated[Path, typer.Option("--out", "-o", help="bundle directory (created, or extended if a bundle)")],
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="only runs of this profile")] = None,
+    exp: Annotated[str | None, typer.Option("--exp", "-e", help="only these experiments (e.g. 1,2,11:1e-2)")] = None,
+    run: Annotated[str | None, typer.Option("--run", "-r", help="only these runs (ids, e.g. 3,7)")] = None,
+) -> None:
+    """Write finished runs (with their evaluations and what they depend on) as a results bundle."""
+    from capctl.cli.app import store
+    from capctl.store import bundle
+
+    try:
+        if run is not None and (profile is not None or exp is not None):
+            raise UserError("give either --run IDS or --profile/--exp filters, not both")
+        ids = int_list(run, "--run") if run is not None else None
+        if ids is not None and not ids:
+            raise UserError("--run needs at least one run id")
+        exps = [e.strip() for e in exp.split(",") if e.strip()] if exp is not None else None
+        if exps is not None and not exps:
+            raise UserError("--exp needs at least one experiment")
+        rep = bundle.export_bundle(store(), out, profile=profile, exps=exps, run_ids=ids)
+    except CapctlError as exc:
+        fail(exc)
+    m = rep.merge
+    console.print(f"bundle {rep.out}: {m.n_added} run(s) added ({_kinds(m.added)}), {m.matched} already there; "
+                  f"{m.files_written} file(s) written ({_mb(m.bytes_written)})", highlight=False, soft_wrap=True)
+    console.print(f"it holds {_kinds(rep.runs)}: {rep.files} files ({_mb(rep.file_bytes)}) and {bundle.DB_FILE} "
+                  f"({_mb(rep.db_bytes)}); largest file {_mb(rep.largest_file)}", highlight=False, soft_wrap=True)
+    if rep.left_out:
+        console.print("left out: " + ", ".join(f"{k} ({n} file(s), {_mb(b)})"
+                                               for k, (n, b) in sorted(rep.left_out.items())),
+                      highlight=False, soft_wrap=True)
+
+
+@app.command("import")
+def import_cmd(
+    bundle_dir: Annotated[Path, typer.Argument(help="a bundle directory (written by capctl export)",
+                                               show_default=False)],
+    db: Annotated[str | None, typer.Option("--db", help="SQLAlchemy URL of the database to merge into "
+                                                        "(default: capctl's --db / CAPCTL_DB / <results>)")] = None,
+) -> None:
+    """Merge a results bundle into a database; its files go to the results directory (--results)."""
+    from capctl.store import bundle
+    from capctl.store.db import Store, default_db_url
+
+    try:
+        bundle.open_bundle(bundle_dir).dispose()  # not a bundle: one line, before the target is created
+        target = Store(db or state.db or default_db_url(state.results), results_dir=state.results)
+        try:
+            rep = bundle.import_bundle(target, bundle_dir)
+        finally:
+            target.dispose()
+    except CapctlError as exc:
+        fail(exc)
+    console.print(f"imported {bundle_dir} into {target.url}: {rep.n_added} run(s) added ({_kinds(rep.added)}), "
+                  f"{rep.matched} already there; {rep.files_written} file(s) copied to {state.results} "
+                  f"({_mb(rep.bytes_written)})", highlight=False, soft_wrap=True)
+    if rep.n_added:
+        new = sorted(rep.id_map.items())
+        console.print("run ids (bundle -> here): " + ", ".join(f"{a}->{b}" for a, b in new),
+                      highlight=False, soft_wrap=True)
