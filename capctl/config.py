@@ -40,6 +40,7 @@ __all__ = [
     "default_matrix_path",
     "env_spec_to_dict",
     "env_spec_from_dict",
+    "recorded_env_problem",
     "PERTURBATION_KINDS",
 ]
 
@@ -55,6 +56,20 @@ class PerturbationSpec:
     kind: str
     params: tuple[tuple[str, Any], ...] = ()
 
+    def problem(self) -> str | None:
+        """Why this preset (typically one a run recorded) must not be simulated, or None.
+
+        A misalignment recorded without its ``frame`` is the inertial-frame product of capctl
+        before issue 17 (``q' = dq (x) q`` in Hamilton form): under the 6-float observation the
+        true error is not a function of what the agent sees, so such runs are invalid; they are
+        never rebuilt, resumed or reported (``docs/model.md``).
+        """
+        if self.kind == "misalignment" and dict(self.params).get("frame") is None:
+            return (f"perturbation {self.name!r} is a misalignment recorded without its frame: the "
+                    "inertial-frame product of capctl before the body-frame fix (issue 17), whose true error "
+                    "the agent cannot observe; runs recorded with it are invalid: train them again")
+        return None
+
     def build(self, agent_dt: float) -> Perturbation:
         """The runtime perturbation object (a fresh one: they hold per-episode state)."""
         p = dict(self.params)
@@ -68,7 +83,10 @@ class PerturbationSpec:
             axes = tuple(AXES[a] for a in p["axes"])
             return TorqueFailure(axes=axes, gamma=p.get("gamma", 0.0), mode=p["mode"], name=self.name)
         if self.kind == "misalignment":
-            return Misalignment(euler_321_deg=tuple(p["euler_321_deg"]), name=self.name)
+            problem = self.problem()
+            if problem:
+                raise ConfigError(problem)
+            return Misalignment(euler_321_deg=tuple(p["euler_321_deg"]), frame=p["frame"], name=self.name)
         raise ConfigError(f"unknown perturbation kind {self.kind!r}")  # unreachable after validation
 
 
@@ -91,6 +109,10 @@ PERTURBATION_KINDS: dict[str, dict[str, tuple[type | tuple[type, ...], bool, Any
         "euler_321_deg": (list, True,
                           lambda v: len(v) == 3 and all(isinstance(a, (int, float)) for a in v),
                           "three numbers [phi, theta, psi] in degrees"),
+        # required, so no run records a misalignment without saying which product it used; only the
+        # body frame is observable (the inertial one is the pre-fix bug: docs/model.md)
+        "frame": (str, True, lambda s: s == "body",
+                  '"body" (the sensor rotated in the body: q\' = q (x) dq in Hamilton form, docs/model.md)'),
     },
 }
 
@@ -240,6 +262,8 @@ class ProfileSpec:
     validation_seed: int = 7_000_001
     validation_horizon_s: float = 300.0
     validation_every: int = 0
+    #: the discount of every algorithm preset under this profile (None: the preset's own, SB3's default)
+    gamma: float | None = None
 
     def budget(self, paper_timesteps: int) -> int:
         if self.timesteps is not None:
@@ -349,20 +373,37 @@ def env_spec_to_dict(spec: EnvSpec) -> dict[str, Any]:
     return d
 
 
+def _recorded_perturbations(records) -> tuple[PerturbationSpec, ...]:
+    return tuple(PerturbationSpec(name=p["name"], kind=p["kind"],
+                                  params=tuple((k, tuple(v) if isinstance(v, list) else v)
+                                               for k, v in p["params"].items()))
+                 for p in records)
+
+
+def recorded_env_problem(d: Mapping[str, Any]) -> str | None:
+    """Why the env a run recorded must not be rebuilt or reported (:meth:`PerturbationSpec.problem`), or None."""
+    for p in _recorded_perturbations(d.get("perturbations") or ()):
+        problem = p.problem()
+        if problem:
+            return problem
+    return None
+
+
 def env_spec_from_dict(d: Mapping[str, Any], model_dir: Path | None = None) -> EnvSpec:
-    """Rebuild the :class:`EnvSpec` a run recorded (the model file must still match its sha256)."""
+    """Rebuild the :class:`EnvSpec` a run recorded (the model file must still match its sha256;
+    an env with a :func:`recorded_env_problem` is refused)."""
     import hashlib
 
+    problem = recorded_env_problem(d)
+    if problem:
+        raise ConfigError(problem)
     d = dict(d)
     mp = d.pop("model_path")
     path = (model_dir or REPO_ROOT / "models") / mp["file"]
     if not path.exists() or hashlib.sha256(path.read_bytes()).hexdigest() != mp["sha256"]:
         raise ConfigError(f"the model file {path} is missing or differs from the one this run used "
                           f"(sha256 {mp['sha256'][:12]}...)")
-    perts = tuple(PerturbationSpec(name=p["name"], kind=p["kind"],
-                                   params=tuple((k, tuple(v) if isinstance(v, list) else v)
-                                                for k, v in p["params"].items()))
-                  for p in d.pop("perturbations"))
+    perts = _recorded_perturbations(d.pop("perturbations"))
     reward = RewardWeights(**d.pop("reward"))
     if "observation" in d:  # runs recorded before the field existed used the default
         d["observation"] = tuple(d["observation"])
@@ -635,6 +676,9 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
         for key in ("timesteps_scale", "eval_horizon_s", "validation_horizon_s"):
             if key in tab:
                 kw[key] = r.get(tab, key, float, kp, check=_POS, expect="a number > 0")
+        if "gamma" in tab:
+            kw["gamma"] = r.get(tab, "gamma", float, kp, check=lambda g: math.isfinite(g) and 0 < g <= 1,
+                                expect="a number in (0, 1]")
         if "model_selection" in tab:
             kw["model_selection"] = r.get(tab, "model_selection", str, kp, check=lambda v: v in MODEL_SELECTION,
                                           expect=" or ".join(repr(v) for v in MODEL_SELECTION))

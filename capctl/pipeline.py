@@ -89,6 +89,8 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
         algo_d["buffer_size"] = p.buffer_size
     if p.learning_starts is not None:
         algo_d["learning_starts"] = p.learning_starts
+    if p.gamma is not None:
+        algo_d["gamma"] = p.gamma
     cfg = {"kind": "expert", "experiment": e.key, "algo": algo_d, "reward": spec.reward_name,
             "env": env_spec_to_dict(spec), "total_timesteps": steps, "seed": seed, "profile": p.name,
             "checkpoint_every": min(p.checkpoint_every, steps)}
@@ -856,6 +858,8 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         for k in ("buffer_size", "learning_starts"):
             if getattr(p, k) is not None and k in algo_d:
                 algo_d[k] = getattr(p, k)
+    if p.gamma is not None and (expert is None or learner != "sac" or expert.algo != "sac"):
+        algo_d["gamma"] = p.gamma  # a preset (not the expert's own config): the profile's discount
     steps = timesteps if timesteps is not None else p.budget(e.timesteps)
     if steps <= 0:
         raise UserError("--timesteps must be > 0")

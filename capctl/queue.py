@@ -28,6 +28,8 @@ from sqlalchemy.orm import aliased
 
 from capctl.config import Matrix
 from capctl.errors import UserError
+from capctl.paper import ABLATIONS as PAPER_ABLATIONS
+from capctl.paper import LEARNER_EXPERIMENTS
 from capctl.store import repo
 from capctl.store.db import Store, utcnow
 from capctl.store.models import Job, JobDep
@@ -38,8 +40,6 @@ __all__ = ["STAGES", "ABLATIONS", "expand", "add_job", "claim", "run_job", "work
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
 JOB_STALE_AFTER_S = 120.0
-LEARNER_EXPERIMENTS = (1, 2, 3, 4, 5, 6, 7, 8, 10, 11)  # the paper's GAIL section: not 9, 12, 13, 14
-ABLATED_EXPERTS = (2, 3, 4, 5, 6, 7, 8, 9, 10)  # Appendix C: single failures, 8, with misalignment, gyro
 
 
 def _key(stage: str, spec: dict[str, Any], deps: Sequence[int]) -> str:
@@ -67,9 +67,9 @@ def add_job(store: Store, stage: str, experiment: str, label: str, spec: dict[st
 
 
 def parse_experiments(matrix: Matrix, text: str) -> list[str]:
-    """``all``, ``1-14``, ``1,3,11:1e-2``: experiment keys of the matrix."""
+    """``all`` (every experiment and variant), ``1-14``, ``1,3,11:1e-2``: experiment keys of the matrix."""
     if text.strip() == "all":
-        return [e.key for e in matrix.experiments if e.is_default_variant]
+        return [e.key for e in matrix.experiments]
     keys: list[str] = []
     for part in text.split(","):
         part = part.strip()
@@ -122,10 +122,10 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
         if baseline and "evaluate" in stages:
             add("evaluate", e.key, f"evaluate pd exp {e.key}", {"exp": e.key, "profile": profile, "controller": "pd"})
         for seed in seeds:
-            variants = [("sac", None)]
-            if "algo" in ablations and e.id in ABLATED_EXPERTS:
+            variants = [("sac", None)]  # the paper's rules (capctl.paper) say which experiment gets which run
+            if "algo" in ablations and e.key in PAPER_ABLATIONS["algo"].experiments:
                 variants.append(("ddpg", None))
-            if "reward" in ablations and e.id in ABLATED_EXPERTS:
+            if "reward" in ablations and e.key in PAPER_ABLATIONS["reward"].experiments:
                 variants.append(("sac", "previous"))
             for algo, reward in variants:
                 if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
@@ -136,7 +136,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 label = f"expert {algo}{'/' + reward if reward else ''} exp {e.key} seed {seed}"
                 ex = add("expert", e.key, label, spec, done_run=done.id if done else None)
                 evaluate(ex, e.key, label)
-                if algo != "sac" or reward is not None or e.id not in LEARNER_EXPERIMENTS:
+                if algo != "sac" or reward is not None or e.key not in LEARNER_EXPERIMENTS:
                     continue
                 if not ({"rollout", "imitate"} & set(stages)):
                     continue
@@ -144,9 +144,9 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 if "imitate" not in stages:
                     continue
                 learners = [("sac", None)]
-                if "learner" in ablations:
+                if "learner" in ablations and e.key in PAPER_ABLATIONS["learner"].experiments:
                     learners.append(("ppo", None))
-                if "expert-buffer" in ablations:
+                if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
                     learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
                 for learner, buf in learners:
                     lspec = {"exp": e.key, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,

@@ -124,15 +124,16 @@ def test_pd_duty_cycle_over_the_full_horizon(spec1, pd_for):
 
 
 def test_pd_under_misalignment_points_off_by_the_misalignment(matrix, pd_for):
-    """Experiment 5 (x failure + 3-2-1 misalignment 15/18/21 deg): the PD trusts the perceived
-    attitude, so it settles where the *perceived* antenna is on target. The true error is then the
-    angle between the target t and R(dq)^T t, 27.39 deg here: well outside 10 deg."""
+    """Experiment 5 (x failure + 3-2-1 misalignment 15/18/21 deg, body frame): the PD trusts the
+    perceived attitude, so it settles where the *perceived* antenna R(q) R(dq) a is on target. The
+    true antenna R(q) a is then off by the angle between a and R(dq) a, 21.50 deg here: well
+    outside 10 deg (the inertial-frame product of capctl before issue 17 gave 27.39 deg)."""
     spec = matrix.env_spec(5)
     res = evaluate_policy(spec, pd_for(spec), horizon_s=300.0)
     dq = quat_from_euler321(*np.radians([15.0, 18.0, 21.0]))
-    t = np.array(spec.target_direction, float)
-    expected = math.degrees(math.acos(float(rot(dq).inv().apply(t) @ t)))
-    assert expected == pytest.approx(27.391, abs=1e-3)
+    a = np.array(spec.antenna_axis, float)
+    expected = math.degrees(math.acos(float(rot(dq).apply(a) @ a)))
+    assert expected == pytest.approx(21.498, abs=1e-3)
     final = res.alpha_deg[:, -1]
     np.testing.assert_allclose(final, expected, atol=0.5)
     assert np.all(final > 2 * THRESHOLD_DEG)

@@ -258,7 +258,10 @@ def test_misalignment_quaternion_is_the_321_euler_rotation(matrix):
         assert _same_rotation(quat_from_euler321(*np.radians(angles)), _scipy_dq(*angles))
 
 
-def test_misalignment_in_env_observes_dq_times_q(make_env, rollout):
+def test_misalignment_in_env_observes_q_times_dq_a_body_frame_error(make_env, rollout):
+    """The paper's q' = dq (x) q (scalar-last product) is q' = q (x) dq in Hamilton form: the
+    sensor rotated in the body. Its consequence: the true target in body coordinates is R(dq)
+    times the one the agent sees, a fixed correction a policy can learn (docs/model.md)."""
     env = make_env(5, observation=FULL, rate_obs_scale_deg_s=10.0)  # x_fail + misalignment
     dq = _scipy_dq(15.0, 18.0, 21.0)
     actions = np.random.default_rng(8).uniform(-1, 1, size=(100, 3))
@@ -268,8 +271,10 @@ def test_misalignment_in_env_observes_dq_times_q(make_env, rollout):
     for o, i in zip(obs, infos):
         q_true, q_obs = i["attitude_true"], i["attitude_perceived"]
         assert q_obs[0] >= 0.0
-        rel = (rot(q_obs) * rot(q_true).inv()).as_quat(scalar_first=True)  # q_obs (x) q_true^-1
+        rel = (rot(q_true).inv() * rot(q_obs)).as_quat(scalar_first=True)  # q_true^-1 (x) q_obs
         assert _same_rotation(rel, dq), (rel, dq)
+        true_target_body = rot(q_true).inv().apply(target)
+        np.testing.assert_allclose(true_target_body, rot(dq).apply(o[7:10]), atol=1e-6)
         np.testing.assert_array_equal(o[:4], q_obs.astype(np.float32))
         np.testing.assert_allclose(o[7:10], rot(q_obs).inv().apply(target), atol=1e-6)  # perceived body frame
         assert _rotation_distance(o[:4], q_true) > np.radians(25)  # the observation is not the truth

@@ -26,6 +26,7 @@ from capctl.errors import CapctlError, UserError
 from capctl.report import queries
 from capctl.report.figures import _pyplot, plot_trace
 from capctl.report.queries import RunRow
+from capctl.paper import FIGURE_GROUPS
 from capctl.report.tables import (
     EXPERT,
     LEARNER,
@@ -42,14 +43,7 @@ from capctl.store.db import Store
 
 __all__ = ["GROUPS", "CURVE_ABLATIONS", "Figure", "load_trace", "trace_figure", "group_figure", "curves_figure"]
 
-#: --exp-group name -> (experiments, the paper's figure caption).
-GROUPS: dict[str, tuple[tuple[str, ...], str]] = {
-    "single-failure": (("2", "3", "4"), "Single Torque Failure"),
-    "failure-misalignment": (("5", "6", "7"), "Single Torque Failure and Constant Attitude Misalignment"),
-    "two-failures": (("12", "13", "14"), "Two Torque Failures"),
-    "gyro": (("9", "10", "11"), "Gyroscope Errors"),
-    "gyro-drift": (("11:1e-2", "11:1e-3", "11"), "Gyroscope Drift Errors"),
-}
+GROUPS = FIGURE_GROUPS  # --exp-group name -> (experiments, the paper's figure caption): capctl.paper
 
 ROLES = {"expert": EXPERT, "learner": LEARNER, "pd": PD}
 EXPERT_REWARD = "train/episode_reward"
@@ -222,7 +216,7 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
             extra = _buffer_roles(cat, key, prof)
             series += extra
             if not extra:
-                k = suggested_buffer(cat, key)
+                k = suggested_buffer(cat, key, prof)
                 missing.append(Missing(key, "fewer expert transitions",
                                        f"no GAIL-SAC learner with --expert-buffer (profile {prof})",
                                        (f"capctl imitate --exp {key} --expert-buffer {k} --profile {prof}",)))

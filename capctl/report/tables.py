@@ -26,14 +26,15 @@ import io
 import math
 import tomllib
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from capctl.config import Matrix
+from capctl.config import Matrix, recorded_env_problem
 from capctl.errors import CapctlError, UserError
+from capctl.paper import ABLATIONS, LEARNER_EXPERIMENTS, PAPER_TABLES
 from capctl.report import queries
 from capctl.report.queries import EvalMeans, RunRow
 from capctl.store.db import Store
@@ -48,10 +49,6 @@ METRICS = tuple(queries.METRIC_COLUMNS.values())  # "RMS", "duty cycle", "max", 
 PAPER_TOML = Path(__file__).with_name("paper.toml")
 FORMATS = ("rich", "markdown", "latex", "csv")
 DEFAULT_PROFILE = "quick"  # the CLI's default profile, when the database has no evaluation yet
-
-#: The paper's learner experiments (Section "GAIL Algorithm": 9, 12, 13, 14 are left out).
-LEARNER_EXPERIMENTS = ("1", "2", "3", "4", "5", "6", "7", "8", "10", "11")
-
 
 class NothingToReport(CapctlError):
     """A table or figure none of whose runs exist yet: the missing list says what to run."""
@@ -71,6 +68,7 @@ class Missing:
     row: str
     reason: str
     commands: tuple[str, ...] = ()
+    role: Role | None = field(default=None, compare=False)  # what the row is (None: not a run of a role)
 
     def __str__(self) -> str:
         text = f"experiment {self.exp}, {self.row}: {self.reason}"
@@ -105,23 +103,6 @@ EXPERT = Role("expert", "expert")
 LEARNER = Role("learner", "learner")
 PD = Role("PD", "pd")
 
-#: Table n -> the experiments of its rows, in the paper's order (paper.toml says the same; a test checks).
-PAPER_TABLES: dict[int, tuple[str, ...]] = {2: ("1",), 3: ("8",), 4: ("2", "3", "4"), 5: ("5", "6", "7"),
-                                            6: ("10", "11")}
-
-#: The paper's ablations: kind -> (experiments it ablates, what it compares, where).
-ABLATIONS: dict[str, tuple[tuple[str, ...], str, str]] = {
-    "algo": (("2", "3", "4", "5", "6", "7", "8", "9", "10"), "SAC vs DDPG expert (refined reward)",
-             "Appendix C, 'Removing the SAC Algorithm'"),
-    "reward": (("1", "2", "3", "4", "5", "6", "7", "8", "9", "10"),
-               "refined vs previous reward (SAC expert)", "Appendix C, 'Removing the Refined Reward Function'"),
-    "learner": (("1",), "GAIL with a SAC vs a PPO generator",
-                "Appendix D (the paper does not say which experiment; capctl uses 1)"),
-    "expert-buffer": (("1",), "GAIL-SAC with all vs fewer expert transitions (--expert-buffer)",
-                      "Appendix D (the paper does not say which experiment; capctl uses 1)"),
-}
-
-
 def _ablation_roles(kind: str) -> list[Role]:
     if kind == "algo":
         return [Role("SAC expert", "expert"), Role("DDPG expert", "expert", algo="ddpg")]
@@ -147,7 +128,12 @@ class Catalog:
 
     def __init__(self, store: Store, matrix: Matrix) -> None:
         self.store, self.matrix = store, matrix
-        self.runs = queries.runs(store)
+        everything = queries.runs(store)
+        # runs whose recorded env may never be simulated or reported (the pre-fix misalignment):
+        # left out of every row, listed for the notes
+        self.invalid = [r for r in everything if recorded_env_problem(r.config.get("env") or {})]
+        bad = {r.id for r in self.invalid}
+        self.runs = [r for r in everything if r.id not in bad]
         self.by_id = {r.id: r for r in self.runs}
         self.means = queries.eval_means(store)
         # by (evaluated run, policy_step): None for the run's own model, a step for the weights at
@@ -238,7 +224,7 @@ class Catalog:
                 return [(ev, ev)], []
             t = self.horizon(exp, profile)
             return [], [Missing(exp, role.label, f"no finished PD evaluation at T = {t:g} s",
-                                (f"capctl evaluate --exp {exp} --controller pd --profile {profile}",))]
+                                (f"capctl evaluate --exp {exp} --controller pd --profile {profile}",), role)]
         cands = self.candidates(role, exp, profile)
         used, missing = [], []
         finished = self.finished_per_seed(role, exp, profile)
@@ -256,9 +242,9 @@ class Catalog:
             if others:
                 why += " (only at T = " + ", ".join(sorted({f"{float(o.config.get('horizon_s')):g} s"
                                                            for o in others})) + ")"
-            missing.append(Missing(exp, role.label, why, (f"capctl evaluate --run {r.id}",)))
+            missing.append(Missing(exp, role.label, why, (f"capctl evaluate --run {r.id}",), role))
         if not finished:
-            missing.append(self.missing_run(role, exp, profile, cands))
+            missing.append(replace(self.missing_run(role, exp, profile, cands), role=role))
         return used, missing
 
     def finished_per_seed(self, role: Role, exp: str, profile: str) -> list[RunRow]:
@@ -399,6 +385,16 @@ def _build(cat: Catalog, plan: list[tuple[str, list[Role]]], profile: str) -> tu
     return rows, missing
 
 
+def _invalid_notes(cat: Catalog, plan: list[tuple[str, list[Role]]]) -> list[str]:
+    """A note naming the runs of these experiments that no row may take (Catalog.invalid)."""
+    exps = {exp for exp, _ in plan}
+    ids = [r.id for r in cat.invalid if r.exp_key in exps]
+    if not ids:
+        return []
+    return [f"left out: {len(ids)} run(s) recorded with the pre-fix misalignment frame, invalid (docs/model.md): "
+            + " ".join(map(str, ids[:20])) + (" ..." if len(ids) > 20 else "")]
+
+
 def _catalog(store: Store | Catalog, matrix: Matrix) -> Catalog:
     return store if isinstance(store, Catalog) else Catalog(store, matrix)
 
@@ -438,7 +434,8 @@ def paper_table(store: Store | Catalog, matrix: Matrix, n: int, profile: str | N
     title = f"Table {n}: {meta['caption']} ({meta['label']}), {how}"
     notes = ["mean over the six initial states" + ("; mean and sample std over seeds" if any(
         r["n_seeds"] > 1 for r in rows) else "") + "; RMS, max, min in deg"]
-    df = _frame(rows, title=title, name=f"table{n}", profile=prof, missing=missing, notes=notes)
+    df = _frame(rows, title=title, name=f"table{n}", profile=prof, missing=missing,
+                notes=notes + _invalid_notes(cat, plan))
     if paper:
         df = _with_paper(df, n, pv)
         src = pv["source"]
@@ -483,10 +480,13 @@ def baseline_table(store: Store | Catalog, matrix: Matrix, profile: str | None =
     cat = _catalog(store, matrix)
     prof, how = resolve_profile(cat, profile)
     keys = list(exps) if exps else [e.key for e in matrix.experiments]
-    plan = [(matrix.experiment(k).key, [PD, EXPERT, LEARNER]) for k in keys]
+    plan = [(key, [PD, EXPERT] + ([LEARNER] if key in LEARNER_EXPERIMENTS else []))
+            for key in (matrix.experiment(k).key for k in keys)]
     rows, missing = _build(cat, plan, prof)
+    notes = ["mean over the six initial states; RMS, max, min in deg",
+             "learners only for the paper's GAIL experiments (" + ", ".join(LEARNER_EXPERIMENTS) + ")"]
     return _frame(rows, title=f"Baseline: PD controller vs SAC expert vs GAIL-SAC learner, {how}", name="baseline",
-                  profile=prof, missing=missing, notes=["mean over the six initial states; RMS, max, min in deg"])
+                  profile=prof, missing=missing, notes=notes + _invalid_notes(cat, plan))
 
 
 def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: str | None = None,
@@ -507,22 +507,25 @@ def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: s
                          and r.config.get("expert_buffer") is not None})
             rs += [Role(f"{k} expert transitions", "learner", expert_buffer=int(k)) for k in ks]
             if not ks:
-                k = suggested_buffer(cat, exp)
+                k = suggested_buffer(cat, exp, prof)
                 extra_missing.append(Missing(exp, "fewer expert transitions",
                                              f"no GAIL-SAC learner with --expert-buffer (profile {prof})",
-                                             (f"capctl imitate --exp {exp} --expert-buffer {k} --profile {prof}",)))
+                                             (f"capctl imitate --exp {exp} --expert-buffer {k} --profile {prof}",),
+                                             Role(f"{k} expert transitions", "learner", expert_buffer=k)))
         plan.append((exp, rs))
     rows, missing = _build(cat, plan, prof)
     return _frame(rows, title=f"Ablation {kind}: {what} ({where}), {how}", name=f"ablation-{kind}", profile=prof,
-                  missing=missing + extra_missing, notes=["mean over the six initial states; RMS, max, min in deg"])
+                  missing=missing + extra_missing,
+                  notes=["mean over the six initial states; RMS, max, min in deg"] + _invalid_notes(cat, plan))
 
 
-def suggested_buffer(cat: Catalog, exp: str) -> int:
-    """A tenth of the newest rollout's transitions (2000 when there is none yet: a tenth of 20 episodes)."""
-    ro = cat.newest_finished("rollout", exp)
-    if ro is not None and ro.timesteps_done > 10:
-        return max(1, ro.timesteps_done // 10)
-    return 2000
+def suggested_buffer(cat: Catalog, exp: str, profile: str) -> int:
+    """The smaller expert buffer of the Appendix D ablation: ``[imitation] ablation_expert_buffer``
+    (the size the queue uses; the paper gives none)."""
+    try:
+        return cat.matrix.imitation_for(profile).ablation_expert_buffer
+    except CapctlError:  # a profile the database knows and the matrix no longer does
+        return cat.matrix.imitation.ablation_expert_buffer
 
 
 # --------------------------------------------------------------------------------- rendering

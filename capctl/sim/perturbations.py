@@ -164,16 +164,31 @@ class TorqueFailure(Perturbation):
 
 @dataclass
 class Misalignment(Perturbation):
-    """Constant attitude misalignment (paper Eq. q' = dq (x) q), dq from 3-2-1 Euler offsets.
+    """Constant attitude-sensor misalignment (paper Eq. q' = dq (x) q), dq from 3-2-1 Euler offsets.
 
     ``euler_321_deg = (phi, theta, psi)``: roll about x, pitch about y, yaw about z, applied in
     the 3-2-1 order (yaw first).
+
+    ``frame="body"`` (the paper's, translated): the sensor (or the antenna structure) is rotated
+    in the body, so the perceived attitude is ``q' = q (x) dq`` in this package's Hamilton
+    convention, ``R(q') = R(q) R(dq)``. The paper writes ``dq (x) q`` in the scalar-last
+    (Shuster) product of its kinematics, whose order is the reverse of Hamilton's: the same
+    rotation. The target the agent sees in the body frame is then ``R(dq)^T`` times the true one, a
+    fixed, learnable correction (``docs/model.md``).
+
+    ``frame="inertial"``: ``q' = dq (x) q``, what capctl did before issue 17: the agent sees the
+    body-frame image of a fixed inertial direction 27.4 deg off the target, and the true error is
+    not a function of the 6-float observation. Kept as the negative control of the observability
+    test; the matrix refuses it.
     """
 
     euler_321_deg: tuple[float, float, float] = (15.0, 18.0, 21.0)
+    frame: str = "body"
     name: str = "misalignment"
 
     def __post_init__(self) -> None:
+        if self.frame not in ("body", "inertial"):
+            raise ValueError(f"misalignment frame must be 'body' or 'inertial', not {self.frame!r}")
         phi, theta, psi = (a * DEG for a in self.euler_321_deg)
         self.dq = quat_from_euler321(phi, theta, psi)
 
@@ -181,7 +196,7 @@ class Misalignment(Perturbation):
         return {"misalignment_quat": np.tile(self.dq, (len(rngs), 1))}
 
     def measure_attitude(self, quat):
-        return quat_mul(self.dq, quat)
+        return quat_mul(quat, self.dq) if self.frame == "body" else quat_mul(self.dq, quat)
 
 
 class PerturbationStack(Perturbation):
