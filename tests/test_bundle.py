@@ -1,0 +1,362 @@
+"""Results bundles: capctl export / capctl import with real smoke-profile runs, real SQLite (and
+PostgreSQL where a server can be started), through the CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pwd
+import shutil
+import sqlite3
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from capctl.cli import app
+from capctl.store import bundle
+
+
+def _cli(results: Path, *args: str):
+    return CliRunner().invoke(app, ["--results", str(results), *args])
+
+
+def _ok(r):
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def _db(d: Path) -> sqlite3.Connection:
+    con = sqlite3.connect(d / "capctl.db")
+    con.row_factory = sqlite3.Row
+    return con
+
+
+def _q(d: Path, sql: str, *args):
+    con = _db(d)
+    try:
+        return [tuple(r) for r in con.execute(sql, args)]
+    finally:
+        con.close()
+
+
+def _one_line_error(r, code: int = 2) -> str:
+    assert r.exit_code == code, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error:"), r.output
+    return lines[0]
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> Path:
+    """A results directory: a smoke SAC expert and its evaluation, its rollouts, a GAIL-SAC learner
+    and its evaluation, the PD baseline's evaluation (and the checkpoints, replay buffers and
+    discriminators that stay behind)."""
+    d = tmp_path_factory.mktemp("bundle-source") / "results"
+    _ok(_cli(d, "train", "expert", "--exp", "1", "--profile", "smoke"))
+    expert = _q(d, "select id from runs where kind='expert'")[0][0]
+    _ok(_cli(d, "evaluate", "--run", str(expert), "--no-plot"))
+    _ok(_cli(d, "rollout", "--exp", "1"))
+    _ok(_cli(d, "imitate", "--exp", "1", "--profile", "smoke"))  # trains the learner and evaluates it
+    _ok(_cli(d, "evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot"))
+    return d
+
+
+@pytest.fixture(scope="module")
+def ids(source) -> dict[str, int]:
+    q = lambda sql: _q(source, sql)[0][0]  # noqa: E731
+    return {"expert": q("select id from runs where kind='expert' and status='finished'"),
+            "learner": q("select id from runs where kind='learner' and status='finished'")}
+
+
+@pytest.fixture(scope="module")
+def full(source, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bundle-full") / "bundle"
+    r = _ok(_cli(source, "export", "--out", str(out), "--profile", "smoke"))
+    assert "5 run(s) added" in r.output or "run(s) added" in r.output
+    return out
+
+
+def _identities(d: Path) -> set[tuple]:
+    """Each run's identity with its references resolved to the referenced run's identity."""
+    rows = {r[0]: r for r in _q(d, "select id, kind, seed, config from runs where status='finished'")}
+
+    def ident(i):
+        _, kind, seed, cfg = rows[i]
+        cfg = json.loads(cfg)
+        for k in bundle.REF_KEYS:
+            if cfg.get(k) is not None:
+                cfg[k] = ident(cfg[k])
+        return (kind, seed, json.dumps(cfg, sort_keys=True))
+
+    return {ident(i) for i in rows}
+
+
+# ------------------------------------------------------------------------------------ export
+def test_bundle_ships_the_handed_on_weights_and_traces_only(source, full, ids):
+    files = sorted(p.relative_to(full).as_posix() for p in full.rglob("*") if p.is_file())
+    assert {f.split("/")[0] for f in files} == {".gitignore", "bundle.json", "capctl.db", "models", "traces"}
+    assert all(p.stat().st_size < bundle.MAX_FILE_BYTES for p in full.rglob("*") if p.is_file())
+    # every model and trace is named by its own sha256, and the database says so
+    arts = _q(full, "select kind, path, sha256, size, meta from artifacts")
+    assert sorted(k for k, *_ in arts) == ["model", "model", "trace", "trace", "trace"]
+    for kind, path, sha, size, _meta in arts:
+        assert path == f"{'models' if kind == 'model' else 'traces'}/{sha}{Path(path).suffix}"
+        assert _sha(full / path) == sha and (full / path).stat().st_size == size
+    assert len([f for f in files if f.startswith(("models/", "traces/"))]) == 5
+    # the weights-only model: the actor's state dict, a tenth of the SB3 zip (no critics, no optimizers)
+    for kind, path, _sha256, size, meta in arts:
+        if kind == "model":
+            meta = json.loads(meta)
+            src = _q(source, "select path, size from artifacts where sha256=?", meta["source_sha256"])
+            assert src and src[0][1] > 5 * size
+            assert meta["format"] == "capctl-policy-v1"
+            import torch
+
+            payload = torch.load(full / path, weights_only=True)
+            assert payload["state_dict"] and all(k.startswith("actor.") for k in payload["state_dict"])
+    # rows: every finished run of the profile, with curves and per-state results
+    kinds = _q(full, "select kind, count(*) from runs group by kind order by kind")
+    assert kinds == [("evaluation", 3), ("expert", 1), ("learner", 1), ("rollout", 1)]
+    assert _identities(full) == {i for i in _identities(source)}
+    assert _q(full, "select count(*) from eval_results")[0][0] == 18
+    for kind in ("expert", "learner"):
+        n_src = _q(source, "select count(*) from metrics where run_id=?", ids[kind])[0][0]
+        n_out = _q(full, "select count(*) from metrics m join runs r on m.run_id=r.id where r.kind=?", kind)[0][0]
+        assert n_out == n_src > 0
+    man = json.loads((full / "bundle.json").read_text())
+    assert man["format"] == "capctl-bundle" and len(man["runs"]) == 6
+    lo = {k for r in man["runs"] for k in r["left_out"]}
+    assert {"checkpoint", "replay_buffer", "rollouts"} <= lo
+    assert not (full / "capctl.db-wal").exists()
+
+
+def test_report_reads_a_bundle_in_place_without_changing_it(full):
+    before = _sha(full / "capctl.db")
+    r = _ok(_cli(full, "report", "--table", "2", "--paper", "--profile", "smoke"))
+    assert "expert" in r.output and "learner" in r.output
+    _ok(_cli(full, "report", "--baseline", "--exp", "1", "--profile", "smoke"))
+    assert _sha(full / "capctl.db") == before
+    # nothing else, but SQLite's transient files while this process holds the database (git ignores them)
+    ignored = (full / ".gitignore").read_text().split()
+    assert {p.name for p in full.iterdir()} - set(ignored) == {".gitignore", "bundle.json", "capctl.db", "models",
+                                                               "traces"}
+
+
+# ------------------------------------------------------------------------------------ import
+def test_import_then_reevaluation_recomputes_the_stored_metrics(full, tmp_path):
+    dest = tmp_path / "scratch"
+    r = _ok(_cli(dest, "import", str(full)))
+    assert "6 run(s) added" in r.output
+    assert _identities(dest) == _identities(full)
+    # the imported files are the bundle's, and verify
+    for path, sha in _q(dest, "select path, sha256 from artifacts"):
+        assert _sha(dest / path) == sha
+    # configs point at this database's ids
+    learner = _q(dest, "select id, config from runs where kind='learner'")[0]
+    cfg = json.loads(learner[1])
+    assert _q(dest, "select kind from runs where id=?", cfg["expert_run"]) == [("expert",)]
+    assert _q(dest, "select kind from runs where id=?", cfg["rollout_run"]) == [("rollout",)]
+    for kind in ("expert", "learner"):
+        rid = _q(dest, "select id from runs where kind=?", kind)[0][0]
+        stored = _q(dest, "select r.id from runs r where r.kind='evaluation' and r.parent_run_id=?", rid)
+        assert len(stored) == 1
+        # without --force: the imported evaluation is the stored one (same identity here)
+        r = _ok(_cli(dest, "evaluate", "--run", str(rid), "--no-plot"))
+        assert f"stored evaluation run {stored[0][0]}" in r.output
+        r = _ok(_cli(dest, "evaluate", "--run", str(rid), "--force", "--no-plot"))
+        evs = [i for (i,) in _q(dest, "select id from runs where kind='evaluation' and parent_run_id=? "
+                                      "order by id", rid)]
+        assert len(evs) == 2
+        cols = "state_index, initial_error_deg, rms_deg, duty_cycle, max_deg, min_deg, episode_return"
+        old, new = (_q(dest, f"select {cols} from eval_results where run_id=? order by state_index", e)
+                    for e in evs)
+        assert len(new) == 6 and new == old  # recomputed from the shipped weights, bit for bit
+
+
+def test_import_twice_adds_nothing(full, tmp_path):
+    dest = tmp_path / "twice"
+    _ok(_cli(dest, "import", str(full)))
+    counts = [_q(dest, f"select count(*) from {t}")[0][0] for t in ("runs", "metrics", "eval_results", "artifacts")]
+    r = _ok(_cli(dest, "import", str(full)))
+    assert "0 run(s) added" in r.output and "6 already there" in r.output and "0 file(s) copied" in r.output
+    assert [_q(dest, f"select count(*) from {t}")[0][0] for t in ("runs", "metrics", "eval_results",
+                                                                   "artifacts")] == counts
+    # a bundle imported into itself is a no-op too
+    r = _ok(_cli(full, "import", str(full)))
+    assert "0 run(s) added" in r.output
+
+
+def test_overlapping_bundles_merge(source, full, ids, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    _ok(_cli(source, "export", "--out", str(a), "--run", str(ids["expert"])))  # the expert and its evaluation
+    _ok(_cli(source, "export", "--out", str(b), "--run", str(ids["learner"])))  # the learner, its rollouts, expert
+    assert _q(a, "select kind from runs order by id") == [("expert",), ("evaluation",)]
+    assert sorted(_q(b, "select kind from runs")) == [("evaluation",), ("expert",), ("learner",), ("rollout",)]
+    dest = tmp_path / "merged"
+    _ok(_cli(dest, "import", str(a)))
+    r = _ok(_cli(dest, "import", str(b)))
+    assert "3 run(s) added" in r.output and "1 already there" in r.output  # the expert is b's and a's
+    assert _q(dest, "select count(*) from runs where kind='expert'") == [(1,)]
+    r = _ok(_cli(dest, "import", str(full)))
+    assert "1 run(s) added (1 evaluation)" in r.output  # only the PD evaluation was new
+    assert _identities(dest) == _identities(full)
+    # exporting into a bundle extends it; a model file is written once and never rewritten
+    model = next((a / "models").iterdir())
+    stat = model.stat()
+    r = _ok(_cli(source, "export", "--out", str(a), "--run", str(ids["learner"])))
+    assert "3 run(s) added" in r.output and "1 already there" in r.output
+    assert model.stat().st_mtime_ns == stat.st_mtime_ns and model.stat().st_ino == stat.st_ino
+    assert _identities(a) == _identities(b) | _identities(a)
+    man = json.loads((a / "bundle.json").read_text())
+    assert [x["id"] for x in man["runs"]] == [1, 2, 3, 4, 5, 6][:len(man["runs"])] and len(man["runs"]) == 5
+
+
+def test_a_changed_file_is_refused_and_nothing_written(full, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(full, bad)
+    model = next((bad / "models").iterdir())
+    model.write_bytes(model.read_bytes() + b"\0")
+    dest = tmp_path / "dest"
+    line = _one_line_error(_cli(dest, "import", str(bad)))
+    assert "changed since it was exported" in line and "nothing imported" in line
+    assert not (dest / "capctl.db").exists() or _q(dest, "select count(*) from runs") == [(0,)]
+    assert not (dest / "models").exists() and not (dest / "traces").exists()
+
+
+@pytest.mark.parametrize("what", ["per-state results", "model"])
+def test_a_conflicting_run_is_refused_and_nothing_written(full, tmp_path, what):
+    dest = tmp_path / "dest"
+    _ok(_cli(dest, "import", str(full)))
+    counts = [_q(dest, f"select count(*) from {t}")[0][0] for t in ("runs", "metrics", "eval_results", "artifacts")]
+    files = sorted(p.name for p in dest.rglob("*") if p.is_file())
+    other = tmp_path / "other"
+    shutil.copytree(full, other)
+    con = sqlite3.connect(other / "capctl.db")
+    if what == "per-state results":  # the same evaluation with another duty cycle
+        ev = con.execute("select id from runs where kind='evaluation' and parent_run_id is null").fetchone()[0]
+        con.execute("update eval_results set duty_cycle = duty_cycle + 0.01 where run_id=? and state_index=2", (ev,))
+    else:  # the same expert config with other weights
+        row = con.execute("select a.id, a.meta from artifacts a join runs r on a.run_id=r.id "
+                          "where r.kind='expert'").fetchone()
+        meta = json.loads(row[1])
+        meta["source_sha256"] = "0" * 64
+        con.execute("update artifacts set meta=? where id=?", (json.dumps(meta), row[0]))
+    # plus a new run, which must not be written either
+    con.execute("insert into runs (name, kind, experiment_id, status, timesteps_done, config, config_hash, versions, "
+                "started_at) select name || '-x', kind, experiment_id, status, 0, ?, ?, versions, started_at "
+                "from runs where kind='expert'", (json.dumps({"x": 1}), _hash({"x": 1})))
+    con.commit()
+    con.close()
+    line = _one_line_error(_cli(dest, "import", str(other)))
+    assert "conflicts with run" in line and f"different {what}" in line and "nothing imported" in line
+    assert [_q(dest, f"select count(*) from {t}")[0][0] for t in ("runs", "metrics", "eval_results",
+                                                                   "artifacts")] == counts
+    assert sorted(p.name for p in dest.rglob("*") if p.is_file()) == files
+
+
+def _hash(cfg: dict) -> str:
+    from capctl.store.repo import config_hash
+
+    return config_hash(cfg)
+
+
+def test_bad_input_exits_2_with_one_line(source, tmp_path):
+    assert "no such bundle directory" in _one_line_error(_cli(tmp_path / "r", "import", str(tmp_path / "nope")))
+    (tmp_path / "empty").mkdir()
+    assert "not a capctl bundle" in _one_line_error(_cli(tmp_path / "r", "import", str(tmp_path / "empty")))
+    (tmp_path / "f.txt").write_text("x")
+    assert "is a file" in _one_line_error(_cli(tmp_path / "r", "import", str(tmp_path / "f.txt")))
+    assert not (tmp_path / "r").exists()  # nothing was created for a bundle that is not one
+    assert "run 999 is not in" in _one_line_error(_cli(source, "export", "--out", str(tmp_path / "o"),
+                                                       "--run", "999"))
+    failed = _q(source, "select id from runs where status='failed'")
+    if failed:
+        assert "only finished runs" in _one_line_error(_cli(source, "export", "--out", str(tmp_path / "o"),
+                                                            "--run", str(failed[0][0])))
+    assert "no finished run" in _one_line_error(_cli(source, "export", "--out", str(tmp_path / "o"),
+                                                     "--profile", "paper"))
+    assert not (tmp_path / "o").exists()
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    assert "not a capctl bundle" in _one_line_error(_cli(source, "export", "--out", str(tmp_path / "busy")))
+    assert "comma-separated" in _one_line_error(_cli(source, "export", "--out", str(tmp_path / "o"),
+                                                     "--run", "a"))
+
+
+# ------------------------------------------------------------------------------------ PostgreSQL
+def _pg_bin(name: str) -> str | None:
+    found = shutil.which(name)
+    if found:
+        return found
+    for d in sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True):
+        if (d / name).exists():
+            return str(d / name)
+    return None
+
+
+@pytest.fixture(scope="module")
+def pg_url():
+    """A throwaway PostgreSQL cluster on a unix socket (as tests/test_postgres.py starts one)."""
+    pytest.importorskip("psycopg", reason="psycopg is not installed (pip install -e '.[test]')")
+    initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
+    if not initdb or not pg_ctl:
+        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on this machine")
+    root = Path(tempfile.mkdtemp(prefix="capctl-pg-"))
+    data, sock = root / "data", root / "sock"
+    sock.mkdir()
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # initdb refuses to run as root
+        try:
+            user = pwd.getpwnam("postgres")
+        except KeyError:
+            user = pwd.getpwnam("nobody")
+        os.chown(root, user.pw_uid, user.pw_gid)
+        os.chown(sock, user.pw_uid, user.pw_gid)
+        root.chmod(0o755)
+        prefix = ["runuser", "-u", user.pw_name, "--"]
+    run = lambda *a: subprocess.run([*prefix, *a], check=True, capture_output=True, text=True, timeout=120)  # noqa
+    try:
+        run(initdb, "-D", str(data), "-U", "capctl", "--auth=trust", "-E", "UTF8")
+        run(pg_ctl, "-D", str(data), "-w", "-l", str(root / "log"), "-o",
+            f"-k {sock} -c listen_addresses='' -c fsync=off", "start")
+    except (subprocess.CalledProcessError, FileNotFoundError) as exc:
+        shutil.rmtree(root, ignore_errors=True)
+        pytest.skip(f"could not start a PostgreSQL server: {getattr(exc, 'stderr', exc)}")
+    try:
+        yield f"postgresql+psycopg://capctl@/postgres?host={sock}"
+    finally:
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def test_sqlite_bundle_into_postgres(full, pg_url, tmp_path):
+    from capctl.store.db import Store
+
+    files = tmp_path / "pg-results"
+    r = _ok(_cli(files, "import", str(full), "--db", pg_url))
+    assert "6 run(s) added" in r.output
+    r = _ok(_cli(files, "import", str(full), "--db", pg_url))
+    assert "0 run(s) added" in r.output and "6 already there" in r.output
+    r = _ok(CliRunner().invoke(app, ["--results", str(files), "--db", pg_url, "report", "--table", "2", "--paper",
+                                     "--profile", "smoke"]))
+    assert "expert" in r.output and "learner" in r.output
+    st = Store(pg_url, results_dir=files)
+    try:
+        from capctl.store import repo
+
+        runs = repo.list_runs(st)
+        assert sorted(x.kind for x in runs) == ["evaluation", "evaluation", "evaluation", "expert", "learner",
+                                                "rollout"]
+        for x in runs:
+            for a in repo.artifacts_of(st, x.id):
+                repo.verified_artifact_path(st, a)
+    finally:
+        st.dispose()
