@@ -115,3 +115,16 @@ def test_cli_experiments_table():
     r = CliRunner().invoke(app, ["experiments"])
     assert r.exit_code == 0, r.output
     assert "x_fail" in r.output and "11:1e-2" in r.output
+
+
+def test_experiments_fits_80_columns_and_shows_what_profiles_set(monkeypatch):
+    """At 80 columns no cell is cut (rich marks a cut with an ellipsis) and each profile says what it
+    changes besides budgets: the discount of the quick profile is visible."""
+    monkeypatch.setenv("COLUMNS", "80")
+    r = CliRunner().invoke(app, ["experiments"], terminal_width=80)
+    assert r.exit_code == 0, r.output
+    assert "…" not in r.output
+    assert max(len(line) for line in r.output.splitlines()) <= 80
+    assert "600k" in r.output and "4M" in r.output
+    quick = next(line for line in r.output.splitlines() if line.startswith("│ quick"))
+    assert "gamma 0.95" in quick

@@ -39,23 +39,52 @@ def _runs_cell(counts: dict) -> str:
     return ", ".join(parts) or "-"
 
 
+def _steps(n: int) -> str:
+    """A budget that fits a narrow column and is never cut: 2M, 600k, 1.5M, 600."""
+    for unit, div in (("M", 1_000_000), ("k", 1_000)):
+        if n >= div:
+            v = n / div
+            return f"{v:g}{unit}" if v == round(v, 1) else f"{n:,}"
+    return str(n)
+
+
+def _profile_sets(p) -> str:
+    """What a profile changes besides budgets (recorded with every run it makes)."""
+    parts = []
+    if p.gamma is not None:
+        parts.append(f"gamma {p.gamma:g}")
+    if p.model_selection != "final":
+        parts.append(f"{p.model_selection} ({p.validation_horizon_s:g} s)")
+    for key in ("eval_horizon_s", "max_episode_steps", "learning_starts", "buffer_size"):
+        if getattr(p, key) is not None:
+            parts.append(f"{key} {getattr(p, key):g}")
+    return ", ".join(parts) or "the presets (Appendix A, SB3's defaults)"
+
+
 @app.command("experiments")
 def experiments_cmd() -> None:
-    """List the experiments of experiments.toml (the paper's Table 1)."""
+    """List the experiments of experiments.toml (the paper's Table 1) and the profiles' budgets."""
     try:
         m = matrix()
     except CapctlError as exc:
         fail(exc)
-    t = Table(title=f"Experiments ({m.path})")
-    t.add_column("exp", justify="right")
-    t.add_column("description")
+    t = Table(title=f"Experiments ({m.path})", title_justify="left")
+    t.add_column("exp", justify="right", no_wrap=True)
     t.add_column("perturbations")
-    t.add_column("T (s)", justify="right")
+    t.add_column("T (s)", justify="right", no_wrap=True)
     for name in m.profiles:
-        t.add_column(f"{name} steps", justify="right")
+        t.add_column(name, justify="right", no_wrap=True)
     t.add_column("finished runs")
     counts = _existing_runs()
     for e in m.experiments:
-        t.add_row(e.key, e.description, ", ".join(e.perturbations) or "-", f"{e.eval_horizon_s:g}",
-                  *[f"{p.budget(e.timesteps):,}" for p in m.profiles.values()], _runs_cell(counts.get(e.key, {})))
+        t.add_row(e.key, ", ".join(e.perturbations) or "-", f"{e.eval_horizon_s:g}",
+                  *[_steps(p.budget(e.timesteps)) for p in m.profiles.values()], _runs_cell(counts.get(e.key, {})))
     console.print(t)
+    console.print("Profile columns: training steps per expert (and per GAIL learner).", highlight=False)
+    pt = Table(title="Profiles", title_justify="left")
+    pt.add_column("profile", no_wrap=True)
+    pt.add_column("sets")
+    pt.add_column("description")
+    for p in m.profiles.values():
+        pt.add_row(p.name, _profile_sets(p), p.description)
+    console.print(pt)
