@@ -172,6 +172,8 @@ def test_import_then_reevaluation_recomputes_the_stored_metrics(full, tmp_path):
         r = _ok(_cli(dest, "evaluate", "--run", str(rid), "--no-plot"))
         assert f"stored evaluation run {stored[0][0]}" in r.output
         r = _ok(_cli(dest, "evaluate", "--run", str(rid), "--force", "--no-plot"))
+        assert f"stored evaluation run {stored[0][0]} of the same config" in r.output
+        assert "(reproduced exactly)" in r.output
         evs = [i for (i,) in _q(dest, "select id from runs where kind='evaluation' and parent_run_id=? "
                                       "order by id", rid)]
         assert len(evs) == 2

@@ -76,6 +76,14 @@ def evaluate_cmd(
         console.print(f"[dim]stored evaluation run {out.run_id} (identical config); --force to evaluate again[/]")
     else:
         console.print(f"evaluation run {out.run_id}: {out.result.n_steps:,} agent steps in {out.result.wall_s:.1f} s")
+        if force:  # a re-evaluation: say whether it reproduces the stored one (same identity)
+            from capctl.store.bundle import compare_with_stored
+
+            same = compare_with_stored(st, out.run_id)
+            if same is not None:
+                console.print(f"stored evaluation run {same[0]} of the same config: max |difference| per state "
+                              f"{same[1]:.3g}" + (" (reproduced exactly)" if same[1] == 0 else ""),
+                              highlight=False, soft_wrap=True)
     if plot and out.trace_path is not None:
         import numpy as np
 
