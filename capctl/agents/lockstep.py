@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
@@ -119,11 +120,22 @@ def compatible(models: Sequence[SAC]) -> None:
             raise ValueError("lockstep implements train_freq = 1 step, gradient_steps = 1 (the paper's SAC)")
         if m.n_envs != 1 or m.critic.n_critics != 2 or m.target_update_interval != 1:
             raise ValueError("lockstep needs one env per run, twin critics, target update every step")
-        if m._vec_normalize_env is not None or m.replay_buffer.optimize_memory_usage:
+        if _storage(m) is None:
             raise ValueError("lockstep does not support VecNormalize or memory-optimised replay buffers")
     keys = {_shape_key(m) for m in models}
     if len(keys) > 1:
         raise ValueError("lockstep runs must share network shapes, batch size, learning_starts and action space")
+
+
+def _storage(model: SAC) -> ReplayBuffer | None:
+    """The plain replay buffer a run's batches are gathered from (LeanSAC's ``batch_storage``: a GAIL
+    learner's generator keeps its transitions in the buffer its relabeling wrapper holds)."""
+    own = getattr(model, "batch_storage", None)
+    if own is not None:
+        return own()
+    buf = model.replay_buffer
+    ok = type(buf) is ReplayBuffer and not buf.optimize_memory_usage and model._vec_normalize_env is None
+    return buf if ok else None
 
 
 def _stored(t: th.Tensor) -> th.Tensor:
@@ -390,7 +402,7 @@ class LockstepSAC:
         """Run i's replay batch into row i of the stacked batch: SB3's ``ReplayBuffer.sample`` (the same
         two index draws, from the run's own numpy stream) without its per-array tensor copies."""
         r = self.runs[i]
-        buf = r.model.replay_buffer
+        buf = _storage(r.model)
         rs = r.rng.numpy
         upper = buf.buffer_size if buf.full else buf.pos
         bi = rs.randint(0, upper, size=self._b)
@@ -399,7 +411,12 @@ class LockstepSAC:
         self._np_act[i] = buf.actions[bi, ei, :]
         self._np_next[i] = buf.next_observations[bi, ei, :]
         self._np_done[i, :, 0] = buf.dones[bi, ei] * (1 - buf.timeouts[bi, ei])
-        self._np_rew[i, :, 0] = buf.rewards[bi, ei]
+        relabel = getattr(r.model, "batch_rewards", None)
+        if relabel is None:
+            self._np_rew[i, :, 0] = buf.rewards[bi, ei]
+        else:  # LeanSAC's hook: a GAIL generator's rewards from its discriminator of now
+            self._np_rew[i] = relabel(self._np_obs[i], self._np_act[i], self._np_next[i], self._np_done[i],
+                                      buf.rewards[bi, ei].reshape(-1, 1))
 
     def _batch_buffers(self) -> None:
         n, b = len(self.runs), self.runs[0].model.batch_size
@@ -479,6 +496,33 @@ class LockstepSAC:
             self.runs[i].losses = losses
 
     # -- the loop ------------------------------------------------------------------------------
+    def step(self, active: Sequence[int]) -> list[list[dict]]:
+        """One environment step of each run in ``active`` (set up to learn: SB3's ``_setup_learn``),
+        then one gradient step of each of them past its ``learning_starts``, as SB3's
+        ``collect_rollouts`` and ``train`` take them; each run's step infos."""
+        steps = self._act(list(active))
+        train_runs, out = [], []
+        for i, (action, buffer_action) in zip(active, steps):
+            r = self.runs[i]
+            m = r.model
+            new_obs, rewards, dones, infos = m.env.step(action)
+            m.num_timesteps += 1
+            if r.hooks is not None:
+                r.hooks.step(m, m.num_timesteps, infos, lambda r=r, i=i: r.last_losses(i),
+                             sync_weights=lambda i=i: self.sync([i]))
+            m._update_info_buffer(infos, dones)
+            m._store_transition(m.replay_buffer, buffer_action, new_obs, rewards, dones, infos)
+            m._update_current_progress_remaining(m.num_timesteps, m._total_timesteps)
+            m._on_step()
+            m._episode_num += int(np.sum(dones))
+            if m.num_timesteps > 0 and m.num_timesteps > m.learning_starts:
+                train_runs.append(i)
+            out.append(infos)
+        if train_runs:
+            with denormals_flushed():  # as LeanSAC's update (capctl.agents.lean_sac)
+                self._train(train_runs)
+        return out
+
     def learn(self, on_progress: Callable[[int], None] | None = None) -> list[SAC]:
         """Train every run to its budget; the models hold the result (synced) when this returns."""
         for r in self.runs:
@@ -490,26 +534,7 @@ class LockstepSAC:
         active = [i for i, r in enumerate(self.runs) if r.model.num_timesteps < r.total]
         t_progress = 0.0
         while active:
-            steps = self._act(active)
-            train_runs = []
-            for i, (action, buffer_action) in zip(active, steps):
-                r = self.runs[i]
-                m = r.model
-                new_obs, rewards, dones, infos = m.env.step(action)
-                m.num_timesteps += 1
-                if r.hooks is not None:
-                    r.hooks.step(m, m.num_timesteps, infos, lambda r=r, i=i: r.last_losses(i),
-                                 sync_weights=lambda i=i: self.sync([i]))
-                m._update_info_buffer(infos, dones)
-                m._store_transition(m.replay_buffer, buffer_action, new_obs, rewards, dones, infos)
-                m._update_current_progress_remaining(m.num_timesteps, m._total_timesteps)
-                m._on_step()
-                m._episode_num += int(np.sum(dones))
-                if m.num_timesteps > 0 and m.num_timesteps > m.learning_starts:
-                    train_runs.append(i)
-            if train_runs:
-                with denormals_flushed():  # as LeanSAC's update (capctl.agents.lean_sac)
-                    self._train(train_runs)
+            self.step(active)
             if on_progress is not None and time.monotonic() - t_progress > 0.2:
                 t_progress = time.monotonic()
                 on_progress(sum(r.model.num_timesteps for r in self.runs))
