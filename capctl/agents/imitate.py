@@ -11,7 +11,10 @@ purpose (see ``docs/imitation.md``):
   processed reward (``gail.reward_train.predict_processed``, via :class:`ProcessedReward`).
 
 The generator's learning-rate schedule follows the learner's whole budget (SB3 would restart the
-linear decay at every ``learn`` call that GAIL makes per round).
+linear decay at every ``learn`` call that GAIL makes per round). The SAC generator trains with
+LeanSAC's update (:class:`LearnerSAC`; its batches gathered from the wrapped buffer's arrays and
+relabeled by the same reward function), or with SB3's own (:class:`LearnerSB3SAC`, ``--trainer sb3``).
+Several GAIL-SAC learners train in lockstep in ``capctl.agents.gail_lockstep``.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from imitation.data.wrappers import RolloutInfoWrapper
 from imitation.policies.replay_buffer_wrapper import ReplayBufferRewardWrapper
 from imitation.rewards.reward_nets import BasicRewardNet
 from imitation.util import logger as im_logger
+from imitation.util import networks
 from imitation.util.networks import RunningNorm
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -43,6 +47,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from capctl.agents.experts import linear_schedule
+from capctl.agents.lean_sac import LeanSAC
 from capctl.config import AlgoSpec, EnvSpec, ImitationSpec
 from capctl.sim.env import CapstoneAttitudeEnv
 
@@ -54,7 +59,8 @@ except ImportError:  # pragma: no cover
     pass
 
 __all__ = ["RolloutStats", "make_venv", "generate_rollouts", "save_rollouts", "load_transitions",
-           "GailLearner", "build_gail", "train_bc", "save_bc_policy", "load_bc_policy", "LearnerSAC", "LearnerPPO"]
+           "GailLearner", "build_gail", "train_bc", "save_bc_policy", "load_bc_policy", "LearnerSAC", "LearnerSB3SAC",
+           "LearnerPPO", "GAIL_TRAINERS"]
 
 
 def make_venv(spec: EnvSpec, seed: int) -> DummyVecEnv:
@@ -134,8 +140,37 @@ class _GlobalProgress:
                 "global_total_timesteps"]
 
 
-class LearnerSAC(_GlobalProgress, SAC):
-    """SB3 SAC whose schedule spans all GAIL rounds; saves ordinary SAC zips."""
+class LearnerSAC(_GlobalProgress, LeanSAC):
+    """The GAIL generator: LeanSAC (SB3's SAC update, less overhead) whose schedule spans all GAIL
+    rounds; saves ordinary SAC zips.
+
+    LeanSAC gathers its batch straight from the replay buffer's arrays, which would bypass the
+    relabeling of imitation's ``ReplayBufferRewardWrapper``: here the arrays are those of the plain
+    buffer the wrapper holds, and each batch's rewards are the wrapper's ``reward_fn`` (GAIL's
+    processed reward of the current discriminator) of that batch, called as the wrapper calls it.
+    """
+
+    def batch_storage(self) -> ReplayBuffer | None:
+        buf = self.replay_buffer
+        if not isinstance(buf, ReplayBufferRewardWrapper):
+            return super().batch_storage()
+        inner = buf.replay_buffer
+        if type(inner) is ReplayBuffer and not inner.optimize_memory_usage and self._vec_normalize_env is None:
+            return inner
+        return None
+
+    def batch_rewards(self, obs, actions, next_obs, dones, rewards) -> np.ndarray:
+        buf = self.replay_buffer
+        if not isinstance(buf, ReplayBufferRewardWrapper):
+            return rewards
+        # the wrapper's own call (ReplayBufferRewardWrapper.sample): the same arrays, dones of shape (B, 1)
+        relabeled = buf.reward_fn(state=obs, action=actions, next_state=next_obs, done=dones)
+        return np.asarray(relabeled).reshape(rewards.shape)
+
+
+class LearnerSB3SAC(_GlobalProgress, SAC):
+    """SB3's own SAC as the GAIL generator (``capctl imitate --trainer sb3``): the schedule spans all
+    GAIL rounds, batches are relabeled by ``ReplayBufferRewardWrapper.sample``; saves ordinary SAC zips."""
 
 
 class LearnerPPO(_GlobalProgress, PPO):
@@ -197,15 +232,18 @@ class GailLearner:
         with self.trainer.logger.accumulate_means("gen"):
             self.gen.learn(total_timesteps=self.trainer.gen_train_timesteps, reset_num_timesteps=False,
                            callback=callbacks)
-            self.trainer._global_step += 1
+        return self.train_discriminator()
+
+    def train_discriminator(self) -> dict[str, float]:
+        """The second half of a round: the generator's new trajectories into the discriminator's buffer
+        (imitation's ``train_gen`` after its ``learn``), then ``n_disc_updates_per_round`` updates."""
+        self.trainer._global_step += 1  # imitation's round counter (train_gen's own; logging only)
         gen_trajs, ep_lens = self.trainer.venv_buffering.pop_trajectories()
-        self.trainer._check_fixed_horizon(ep_lens)
-        if gen_trajs:
+        self.trainer._check_fixed_horizon(ep_lens)  # private: train_gen's check, kept for its warning
+        if gen_trajs:  # private: train_gen stores into this buffer; there is no public way to
             self.trainer._gen_replay_buffer.store(im_rollout.flatten_trajectories_with_rew(gen_trajs))
         stats: dict[str, list[float]] = {}
         for _ in range(self.trainer.n_disc_updates_per_round):
-            from imitation.util import networks
-
             with networks.training(self.trainer.reward_train):
                 for k, v in self.trainer.train_disc().items():
                     stats.setdefault(k, []).append(float(v))
@@ -216,10 +254,20 @@ class GailLearner:
         return self.trainer.reward_train.predict_processed(obs, acts, next_obs, dones)
 
 
+GAIL_TRAINERS = {"sac": ("lean", "sb3"), "ppo": ("sb3",)}
+
+
 def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, cfg: ImitationSpec, *,
                seed: int, total_timesteps: int, log_dir: Path, buffer_size: int | None = None,
-               learning_starts: int | None = None) -> GailLearner:
-    """imitation's GAIL around an SB3 generator with the expert's hyperparameters."""
+               learning_starts: int | None = None, trainer: str = "lean") -> GailLearner:
+    """imitation's GAIL around an SB3 generator with the expert's hyperparameters.
+
+    ``trainer`` is the SAC generator's update: ``"lean"`` (:class:`LearnerSAC`, LeanSAC's) or
+    ``"sb3"`` (:class:`LearnerSB3SAC`, SB3's own ``SAC.train``); PPO has SB3's only.
+    """
+    if learner in GAIL_TRAINERS and trainer not in GAIL_TRAINERS[learner]:
+        raise ValueError(f"the GAIL-{learner} generator trains with {' or '.join(GAIL_TRAINERS[learner])}, "
+                         f"not {trainer!r}")
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     np.random.seed(seed)  # imitation's buffers draw from numpy's global generator
@@ -233,7 +281,7 @@ def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, 
     common = dict(learning_rate=sched, batch_size=algo.batch_size, gamma=algo.gamma, seed=seed, device="cpu",
                   verbose=0, policy_kwargs={"net_arch": list(algo.net_arch)})
     if learner == "sac":
-        gen: SAC | PPO = LearnerSAC(
+        gen: SAC | PPO = (LearnerSAC if trainer == "lean" else LearnerSB3SAC)(
             "MlpPolicy", venv, buffer_size=buffer_size or algo.buffer_size,
             learning_starts=algo.learning_starts if learning_starts is None else learning_starts,
             train_freq=algo.train_freq, gradient_steps=algo.gradient_steps, tau=algo.tau,
