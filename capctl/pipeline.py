@@ -825,14 +825,39 @@ def _record_rollout(store: Store, rid: int, e, policy, spec, seed: int, episodes
 
 
 # ------------------------------------------------------------------------------------ learners
+LEARNER_TRAINERS = {"sac": ("lean", "sb3", "lockstep"), "ppo": ("sb3",)}
+
+
+def default_learner_trainer(method: str, learner: str) -> str | None:
+    """The generator's trainer of a learner that names none: ``"lean"`` for GAIL-SAC (LeanSAC's update,
+    tested equal to SB3's: ``docs/imitation.md``), ``"sb3"`` for GAIL-PPO; None for BC (imitation's)."""
+    if method != "gail":
+        return None
+    return "lean" if learner == "sac" else "sb3"
+
+
 def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learner: str, expert_buffer: int | None,
-                   seed: int, profile: str, timesteps: int | None, rollout_run: int | None):
-    """(config, rollout run) of a GAIL or BC learner."""
+                   seed: int, profile: str, timesteps: int | None, rollout_run: int | None,
+                   trainer: str | None = None):
+    """(config, rollout run) of a GAIL or BC learner.
+
+    ``trainer=None`` is the default (:func:`default_learner_trainer`). As an expert's, the trainer is
+    recorded only when it is not SB3's own, so the SB3 learners recorded before the lean generator
+    keep their identity (``--trainer sb3`` gives exactly their config).
+    """
     e = matrix.experiment(exp)
     if method not in ("gail", "bc"):
         raise UserError(f"unknown method {method!r}; known: gail, bc")
     if learner not in ("sac", "ppo"):
         raise UserError(f"unknown learner {learner!r}; known: sac, ppo")
+    if method == "bc" and trainer is not None:
+        raise UserError("--trainer is for GAIL learners' generators; BC trains with imitation's BC")
+    if method == "gail":
+        trainer = trainer or default_learner_trainer(method, learner)
+        if trainer not in ("sb3", "lean", "lockstep"):
+            raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
+        if trainer not in LEARNER_TRAINERS[learner]:
+            raise UserError(f"the {trainer} trainer is for GAIL-SAC learners; GAIL-PPO trains with SB3's own PPO")
     if expert_buffer is not None and expert_buffer <= 0:
         raise UserError("--expert-buffer must be > 0")
     p = matrix.profile(profile)
@@ -872,21 +897,31 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
            "env": ro.config["env"], "checkpoint_every": min(p.checkpoint_every, steps)}
     if cfg["expert_controller"] is None:  # learners of SAC experts keep the identity they had before
         del cfg["expert_controller"]
+    if trainer is not None and trainer != "sb3":  # recorded only when not SB3's own: SB3 learners keep their identity
+        cfg["trainer"] = trainer
     return cfg, ro
 
 
-def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", learner: str = "sac",
-            expert_buffer: int | None = None, seed: int = 0, profile: str = "quick", timesteps: int | None = None,
-            rollout_run: int | None = None, resume: bool | str = False, force: bool = False,
-            progress: Progress | None = None) -> TrainOutcome:
-    """Train a GAIL (SAC or PPO generator) or BC learner from an experiment's expert rollouts."""
-    import torch
+@dataclass
+class _LearnerRow:
+    """A learner's run row, opened (created, or reopened to resume), and what its training reads."""
 
+    run_id: int
+    resumed: bool
+    rec: RunRecorder
+    rdir: Path
+    spec: Any
+    icfg: Any
+    demos: Any
+
+
+def _open_learner(store: Store, matrix: Matrix, cfg: dict[str, Any], ro, *, resume: bool | str,
+                  force: bool) -> _LearnerRow | TrainOutcome:
+    """The row of ``cfg`` (a :class:`TrainOutcome` instead when an identical run finished, unless ``force``)."""
     from capctl.agents import imitate as im
 
-    cfg, ro = learner_config(store, matrix, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
-                             seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run)
-    e = matrix.experiment(exp)
+    method, seed, profile = cfg["method"], cfg["seed"], cfg["profile"]
+    e = matrix.experiment(cfg["experiment"])
     h = repo.config_hash(cfg)
     if not force and resume is not True:
         done = repo.find_run(store, h, "learner", ["finished"])
@@ -898,7 +933,7 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
     icfg = _imitation_from(cfg["imitation"])
     demos = im.load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),
-                                expert_buffer, seed)
+                                cfg["expert_buffer"], seed)
     tag = f"{method}-{cfg['learner']}" if method == "gail" else "bc"
     if resume:
         prev = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"])
@@ -908,32 +943,101 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
         repo.reopen_run(store, run_id)
     else:
         exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
-        name = f"{e.label}__{tag}__buf{expert_buffer or 'all'}__seed{seed}__{profile}"
+        name = f"{e.label}__{tag}__buf{cfg['expert_buffer'] or 'all'}__seed{seed}__{profile}"
         run_id = repo.create_run(store, name=name, kind="learner", experiment_id=exp_id, config=cfg,
                                  versions=package_versions(), git_commit=git_commit(), seed=seed,
                                  algo=cfg["learner"] or "bc", reward=spec.reward_name, profile=profile,
                                  total_timesteps=cfg["total_timesteps"], parent_run_id=ro.id)
     rdir = run_dir(store, run_id, f"{e.label}-{tag}")
-    rec = RunRecorder(store, run_id)
-    if method == "bc":
-        with rec.recording(lambda: 0):
-            policy = im.train_bc(spec, demos, icfg, seed=seed, log_dir=rdir / "log", on_epoch=rec.metrics)
-            path = rdir / "policy.pt"
-            im.save_bc_policy(policy, path)
-            repo.add_artifact(store, run_id, "policy", path, step=icfg.bc_epochs)
-        return TrainOutcome(run_id, "finished", 0)
+    return _LearnerRow(run_id, bool(resume), RunRecorder(store, run_id), rdir, spec, icfg, demos)
+
+
+@dataclass
+class _GailRun:
+    """A GAIL learner ready to play rounds: its row, its learner (resumed from its newest checkpoint)
+    and what a round leaves in the database; shared by the single and the lockstep loops."""
+
+    store: Store
+    row: _LearnerRow
+    cfg: dict[str, Any]
+    g: Any  # capctl.agents.imitate.GailLearner
+    start: int
+
+    def __post_init__(self) -> None:
+        self.last_ckpt = self.start
+
+    @property
+    def run_id(self) -> int:
+        return self.row.run_id
+
+    @property
+    def rec(self) -> RunRecorder:
+        return self.row.rec
+
+    @property
+    def total(self) -> int:
+        return int(self.cfg["total_timesteps"])
+
+    @property
+    def steps(self) -> int:
+        return int(self.g.gen.num_timesteps)
+
+    def checkpoint(self, step: int) -> None:
+        import torch
+
+        store, rdir, g = self.store, self.row.rdir, self.g
+        self.rec.flush()
+        zp = rdir / f"checkpoint_{step:09d}.zip"
+        g.gen.save(zp)
+        repo.add_artifact(store, self.run_id, "checkpoint", zp, step=step)
+        dp = rdir / f"discriminator_{step:09d}.pt"
+        torch.save({"reward_net": g.trainer._reward_net.state_dict(), "disc_opt": g.trainer._disc_opt.state_dict()},
+                   dp)
+        repo.add_artifact(store, self.run_id, "discriminator", dp, step=step)
+        if self.cfg["learner"] == "sac":
+            from stable_baselines3.common.save_util import save_to_pkl
+
+            self.rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl",
+                                      lambda p: save_to_pkl(p, g.gen.replay_buffer.replay_buffer), step)
+        repo.heartbeat(store, self.run_id, step)
+
+    def after_round(self, stats: dict[str, float]) -> None:
+        """A round's discriminator stats into the curve, a heartbeat, a checkpoint when one is due."""
+        n = self.steps
+        self.rec.metrics(n, stats)
+        repo.heartbeat(self.store, self.run_id, n)
+        if n - self.last_ckpt >= self.cfg["checkpoint_every"]:
+            self.checkpoint(n)
+            self.last_ckpt = n
+
+    def finish(self) -> None:
+        final = self.row.rdir / "model.zip"
+        self.g.gen.save(final)
+        repo.add_artifact(self.store, self.run_id, "model", final, step=self.steps)
+
+
+def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
+    """Build the GAIL learner of ``cfg`` and, for a resumed row, load its newest checkpoint."""
+    import torch
+
+    from capctl.agents import imitate as im
 
     total = cfg["total_timesteps"]
     algo_spec = _algo_from(cfg["algo"])
-    g = im.build_gail(algo_spec, cfg["learner"], spec, demos, icfg, seed=seed, total_timesteps=total,
-                      log_dir=rdir / "log", buffer_size=algo_spec.buffer_size,
-                      learning_starts=algo_spec.learning_starts)
-    if resume:
-        ckpt = repo.latest_artifact(store, run_id, "checkpoint")
+    trainer = cfg.get("trainer", "sb3")
+    g = im.build_gail(algo_spec, cfg["learner"], row.spec, row.demos, row.icfg, seed=cfg["seed"],
+                      total_timesteps=total, log_dir=row.rdir / "log", buffer_size=algo_spec.buffer_size,
+                      learning_starts=algo_spec.learning_starts, trainer="lean" if trainer == "lockstep" else trainer)
+    run_id = row.run_id
+    if row.resumed:
+        # the newest checkpoint saved with its discriminator (a kill between the two files leaves a
+        # checkpoint without one: the one before it is used)
+        discs = {int(a.step): a for a in repo.artifacts_of(store, run_id, "discriminator")}
+        ckpt = next((c for c in repo.artifacts_of(store, run_id, "checkpoint") if int(c.step) in discs), None)
         if ckpt is not None:
             g.gen.set_parameters(str(repo.verified_artifact_path(store, ckpt)), exact_match=True, device="cpu")
             g.gen.num_timesteps = int(ckpt.step)
-            disc = repo.latest_artifact(store, run_id, "discriminator")
+            disc = discs[int(ckpt.step)]
             state = torch.load(repo.verified_artifact_path(store, disc), weights_only=True)
             g.trainer._reward_net.load_state_dict(state["reward_net"])
             g.trainer._disc_opt.load_state_dict(state["disc_opt"])
@@ -945,45 +1049,112 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
             repo.delete_metrics_after(store, run_id, int(ckpt.step))
         else:
             repo.delete_metrics_after(store, run_id, 0)
-
-    def checkpoint(step: int) -> None:
-        rec.flush()
-        zp = rdir / f"checkpoint_{step:09d}.zip"
-        g.gen.save(zp)
-        repo.add_artifact(store, run_id, "checkpoint", zp, step=step)
-        dp = rdir / f"discriminator_{step:09d}.pt"
-        torch.save({"reward_net": g.trainer._reward_net.state_dict(), "disc_opt": g.trainer._disc_opt.state_dict()},
-                   dp)
-        repo.add_artifact(store, run_id, "discriminator", dp, step=step)
-        if cfg["learner"] == "sac":
-            from stable_baselines3.common.save_util import save_to_pkl
-
-            rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl",
-                                 lambda p: save_to_pkl(p, g.gen.replay_buffer.replay_buffer), step)
-        repo.heartbeat(store, run_id, step)
-
     per_round = g.trainer.gen_train_timesteps
     if total < per_round:
         raise UserError(f"--timesteps {total} is less than one GAIL round ({per_round} generator steps)")
-    every = cfg["checkpoint_every"]
+    return _GailRun(store, row, cfg, g, int(g.gen.num_timesteps))
+
+
+def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", learner: str = "sac",
+            expert_buffer: int | None = None, seed: int = 0, profile: str = "quick", timesteps: int | None = None,
+            rollout_run: int | None = None, resume: bool | str = False, force: bool = False,
+            progress: Progress | None = None, trainer: str | None = None) -> TrainOutcome:
+    """Train a GAIL (SAC or PPO generator) or BC learner from an experiment's expert rollouts.
+
+    ``trainer``: the GAIL-SAC generator's update, ``"lean"`` (the default) or ``"sb3"``; ``"lockstep"``
+    trains it as a lockstep group of one (:func:`imitate_lockstep`).
+    """
+    from capctl.agents import imitate as im
+
+    cfg, ro = learner_config(store, matrix, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                             seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run, trainer=trainer)
+    if cfg.get("trainer") == "lockstep":
+        return imitate_lockstep(store, matrix, learners=[{"exp": exp, "seed": seed, "expert_buffer": expert_buffer,
+                                                          "rollout_run": ro.id}], profile=profile,
+                                timesteps=timesteps, resume=resume, force=force, progress=progress)[0]
+    row = _open_learner(store, matrix, cfg, ro, resume=resume, force=force)
+    if isinstance(row, TrainOutcome):
+        return row
+    rec, rdir, icfg = row.rec, row.rdir, row.icfg
+    if method == "bc":
+        with rec.recording(lambda: 0):
+            policy = im.train_bc(row.spec, row.demos, icfg, seed=seed, log_dir=rdir / "log", on_epoch=rec.metrics)
+            path = rdir / "policy.pt"
+            im.save_bc_policy(policy, path)
+            repo.add_artifact(store, row.run_id, "policy", path, step=icfg.bc_epochs)
+        return TrainOutcome(row.run_id, "finished", 0)
+
+    run = _gail_run(store, row, cfg)
+    g, total, per_round = run.g, run.total, run.g.trainer.gen_train_timesteps
     import time
 
-    t0, start = time.perf_counter(), int(g.gen.num_timesteps)
-    with rec.recording(lambda: int(g.gen.num_timesteps)):
-        last_ckpt = start
-        while g.gen.num_timesteps + per_round <= total:
-            stats = g.round(rec.metrics)
-            n = int(g.gen.num_timesteps)
-            rec.metrics(n, stats)
-            repo.heartbeat(store, run_id, n)
+    t0 = time.perf_counter()
+    with rec.recording(lambda: run.steps):
+        while run.steps + per_round <= total:
+            run.after_round(g.round(rec.metrics))
             if progress:
-                progress(n, total)
-            if n - last_ckpt >= every:
-                checkpoint(n)
-                last_ckpt = n
-        final = rdir / "model.zip"
-        g.gen.save(final)
-        repo.add_artifact(store, run_id, "model", final, step=int(g.gen.num_timesteps))
+                progress(run.steps, total)
+        run.finish()
     g.venv.close()
     dt = time.perf_counter() - t0
-    return TrainOutcome(run_id, "finished", total, (g.gen.num_timesteps - start) / dt if dt > 0 else None)
+    return TrainOutcome(row.run_id, "finished", total, (run.steps - run.start) / dt if dt > 0 else None)
+
+
+def imitate_lockstep(store: Store, matrix: Matrix, *, learners: list[dict[str, Any]], profile: str = "quick",
+                     timesteps: int | None = None, resume: bool | str = False, force: bool = False,
+                     progress: Progress | None = None) -> list[TrainOutcome]:
+    """Train GAIL-SAC learners in one process, their generators in lockstep (``capctl.agents.gail_lockstep``).
+
+    ``learners``: one dict per learner, ``{"exp", "seed", "expert_buffer" (None: all), "rollout_run"
+    (None: the experiment's newest expert rollouts)}``. Each is recorded as :func:`imitate` records one
+    (its row, curve, checkpoints with discriminator and replay buffer, final SAC zip), with
+    ``"trainer": "lockstep"`` in its config. Learners that already finished are reported, not retrained.
+    """
+    import contextlib
+    import json
+    import time
+
+    from capctl.agents.gail_lockstep import LockstepGAIL
+    from capctl.agents.lockstep import capture_rng
+
+    cfgs = [learner_config(store, matrix, exp=x["exp"], method="gail", learner="sac",
+                           expert_buffer=x.get("expert_buffer"), seed=x["seed"], profile=profile,
+                           timesteps=timesteps, rollout_run=x.get("rollout_run"), trainer="lockstep")
+            for x in learners]
+    hashes = [repo.config_hash(c) for c, _ in cfgs]
+    if len(set(hashes)) != len(hashes):
+        raise UserError("the same learner (experiment, seed, rollouts, expert buffer) is named twice")
+    outcomes: dict[int, TrainOutcome] = {}
+    groups: dict[str, list[tuple[int, _GailRun, Any]]] = {}  # runs that share networks and rounds
+    for k, (cfg, ro) in enumerate(cfgs):
+        row = _open_learner(store, matrix, cfg, ro, resume=resume, force=force)
+        if isinstance(row, TrainOutcome):
+            outcomes[k] = row
+            continue
+        run = _gail_run(store, row, cfg)
+        rng = capture_rng()  # what this learner's single run would draw next (build and resume draw before)
+        key = json.dumps([cfg["algo"], cfg["imitation"]["gen_train_timesteps"]], sort_keys=True)
+        groups.setdefault(key, []).append((k, run, rng))
+    grand = sum(run.total for members in groups.values() for _, run, _ in members)
+    offset = 0
+    for members in groups.values():
+        runs = [run for _, run, _ in members]
+        lock = LockstepGAIL([r.g for r in runs], [r.total for r in runs], [rng for _, _, rng in members])
+        t0 = time.perf_counter()
+        with contextlib.ExitStack() as stack:
+            for r in runs:
+                stack.enter_context(r.rec.recording(lambda r=r: r.steps))
+            lock.learn(on_episode=[r.rec.metrics for r in runs],
+                       on_round=lambda i, step, stats, runs=runs: runs[i].after_round(stats),
+                       on_progress=(lambda n, done=offset: progress(done + n, grand)) if progress else None)
+            for r in runs:
+                r.finish()
+        dt = time.perf_counter() - t0
+        rate = sum(r.steps - r.start for r in runs) / len(runs) / dt if dt > 0 else None
+        for (k, r, _) in members:
+            r.g.venv.close()
+            outcomes[k] = TrainOutcome(r.run_id, "finished", r.total, rate)
+        offset += sum(r.total for r in runs)
+    if progress:
+        progress(grand, grand)
+    return [outcomes[k] for k in range(len(cfgs))]

@@ -278,22 +278,26 @@ class _Beat(threading.Thread):
 
 
 def _lockstep_key(job: Job) -> tuple | None:
-    """Expert jobs with the same key train together in lockstep (same algorithm preset, reward,
-    profile and budget override: the same network shapes and update rule)."""
+    """Jobs with the same key train together in lockstep: SAC expert jobs of the same algorithm preset,
+    reward, profile and budget override (the same network shapes and update rule), and GAIL-SAC
+    learner jobs of the same profile and budget override (their generators' preset is their experts',
+    the profile's SAC; any expert buffer: the discriminators stay separate)."""
     sp = job.spec
+    if job.stage == "imitate" and sp.get("method") == "gail" and sp.get("learner") == "sac":
+        return ("imitate", sp["profile"], sp.get("timesteps"))
     if job.stage != "expert" or sp.get("algo") != "sac":
         return None
     return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
 
 
 def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Job]:
-    """``first`` plus up to ``limit - 1`` more ready expert jobs that can train in lockstep with it."""
+    """``first`` plus up to ``limit - 1`` more ready jobs of its stage that can train in lockstep with it."""
     key = _lockstep_key(first)
     group = [first]
     if key is None:
         return group
     with store.session() as s:
-        candidates = list(s.scalars(_ready_query().where(Job.stage == "expert").limit(200)))
+        candidates = list(s.scalars(_ready_query().where(Job.stage == first.stage).limit(200)))
     for jid in candidates:
         if len(group) >= limit:
             break
@@ -325,12 +329,23 @@ def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
 
 def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbeat_s: float = 10.0
                      ) -> list[tuple[str, str]]:
-    """Run claimed expert jobs together in lockstep; each job's outcome as :func:`execute` gives it."""
+    """Run claimed expert (or GAIL-SAC learner) jobs together in lockstep; each job's outcome as
+    :func:`execute` gives it."""
     from capctl import pipeline
 
     if len(group) == 1:
         return [execute(store, matrix, group[0], heartbeat_s)]
     sp = group[0].spec
+    if group[0].stage == "imitate":
+        def learners() -> list[int]:
+            outs = pipeline.imitate_lockstep(
+                store, matrix, learners=[{"exp": j.spec["exp"], "seed": j.spec["seed"],
+                                          "expert_buffer": j.spec["expert_buffer"],
+                                          "rollout_run": _dep_run(store, j)} for j in group],
+                profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto")
+            return [o.run_id for o in outs]
+
+        return _recorded(store, group, heartbeat_s, learners)
 
     def work() -> list[int]:
         outs = pipeline.train_experts_lockstep(
@@ -346,8 +361,9 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
          on_event: Callable[[str, Job, str], None] | None = None, lockstep: int = 1) -> int:
     """A worker: claim and run ready jobs until none is left (and none is running); jobs done.
 
-    ``lockstep > 1``: a claimed SAC expert job takes up to ``lockstep - 1`` more ready compatible
-    expert jobs with it, and they train together in one process (:func:`execute_lockstep`).
+    ``lockstep > 1``: a claimed SAC expert job (or GAIL-SAC learner job) takes up to ``lockstep - 1``
+    more ready compatible jobs of its stage with it, and they train together in one process
+    (:func:`execute_lockstep`).
     """
     import torch
 

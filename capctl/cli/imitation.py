@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, matrix, store, with_progress
+from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
 from capctl.errors import CapctlError, UserError
 
 
@@ -54,7 +54,8 @@ def rollout_cmd(
 
 @app.command("imitate")
 def imitate_cmd(
-    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id")],
+    exp: Annotated[str, typer.Option("--exp", "-e", help="experiment id; with --lockstep a comma-separated list "
+                                                        "(1,2,3)")],
     method: Annotated[str, typer.Option("--method", help="gail (the paper) | bc (behaviour cloning)")] = "gail",
     learner: Annotated[str, typer.Option("--learner", help="GAIL generator: sac (the paper) | ppo (ablation)")
                        ] = "sac",
@@ -68,30 +69,78 @@ def imitate_cmd(
     force: Annotated[bool, typer.Option("--force", help="train again even if an identical run finished")] = False,
     evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the learner afterwards")
                         ] = True,
+    trainer: Annotated[str | None, typer.Option("--trainer", help="GAIL-SAC generator: lean (LeanSAC: SB3's SAC "
+                                                                   "update with less overhead; the default) | sb3 "
+                                                                   "(SB3's own SAC.train)")] = None,
+    lockstep: Annotated[bool, typer.Option("--lockstep", help="train every --exp x --seeds GAIL-SAC learner in "
+                                                              "one process, generators stacked (docs/lockstep.md)")
+                        ] = False,
+    seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "
+                                                              "(default: --seed)")] = None,
 ) -> None:
-    """Train a learner that imitates the experiment's expert rollouts, then evaluate it."""
+    """Train a learner that imitates the experiment's expert rollouts, then evaluate it (several, with --lockstep)."""
     try:
         m = matrix()
-        m.experiment(exp)
-        m.profile(profile)
-        st = store()
-        from capctl import pipeline
+        if lockstep or "," in exp or seeds is not None:
+            outs = _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
+                             resume, force, trainer, lockstep)
+        else:
+            m.experiment(exp)
+            m.profile(profile)
+            st = store()
+            from capctl import pipeline
 
-        pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
-                                seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout)  # validate
-        label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
-        out = with_progress(label, lambda update: pipeline.imitate(
-            st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
-            profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force, progress=update))
+            pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                                    seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
+                                    trainer=trainer)  # validate
+            label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
+            outs = [("", with_progress(label, lambda update: pipeline.imitate(
+                st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
+                profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
+                progress=update, trainer=trainer)))]
     except CapctlError as exc:
         fail(exc)
-    if out.status == "already-finished":
-        console.print(f"learner run {out.run_id} already trained this exact config; nothing to do (--force)")
-    else:
-        rate = f" at {out.steps_per_s:,.0f} steps/s" if out.steps_per_s else ""
-        console.print(f"learner run {out.run_id} finished{rate}")
+    for who, out in outs:
+        if out.status == "already-finished":
+            console.print(f"{who}learner run {out.run_id} already trained this exact config; nothing to do (--force)")
+        else:
+            rate = f" at {out.steps_per_s:,.0f} steps/s" + (" per run" if who else "") if out.steps_per_s else ""
+            console.print(f"{who}learner run {out.run_id} finished{rate}")
     if evaluate:
         from capctl.cli.evaluate import evaluate_cmd
 
-        evaluate_cmd(exp=None, controller=None, run=out.run_id, horizon=None, profile=profile, force=False,
-                     plot=True)
+        for _, out in outs:
+            evaluate_cmd(exp=None, controller=None, run=out.run_id, horizon=None, profile=profile, force=False,
+                         plot=True)
+
+
+def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force,
+              trainer, lockstep):
+    """``imitate --lockstep``: the GAIL-SAC learners of every --exp x --seeds pair in one process."""
+    from capctl import pipeline
+    from capctl.cli.train import _split
+
+    if not lockstep:
+        raise UserError("several experiments or --seeds train together only with --lockstep")
+    if trainer is not None:
+        raise UserError("--lockstep is its own trainer: leave --trainer out")
+    if method != "gail" or learner != "sac":
+        raise UserError("--lockstep trains GAIL-SAC learners (--method gail --learner sac)")
+    exps = _split(exp, "--exp")
+    seed_list = int_list(",".join(_split(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
+    if rollout is not None and len(exps) > 1:
+        raise UserError("--rollout names one experiment's rollouts: give one --exp with it")
+    for e in exps:
+        m.experiment(e)
+    m.profile(profile)
+    st = store()
+    pairs = [(e, s) for e in exps for s in seed_list]
+    learners = [{"exp": e, "seed": s, "expert_buffer": expert_buffer, "rollout_run": rollout} for e, s in pairs]
+    for x in learners:  # validate every config before writing anything
+        pipeline.learner_config(st, m, exp=x["exp"], method="gail", learner="sac", expert_buffer=expert_buffer,
+                                seed=x["seed"], profile=profile, timesteps=timesteps, rollout_run=rollout,
+                                trainer="lockstep")
+    outs = with_progress(f"imitating {len(pairs)} learners in lockstep / gail-sac", lambda update:
+                         pipeline.imitate_lockstep(st, m, learners=learners, profile=profile, timesteps=timesteps,
+                                                   resume=resume, force=force, progress=update))
+    return [(f"exp {e} seed {s}: ", out) for (e, s), out in zip(pairs, outs)]

@@ -85,7 +85,8 @@ def run_cmd(
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (default: "
                                                                    "RAY_ADDRESS or a local Ray)")] = None,
     lockstep: Annotated[int, typer.Option("--lockstep", help="local workers: train up to N ready SAC expert "
-                                                             "jobs together in one process (docs/lockstep.md)")] = 1,
+                                                             "(or GAIL-SAC learner) jobs together in one process "
+                                                             "(docs/lockstep.md)")] = 1,
 ) -> None:
     """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first."""
     try:

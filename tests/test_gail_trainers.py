@@ -1,0 +1,414 @@
+"""GAIL-SAC learners on LeanSAC's update and in lockstep: SB3's update, the current discriminator's
+rewards, each learner as alone, recorded as runs (CLI, queue, kill and resume)."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import SAC
+from typer.testing import CliRunner
+
+from capctl import pipeline, queue
+from capctl.agents import imitate
+from capctl.agents.gail_lockstep import LockstepGAIL, run_streams
+from capctl.agents.lockstep import RunRNG, capture_rng
+from capctl.cli import app
+from capctl.config import load_matrix
+from capctl.store import repo
+from capctl.store.db import Store
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def matrix():
+    return load_matrix()
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """A results directory with a smoke expert of experiment 1 and its rollouts, made through the CLI."""
+    d = tmp_path_factory.mktemp("gail-trainers") / "results"
+    for args in (("train", "expert", "--exp", "1", "--profile", "smoke"), ("rollout", "--exp", "1", "--episodes", "3")):
+        r = _cli(d, *args)
+        assert r.exit_code == 0, r.output
+    return d
+
+
+def _cli(results, *args):
+    return CliRunner().invoke(app, ["--results", str(results), *args])
+
+
+def _db(results):
+    con = sqlite3.connect(results / "capctl.db")
+    con.row_factory = sqlite3.Row
+    return con
+
+
+@pytest.fixture(scope="module")
+def demos(results):
+    (path,) = _db(results).execute("select path from artifacts where kind='rollouts'").fetchone()
+    return imitate.load_transitions(results / path)
+
+
+def _gail(matrix, demos, tmp_path, seed=0, trainer="lean", exp="1", total=400, per_round=100):
+    cfg = dataclasses.replace(matrix.imitation_for("smoke"), gen_train_timesteps=per_round)
+    return imitate.build_gail(matrix.algorithm("sac"), "sac", matrix.env_spec(exp, profile="smoke"), demos, cfg,
+                              seed=seed, total_timesteps=total, log_dir=tmp_path / f"log-{trainer}-{seed}-{exp}",
+                              buffer_size=2000, learning_starts=100, trainer=trainer)
+
+
+def _params(gen) -> dict[str, torch.Tensor]:
+    out = {k: v.detach().clone() for k, v in gen.policy.state_dict().items()}
+    out["log_ent_coef"] = gen.log_ent_coef.detach().clone()
+    return out
+
+
+def _perturb(g, scale=1.0) -> None:
+    """Change the discriminator (its reward net's weights), as a discriminator update would."""
+    with torch.no_grad():
+        for p in g.trainer._reward_net.parameters():
+            p.add_(scale * torch.randn_like(p))
+
+
+# ------------------------------------------------------------------------------------ the lean generator
+def test_lean_generator_update_equals_sb3s_with_the_current_rewards(matrix, demos, tmp_path):
+    """From the same parameters, optimizer states, replay buffer and discriminator, one update of the
+    lean generator equals SB3's own (whose batch imitation's wrapper relabels), after the discriminator
+    has moved away from the one that labeled the stored rewards."""
+    torch.set_num_threads(1)
+    ref = _gail(matrix, demos, tmp_path, trainer="sb3")
+    assert type(ref.gen) is imitate.LearnerSB3SAC
+    ref.round()  # fills the buffer, trains the generator and the discriminator a little
+    lean = _gail(matrix, demos, tmp_path, trainer="lean")
+    assert type(lean.gen) is imitate.LearnerSAC
+    a, b = ref.gen, lean.gen
+    b.set_parameters(a.get_parameters(), exact_match=True)  # LeanSAC's: optimizers fused again
+    b.log_ent_coef.data.copy_(a.log_ent_coef.data)
+    b.ent_coef_optimizer.load_state_dict(copy.deepcopy(a.ent_coef_optimizer.state_dict()))
+    for opt in (b.actor.optimizer, b.critic.optimizer, b.ent_coef_optimizer):
+        for group in opt.param_groups:
+            group["fused"], group["foreach"] = True, None
+    b.critic_target.load_state_dict(a.critic_target.state_dict())
+    b.replay_buffer.replay_buffer = copy.deepcopy(a.replay_buffer.replay_buffer)
+    b._current_progress_remaining = a._current_progress_remaining
+    _perturb(ref)
+    lean.trainer._reward_net.load_state_dict(ref.trainer._reward_net.state_dict())
+    before = _params(a)
+    assert all(torch.equal(before[k], v) for k, v in _params(b).items())
+
+    seen = []  # the rewards the lean update trains on (the real function, recorded)
+    relabel = b.batch_rewards
+    b.batch_rewards = lambda *args: (seen.append((args, relabel(*args))), seen[-1][1])[1]
+    for model in (a, b):
+        np.random.seed(7)  # the same batch indices (LeanSAC draws them itself)
+        torch.manual_seed(123)  # the same actor noise
+        model.train(gradient_steps=1, batch_size=64)
+    (obs, acts, next_obs, dones, stored), used = seen[0]
+    assert used.shape == (64, 1) and used.dtype == np.float32
+    # the current processed GAIL reward of that very batch (imitation's predict_processed), not the stored one
+    np.testing.assert_array_equal(used.ravel(), ref.reward(obs, acts, next_obs, dones.ravel()))
+    assert not np.allclose(used, stored)
+    pa, pb = _params(a), _params(b)
+    assert sum(not torch.equal(pa[k], before[k]) for k in pa) > 10
+    for k in pa:
+        torch.testing.assert_close(pb[k], pa[k], rtol=1e-6, atol=1e-7, msg=k)
+    for name in ("actor", "critic"):  # the optimizers' own state advanced: what a checkpoint saves
+        sa, sb = (getattr(m, name).optimizer.state_dict()["state"] for m in (a, b))
+        for k in sa:
+            assert float(sb[k]["step"]) == float(sa[k]["step"])
+            torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=1e-5, atol=1e-12)
+
+
+def test_lean_generator_batches_follow_the_discriminator(matrix, demos, tmp_path):
+    """The batch the lean update gathers carries the processed reward of the discriminator of now:
+    equal to it (bit for bit), and changed when the discriminator changes."""
+    g = _gail(matrix, demos, tmp_path, seed=1, total=200)
+    g.round()
+    inner = g.gen.replay_buffer.replay_buffer
+    assert g.gen.batch_storage() is inner  # the wrapped buffer's arrays, not the (empty) wrapper's own
+
+    def batch():
+        np.random.seed(3)
+        return g.gen._sample_fast(128)
+
+    first = batch()
+    np.random.seed(3)
+    plain = inner.sample(128)  # SB3's sample of the same rows, with the stored rewards
+    for name in ("observations", "actions", "next_observations", "dones"):
+        torch.testing.assert_close(getattr(first, name), getattr(plain, name), rtol=0, atol=0)
+    args = [t.numpy() for t in (first.observations, first.actions, first.next_observations)]
+    np.testing.assert_array_equal(first.rewards.numpy().ravel(), g.reward(*args, first.dones.numpy().ravel()))
+    assert not np.allclose(first.rewards.numpy(), plain.rewards.numpy())  # the stored rewards are stale
+    torch.manual_seed(0)
+    _perturb(g)
+    second = batch()
+    assert not np.allclose(first.rewards.numpy(), second.rewards.numpy())
+    np.testing.assert_array_equal(second.rewards.numpy().ravel(), g.reward(*args, first.dones.numpy().ravel()))
+    # the wrapper's own relabeling (SB3's path) gives the same numbers
+    np.random.seed(3)
+    np.testing.assert_allclose(g.gen.replay_buffer.sample(128).rewards.numpy(), second.rewards.numpy(), rtol=0,
+                               atol=0)
+
+
+def test_trainer_is_checked(matrix, demos, tmp_path):
+    with pytest.raises(ValueError, match="lean or sb3"):
+        _gail(matrix, demos, tmp_path, trainer="lockstep")
+
+
+# ------------------------------------------------------------------------------------ lockstep
+# per learner: 5 rounds of 40 generator steps, the first 100 steps without updates, so 100 updates (the
+# shorter learner: 60). Kept short as test_lockstep keeps experts short: over hundreds of updates the
+# last-bit differences of the batched products grow as any perturbation of RL training does (experts
+# of experiment 2 after 300 updates, LockstepSAC N = 1 against LeanSAC: 6e-6 to 0.1 by seed)
+T, ROUND = 200, 40
+
+
+@pytest.fixture(scope="module")
+def learners_alone(matrix, demos, tmp_path_factory):
+    """Three single lean learners: exp 1 seeds 0 and 1, exp 2 seed 2 with one round less (so the last
+    round of the lockstep run trains two of its three)."""
+    d = tmp_path_factory.mktemp("alone")
+    out = []
+    for seed, exp, total in ((0, "1", T), (1, "1", T), (2, "2", T - ROUND)):
+        g = _gail(matrix, demos, d, seed=seed, exp=exp, total=total, per_round=ROUND)
+        stats = []
+        while g.gen.num_timesteps + ROUND <= total:
+            stats.append(g.round())
+        out.append((g, stats))
+    return out
+
+
+@pytest.fixture(scope="module")
+def learners_lockstep(matrix, demos, tmp_path_factory):
+    d = tmp_path_factory.mktemp("lockstep")
+    gs, rngs, totals = [], [], []
+    for seed, exp, total in ((0, "1", T), (1, "1", T), (2, "2", T - ROUND)):
+        gs.append(_gail(matrix, demos, d, seed=seed, exp=exp, total=total, per_round=ROUND))
+        rngs.append(capture_rng())  # the streams the single learner goes on drawing from
+        totals.append(total)
+    stats: dict[int, list] = {i: [] for i in range(3)}
+    episodes: dict[int, list] = {i: [] for i in range(3)}
+    LockstepGAIL(gs, totals, rngs).learn(
+        on_episode=[lambda step, vals, i=i: episodes[i].append(step) for i in range(3)],
+        on_round=lambda i, step, st: stats[i].append((step, st)))
+    return gs, stats, episodes
+
+
+def test_lockstep_learners_equal_single_learners(learners_alone, learners_lockstep):
+    gs, stats, _ = learners_lockstep
+    for i, ((alone, alone_stats), g) in enumerate(zip(learners_alone, gs)):
+        assert g.gen.num_timesteps == alone.gen.num_timesteps and g.gen._n_updates == alone.gen._n_updates > 0
+        assert [s for s, _ in stats[i]] == [ROUND * (k + 1) for k in range(len(alone_stats))]
+        a, b = _params(alone.gen), _params(g.gen)
+        for k in a:  # the batched products round differently in the last bit (measured: <= 6.2e-7)
+            torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-5, msg=k)
+        for pa, pb in zip(alone.trainer._reward_net.state_dict().values(), g.trainer._reward_net.state_dict().values()):
+            torch.testing.assert_close(pb, pa, rtol=1e-5, atol=1e-6)  # the discriminators too
+        for (_, got), want in zip(stats[i], alone_stats):  # its discriminator saw the same batches
+            assert got.keys() == want.keys()
+            for k in want:
+                assert got[k] == pytest.approx(want[k], rel=1e-4, abs=1e-5), k
+        ra, rb = alone.gen.replay_buffer.replay_buffer, g.gen.replay_buffer.replay_buffer
+        n = ra.pos
+        assert rb.pos == n
+        np.testing.assert_allclose(rb.observations[:n], ra.observations[:n], atol=1e-4)
+        np.testing.assert_array_equal(rb.dones[:n], ra.dones[:n])
+    a, b = (_params(g.gen) for g in gs[:2])
+    assert not torch.equal(a["actor.mu.weight"], b["actor.mu.weight"])  # different seeds differ
+
+
+def test_lockstep_learner_reports_episodes_and_saves_an_ordinary_zip(learners_lockstep, tmp_path):
+    gs, _, episodes = learners_lockstep
+    assert all(steps == sorted(steps) for steps in episodes.values())
+    assert sum(len(v) for v in episodes.values()) >= 1  # smoke episodes: at most 200 steps
+    g = gs[0]
+    g.gen.save(tmp_path / "m.zip")
+    plain = SAC.load(tmp_path / "m.zip", device="cpu")
+    obs = np.random.default_rng(0).normal(size=(6, g.gen.observation_space.shape[0])).astype(np.float32)
+    np.testing.assert_array_equal(plain.predict(obs, deterministic=True)[0], g.gen.predict(obs, deterministic=True)[0])
+
+
+def test_run_streams_swaps_the_global_generators():
+    rng = RunRNG.from_seed(5)
+    torch.manual_seed(1)
+    np.random.seed(1)
+    outer = (torch.rand(3), np.random.rand(3))
+    torch.manual_seed(1)
+    np.random.seed(1)
+    with run_streams(rng):
+        inside = (torch.rand(2), np.random.rand(2))
+    again = (torch.rand(3), np.random.rand(3))  # the process's own streams, untouched
+    torch.testing.assert_close(again[0], outer[0])
+    np.testing.assert_array_equal(again[1], outer[1])
+    ref = RunRNG.from_seed(5)
+    torch.testing.assert_close(inside[0], torch.rand(2, generator=ref.torch))
+    np.testing.assert_array_equal(inside[1], ref.numpy.rand(2))
+    # and the run's streams went on from where the block left them
+    torch.testing.assert_close(torch.rand(1, generator=rng.torch), torch.rand(1, generator=ref.torch))
+
+
+def test_lockstep_refuses_other_generators(matrix, demos, tmp_path):
+    sb3 = _gail(matrix, demos, tmp_path, trainer="sb3")
+    with pytest.raises(ValueError, match="LearnerSAC"):
+        LockstepGAIL([sb3], [400], [capture_rng()])
+    a, b = _gail(matrix, demos, tmp_path, seed=1), _gail(matrix, demos, tmp_path, seed=2, per_round=200)
+    with pytest.raises(ValueError, match="gen_train_timesteps"):
+        LockstepGAIL([a, b], [400, 400], [capture_rng(), capture_rng()])
+
+
+# ------------------------------------------------------------------------------------ recorded runs
+def test_cli_default_is_the_lean_generator_sb3_keeps_its_identity(results, matrix):
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    con = _db(results)
+    lean = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
+    cfg = json.loads(lean["config"])
+    assert lean["status"] == "finished" and cfg["trainer"] == "lean"
+    (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (lean["id"],)).fetchone()
+    assert SAC.load(results / path, device="cpu").actor.optimizer.param_groups[0]["fused"] is True
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--no-evaluate")
+    assert r.exit_code == 0 and "already trained" in r.output
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--trainer", "sb3", "--no-evaluate")
+    assert r.exit_code == 0 and "finished" in r.output, r.output  # SB3's own generator: another config
+    sb3 = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
+    assert "trainer" not in json.loads(sb3["config"])
+    # the SB3 learner's config is exactly the one recorded before the lean generator (no trainer key):
+    # the lean config is it plus "trainer", so SB3 learners recorded earlier keep their identity
+    assert {k: v for k, v in cfg.items() if k != "trainer"} == json.loads(sb3["config"])
+    store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    kw = dict(exp="1", method="gail", learner="sac", expert_buffer=None, seed=0, profile="smoke", timesteps=None,
+              rollout_run=None)
+    assert repo.config_hash(pipeline.learner_config(store, matrix, **kw, trainer="sb3")[0]) == sb3["config_hash"]
+    assert repo.config_hash(pipeline.learner_config(store, matrix, **kw)[0]) == lean["config_hash"]
+    for method, learner in (("gail", "ppo"), ("bc", "sac")):  # no generator choice: no trainer recorded
+        c, _ = pipeline.learner_config(store, matrix, **{**kw, "method": method, "learner": learner})
+        assert "trainer" not in c
+    store.dispose()
+
+
+@pytest.mark.parametrize(("args", "msg"), [
+    (["--trainer", "fast"], "unknown trainer 'fast'"),
+    (["--learner", "ppo", "--trainer", "lean", "--timesteps", "2048"], "GAIL-PPO trains with SB3's own PPO"),
+    (["--method", "bc", "--trainer", "sb3"], "BC trains with imitation's BC"),
+    (["--exp", "1,2"], "only with --lockstep"),
+    (["--lockstep", "--trainer", "lean"], "leave --trainer out"),
+    (["--lockstep", "--learner", "ppo"], "GAIL-SAC learners"),
+    (["--exp", "1,2", "--lockstep", "--rollout", "2"], "give one --exp"),
+    (["--seeds", "0,0", "--lockstep"], "repeated item"),
+])
+def test_cli_bad_trainer_input_exits_2_writing_nothing(results, args, msg):
+    con = _db(results)
+    n = con.execute("select count(*) from runs").fetchone()[0]
+    full = ["--exp", "1", *args] if "--exp" not in args else args
+    r = _cli(results, "imitate", "--profile", "smoke", "--no-evaluate", *full)
+    assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output, r.output
+    assert con.execute("select count(*) from runs").fetchone()[0] == n
+
+
+def test_cli_lockstep_records_each_learner(results):
+    args = ["imitate", "--exp", "1", "--seeds", "3,4", "--lockstep", "--profile", "smoke", "--timesteps", "400"]
+    r = _cli(results, *args, "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    assert r.output.count("finished at") == 2 and "per run" in r.output
+    con = _db(results)
+    rows = con.execute("select * from runs where kind='learner' and json_extract(config, '$.trainer') = 'lockstep' "
+                       "order by id").fetchall()
+    assert [(x["seed"], x["status"], x["timesteps_done"]) for x in rows] == [(3, "finished", 400), (4, "finished", 400)]
+    for x in rows:
+        kinds = [k for (k,) in con.execute("select kind from artifacts where run_id=?", (x["id"],))]
+        assert {"checkpoint", "discriminator", "replay_buffer", "model"} <= set(kinds)
+        names = {n for (n,) in con.execute("select distinct name from metrics where run_id=?", (x["id"],))}
+        assert {"train/true_episode_reward", "disc/disc_loss", "disc/disc_acc"} <= names
+        steps = [s for (s,) in con.execute("select step from metrics where run_id=? and name='disc/disc_loss' "
+                                           "order by id", (x["id"],))]
+        assert steps == [200, 400]  # one row per round
+    again = _cli(results, *args)  # trains nothing; evaluates both learners as any learner evaluates
+    assert again.exit_code == 0 and again.output.count("already trained") == 2, again.output
+    for x in rows:
+        ev = con.execute("select status from runs where kind='evaluation' and parent_run_id=?", (x["id"],)).fetchone()
+        assert ev is not None and ev[0] == "finished"
+
+
+def test_queue_groups_ready_learner_jobs_in_lockstep(results):
+    store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    (rid,) = _db(results).execute("select id from runs where kind='rollout'").fetchone()
+    ro, _ = queue.add_job(store, "rollout", "1", "rollout exp 1", {"exp": "1", "seed": 90}, done_run=rid)
+    jobs = []
+    for seed in (7, 8):
+        spec = {"exp": "1", "method": "gail", "learner": "sac", "expert_buffer": None, "seed": seed,
+                "profile": "smoke"}
+        jobs.append(queue.add_job(store, "imitate", "1", f"gail-sac exp 1 seed {seed}", spec, deps=[ro])[0])
+    expert_job, _ = queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None,
+                                                                   "seed": 0, "profile": "smoke"})
+    by_id = {j.id: j for j in queue.jobs(store)}
+    assert queue._lockstep_key(by_id[jobs[0]]) == queue._lockstep_key(by_id[jobs[1]]) is not None
+    assert queue._lockstep_key(by_id[jobs[0]]) != queue._lockstep_key(by_id[expert_job])
+    events = []
+    queue.work(store, load_matrix(), worker="t", poll_s=0.05, lockstep=3,
+               on_event=lambda what, job, detail: events.append((what, job.id, detail)))
+    assert ("start", jobs[0], "lockstep x2") in events and ("start", jobs[1], "lockstep x2") in events
+    done = {j.id: j for j in queue.jobs(store)}
+    assert all(done[j].status == "done" for j in jobs)
+    for j in jobs:
+        run = repo.get_run(store, done[j].run_id)
+        assert run.config["trainer"] == "lockstep" and run.status == "finished" and run.parent_run_id == rid
+    store.dispose()
+
+
+@pytest.mark.slow  # ~35 s on the 2-core machine with a training on the other core
+def test_killed_learner_resumes_with_the_lean_generator(results):
+    """SIGKILL a lean learner after a checkpoint; ``--resume`` goes on from it (same run, unbroken curve)."""
+    args = ["imitate", "--exp", "1", "--profile", "smoke", "--seed", "11", "--timesteps", "1200", "--no-evaluate"]
+    env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "capctl", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+
+    def checkpoints() -> list[int]:  # a checkpoint's last file is its replay buffer
+        try:
+            con = sqlite3.connect(results / "capctl.db", timeout=1)
+            got = [s for (s,) in con.execute("select a.step from artifacts a join runs r on r.id = a.run_id where "
+                                             "a.kind='replay_buffer' and r.seed=11 and r.kind='learner'")]
+            con.close()
+            return got
+        except sqlite3.OperationalError:
+            return []
+
+    try:
+        t0 = time.monotonic()
+        while not checkpoints() and time.monotonic() - t0 < 120:
+            time.sleep(0.1)
+        assert checkpoints(), "no checkpoint"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    con = _db(results)
+    run = con.execute("select * from runs where kind='learner' and seed=11").fetchone()
+    assert run["status"] == "running" and json.loads(run["config"])["trainer"] == "lean"
+    ckpt = max(checkpoints())
+    assert ckpt < 1200, "the learner finished before it was killed"
+    r = _cli(results, *args, "--resume")
+    assert r.exit_code == 0, r.output
+    assert f"learner run {run['id']} finished" in r.output
+    rows = con.execute("select id, status, timesteps_done from runs where kind='learner' and seed=11").fetchall()
+    assert [tuple(x) for x in rows] == [(run["id"], "finished", 1200)]
+    steps = [s for (s,) in con.execute("select step from metrics where run_id=? and name='disc/disc_loss' order by id",
+                                       (run["id"],))]
+    assert steps == list(range(200, 1201, 200))  # every round once: the killed rounds after the checkpoint redone
+    (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (run["id"],)).fetchone()
+    assert SAC.load(results / path, device="cpu").num_timesteps == 1200
