@@ -65,7 +65,7 @@ def indistinguishable_error_gap(task: AttitudeTask, n_states: int = 6, n_starts:
         for _ in range(n_starts):
             start = Rotation.random(random_state=rng)
 
-            def residual(r, start=start, w=w, k=k):
+            def residual(r, start=start, w=w, k=k, target=target):
                 q = _wxyz(Rotation.from_rotvec(r) * start)
                 return _observe(task, q, w, seed=1000 + k) - target
 

@@ -55,19 +55,30 @@ def evaluate_cmd(
         if profile is not None:
             m.profile(profile)
         st = store()
-        from capctl import pipeline
         from capctl.store import repo
 
         if run is not None:
             repo.get_run(st, run)  # a clear error before the progress bar
 
-        bar, update = progress_bar("evaluating")
-        with bar:
-            out = pipeline.evaluate(st, m, exp=exp, controller=controller, run_id=run, profile=profile,
-                                    horizon_s=horizon, force=force, progress=update, step=step)
-        ev = repo.get_run(st, out.run_id)
+        evaluate_and_show(st, m, exp=exp, controller=controller, run=run, profile=profile, horizon=horizon,
+                          force=force, step=step, plot=plot)
     except CapctlError as exc:
         fail(exc)
+
+
+def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None = None, run: int | None = None,
+                      profile: str | None = None, horizon: float | None = None, force: bool = False,
+                      step: int | None = None, plot: bool = True) -> None:
+    """Evaluate (or find the stored evaluation), print its table and write its figure: what
+    ``capctl evaluate`` shows, for every command that evaluates (``train expert``, ``imitate``)."""
+    from capctl import pipeline
+    from capctl.store import repo
+
+    bar, update = progress_bar("evaluating")
+    with bar:
+        out = pipeline.evaluate(st, m, exp=exp, controller=controller, run_id=run, profile=profile,
+                                horizon_s=horizon, force=force, progress=update, step=step)
+    ev = repo.get_run(st, out.run_id)
     title = (f"Experiment {ev.experiment.key} ({ev.experiment.description}), "
              f"{'run ' + str(run) if run else controller}"
              f"{'' if step is None else f' at step {step:,}'}, T = {ev.config['horizon_s']:g} s")
@@ -88,7 +99,6 @@ def evaluate_cmd(
         import numpy as np
 
         from capctl.report.figures import plot_trace
-        from capctl.store import repo
 
         art = next(a for a in ev.artifacts if a.kind == "trace")
         with np.load(repo.verified_artifact_path(st, art)) as z:

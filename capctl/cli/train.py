@@ -7,6 +7,7 @@ from typing import Annotated
 import typer
 
 from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
+from capctl.cli.evaluate import evaluate_and_show
 from capctl.errors import CapctlError, UserError
 
 train_app = typer.Typer(help="Train experts.", no_args_is_help=True)
@@ -31,14 +32,21 @@ def expert_cmd(
                                                               "networks stacked (docs/lockstep.md)")] = False,
     seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "
                                                               "(default: --seed)")] = None,
+    evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the model it hands on over "
+                                                                          "T afterwards, as capctl evaluate --run "
+                                                                          "does")] = True,
 ) -> None:
-    """Train one expert on an experiment of experiments.toml (several, with --lockstep)."""
+    """Train one expert on an experiment of experiments.toml (several, with --lockstep), then evaluate it."""
     try:
         m = matrix()
         from capctl import pipeline
 
         if lockstep or "," in exp or seeds is not None:
-            _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep)
+            st, outs = _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer,
+                                 lockstep, evaluate)
+            if evaluate:
+                for out in outs:
+                    evaluate_and_show(st, m, run=out.run_id, profile=profile)
             return
 
         pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps, trainer)  # validate before writing
@@ -47,12 +55,14 @@ def expert_cmd(
         out = with_progress(f"training exp {exp} / {algo}", lambda update: pipeline.train_expert(
             st, m, exp=exp, algo=algo, reward=reward, seed=seed, profile=profile, timesteps=timesteps,
             resume=resume, force=force, progress=update, trainer=trainer))
+        _say(out, evaluated=evaluate)
+        if evaluate:
+            evaluate_and_show(st, m, run=out.run_id, profile=profile)
     except CapctlError as exc:
         fail(exc)
-    _say(out)
 
 
-def _say(out, who: str = "", per: str = "") -> None:
+def _say(out, who: str = "", per: str = "", evaluated: bool = False) -> None:
     """One line on a training outcome (``who``: which of several, ``per``: what its rate is per)."""
     if out.status == "already-finished":
         console.print(f"{who}run {out.run_id} already trained this exact config ({out.timesteps:,} steps); "
@@ -66,8 +76,9 @@ def _say(out, who: str = "", per: str = "") -> None:
             which = (" Its model: the final one" if sel["selected_step"] == sel["final_step"] else
                      f" Its model: the weights at step {sel['selected_step']:,}") + (
                 f" (best from the validation states: duty {v['duty_cycle']:.3f}, RMS {v['rms_deg']:.1f} deg).")
-        console.print(f"{who}run {out.run_id} finished: {out.timesteps:,} steps{rate}.{which} "
-                      f"Evaluate it with: capctl evaluate --run {out.run_id}")
+        then = "" if evaluated else f" Evaluate it with: capctl evaluate --run {out.run_id}"
+        console.print(f"{who}run {out.run_id} finished: {out.timesteps:,} steps{rate}.{which}{then}",
+                      soft_wrap=True)  # a command in a hint is never broken across lines
 
 
 def _split(text: str, what: str) -> list[str]:
@@ -79,7 +90,7 @@ def _split(text: str, what: str) -> list[str]:
     return items
 
 
-def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep) -> None:
+def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep, evaluate):
     from capctl import pipeline
 
     if not lockstep:
@@ -97,4 +108,5 @@ def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, for
                                                          profile=profile, timesteps=timesteps, resume=resume,
                                                          force=force, progress=update))
     for (e, s), out in zip(pairs, outs):
-        _say(out, f"exp {e} seed {s}: ", " per run")
+        _say(out, f"exp {e} seed {s}: ", " per run", evaluated=evaluate)
+    return st, outs

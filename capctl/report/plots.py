@@ -23,10 +23,10 @@ import numpy as np
 
 from capctl.config import Matrix
 from capctl.errors import CapctlError, UserError
+from capctl.paper import FIGURE_GROUPS
 from capctl.report import queries
 from capctl.report.figures import _pyplot, plot_trace
 from capctl.report.queries import RunRow
-from capctl.paper import FIGURE_GROUPS
 from capctl.report.tables import (
     EXPERT,
     LEARNER,
