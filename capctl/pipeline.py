@@ -522,12 +522,14 @@ def evaluation_config(exp_key: str, spec, *, controller: str | None = None, run_
 
 def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
              run_id: int | None = None, profile: str | None = None, horizon_s: float | None = None,
-             force: bool = False, progress: Progress | None = None, step: int | None = None) -> EvalOutcome:
+             force: bool = False, progress: Progress | None = None, step: int | None = None,
+             figure: bool = True) -> EvalOutcome:
     """Evaluate a baseline controller (``exp`` + ``controller``) or a trained run (``run_id``).
 
     ``step``: evaluate the run's weights at that step (a checkpoint, or the final weights at the
     run's last step, :func:`model_candidates`) instead of the model it hands on. Such an evaluation
-    records ``policy_step`` in its config; the reports never take it for the run's own."""
+    records ``policy_step`` in its config; the reports never take it for the run's own.
+    ``figure``: write the trace figure (capctl.report.plots.write_evaluation_figure) once it is stored."""
     from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
     from capctl.evaluation.runner import make_controller
 
@@ -592,6 +594,10 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     np.savez_compressed(trace, time_s=res.time_s, alpha_deg=res.alpha_deg.astype(np.float32))
     repo.add_artifact(store, eval_id, "trace", trace, meta={"wall_s": res.wall_s, "n_steps": res.n_steps})
     repo.finish_run(store, eval_id, res.n_steps)
+    if figure:  # every evaluation, queued or not, writes <results>/figures/<exp>_<what>_trace.{png,pdf}
+        from capctl.report.plots import write_evaluation_figure
+
+        write_evaluation_figure(store, eval_id)
     return EvalOutcome(eval_id, res, False, rows, trace, label)
 
 

@@ -40,6 +40,11 @@ def _ok(r):
     return r
 
 
+def _c(results: Path, cmd: str) -> str:
+    """A suggested command as a report run with ``--results results`` prints it (the option carried)."""
+    return cmd.replace("capctl ", f"capctl --results {results} ", 1)
+
+
 def _db(results: Path) -> sqlite3.Connection:
     con = sqlite3.connect(results / "capctl.db")
     con.row_factory = sqlite3.Row
@@ -147,17 +152,17 @@ def test_every_format_parses(results):
 def test_default_profile_is_the_newest_evaluations(results):
     r = _ok(_cli(results, "report", "--table", "2"))
     assert "profile smoke" in r.stdout and "newest finished evaluation" in r.stdout
-    r = _cli(results, "report", "--table", "2", "--profile", "quick")
+    r = _cli(results, "report", "--table", "2", "--profile", "quick", "--missing")
     assert r.exit_code == 1  # nothing of the quick profile: no row, the missing list instead
-    assert "capctl train expert --exp 1 --profile quick" in r.stdout
+    assert _c(results, "capctl train expert --exp 1 --profile quick") in r.stdout
 
 
 def test_table3_names_the_missing_runs_and_commands(results):
-    r = _cli(results, "report", "--table", "3")
+    r = _cli(results, "report", "--table", "3", "--missing")
     assert r.exit_code == 1, r.output  # no row printed
     out = r.stdout
-    assert "capctl train expert --exp 8 --profile smoke" in out
-    assert "capctl rollout --exp 8" in out and "capctl imitate --exp 8 --profile smoke" in out
+    assert _c(results, "capctl train expert --exp 8 --profile smoke") in out
+    assert _c(results, "capctl rollout --exp 8") in out and _c(results, "capctl imitate --exp 8 --profile smoke") in out
     assert "experiment 8, expert" in out and "experiment 8, learner" in out
     from capctl.config import load_matrix
     from capctl.report import tables
@@ -172,12 +177,14 @@ def test_missing_evaluation_and_several_seeds(results, tmp_path, ids):
     """A second seed without an evaluation is named with its command; evaluated, it makes mean and std."""
     d = tmp_path / "results"
     shutil.copytree(results, d)
-    _ok(_cli(d, "train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "1"))
+    _ok(_cli(d, "train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "1", "--no-evaluate"))
     con = _db(d)
     seed1 = con.execute("select id from runs where kind='expert' and seed=1").fetchone()[0]
     con.close()
     r = _ok(_cli(d, "report", "--table", "2"))
-    assert f"capctl evaluate --run {seed1}" in r.stdout and f"run {seed1} (seed 1)" in r.stdout
+    assert "1 run missing" in r.stdout and "capctl evaluate" not in r.stdout  # the rows and one line
+    r = _ok(_cli(d, "report", "--table", "2", "--missing"))
+    assert _c(d, f"capctl evaluate --run {seed1} --profile smoke") in r.stdout and f"run {seed1} (seed 1)" in r.stdout
     _ok(_cli(d, "evaluate", "--run", str(seed1), "--no-plot"))
     df = _csv(_ok(_cli(d, "report", "--table", "2", "--format", "csv")))
     row = df[df["row"] == "expert"].iloc[0]
@@ -202,19 +209,21 @@ def test_baseline_and_ablations(results, ids):
     pd1 = df[(df["exp"] == "1") & (df["row"] == "PD")].iloc[0]
     for m, v in _expected(results, [ids["pd1_eval"]]).items():
         assert pd1[m] == pytest.approx(v)
-    r = _ok(_cli(results, "report", "--baseline", "--exp", "2"))
-    assert "capctl train expert --exp 2 --profile smoke" in r.stdout
+    r = _ok(_cli(results, "report", "--baseline", "--exp", "2", "--missing"))
+    assert _c(results, "capctl train expert --exp 2 --profile smoke") in r.stdout
 
-    r = _ok(_cli(results, "report", "--ablation", "learner", "--format", "markdown"))
+    r = _ok(_cli(results, "report", "--ablation", "learner", "--format", "markdown", "--missing"))
     assert "| 1 | GAIL-SAC |" in r.stdout
-    assert "capctl imitate --exp 1 --learner ppo --timesteps 2048 --profile smoke" in r.stdout
-    r = _ok(_cli(results, "report", "--ablation", "expert-buffer", "--format", "markdown"))
+    assert _c(results, "capctl imitate --exp 1 --learner ppo --timesteps 2048 --profile smoke") in r.stdout
+    r = _ok(_cli(results, "report", "--ablation", "expert-buffer", "--format", "markdown", "--missing"))
     assert "| 1 | all expert transitions |" in r.stdout and "--expert-buffer" in r.stdout
-    r = _ok(_cli(results, "report", "--ablation", "reward", "--format", "markdown"))
+    r = _ok(_cli(results, "report", "--ablation", "reward", "--format", "markdown", "--missing"))
     assert "| 1 | refined reward |" in r.stdout
-    assert "capctl train expert --exp 1 --reward previous --profile smoke" in r.stdout
-    r = _cli(results, "report", "--ablation", "algo")
-    assert r.exit_code == 1 and "capctl train expert --exp 2 --algo ddpg --profile smoke" in r.stdout
+    assert _c(results, "capctl train expert --exp 1 --reward previous --profile smoke") in r.stdout
+    r = _ok(_cli(results, "report", "--ablation", "reward", "--format", "markdown"))  # stdout: the document only
+    assert "| 1 | refined reward |" in r.stdout and "capctl" not in r.stdout and "runs missing" in r.stderr
+    r = _cli(results, "report", "--ablation", "algo", "--missing")
+    assert r.exit_code == 1 and _c(results, "capctl train expert --exp 2 --algo ddpg --profile smoke") in r.stdout
 
 
 def test_bad_input_is_one_line_and_exit_2(results):
@@ -256,9 +265,9 @@ def test_trace_figures(results, ids, tmp_path):
     _png(p)
     r = _ok(_cli(results, "plot", "trace", "--exp-group", "single-failure", "--role", "pd", "--out", str(tmp_path)))
     _png(_figure_path(r.stdout))
-    assert "capctl evaluate --exp 3 --controller pd --profile smoke" in r.stdout
+    assert _c(results, "capctl evaluate --exp 3 --controller pd --profile smoke") in r.stdout
     r = _cli(results, "plot", "trace", "--exp-group", "two-failures")
-    assert r.exit_code == 1 and "capctl train expert --exp 12 --profile smoke" in r.stdout
+    assert r.exit_code == 1 and _c(results, "capctl train expert --exp 12 --profile smoke") in r.stdout
 
 
 def test_trace_with_a_changed_artifact_is_refused(results, ids, tmp_path):
@@ -278,7 +287,7 @@ def test_curves(results, tmp_path, ids):
     _png(_figure_path(r.stdout))
     r = _ok(_cli(results, "plot", "curves", "--exp", "1", "--ablation", "algo", "--out", str(tmp_path)))
     _png(_figure_path(r.stdout))
-    assert "capctl train expert --exp 1 --algo ddpg --profile smoke" in r.stdout
+    assert _c(results, "capctl train expert --exp 1 --algo ddpg --profile smoke") in r.stdout
     from capctl.config import load_matrix
     from capctl.report import plots
     from capctl.store.db import Store
@@ -287,14 +296,14 @@ def test_curves(results, tmp_path, ids):
                               load_matrix(ROOT / "experiments.toml"), ["1"], out_dir=tmp_path)
     assert fig.missing == [] and all(p.exists() for p in fig.paths)
     r = _cli(results, "plot", "curves", "--exp", "8")
-    assert r.exit_code == 1 and "capctl train expert --exp 8 --profile smoke" in r.stdout
+    assert r.exit_code == 1 and _c(results, "capctl train expert --exp 8 --profile smoke") in r.stdout
 
 
 def test_report_all_writes_an_index_of_existing_files(results, tmp_path):
     out = tmp_path / "report"
     _ok(_cli(results, "report", "--all", "--out", str(out)))
     index = (out / "index.md").read_text()
-    links = re.findall(r"\]\(([^)]+)\)", index)
+    links = [x.split("#")[0] for x in re.findall(r"\]\(([^)]+)\)", index)]
     assert links and all((out / link).is_file() for link in links), [x for x in links if not (out / x).is_file()]
     images = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", index)
     assert len(images) >= 4  # expert, learner and PD traces, the learning curves, ...
@@ -305,7 +314,13 @@ def test_report_all_writes_an_index_of_existing_files(results, tmp_path):
         assert (out / "tables" / f"{name}.md").is_file() and (out / "tables" / f"{name}.csv").is_file()
         assert f"tables/{name}.csv" in index
     assert "| 1 | learner |" in index and "13.7349" in index  # Table 2 inline, with the paper's values
-    assert "Missing runs" in index and "`capctl train expert --exp 8 --profile smoke`" in index
+    # the rows first, then one line per table on what is missing; the list itself in missing.md
+    assert "capctl train expert" not in index and "Missing runs" not in index
+    assert re.search(r"_2 runs missing: `capctl --results \S+ report --table 3 --profile smoke --missing` lists them",
+                     index)
+    todo = (out / "missing.md").read_text()
+    assert f"`{_c(results, 'capctl train expert --exp 8 --profile smoke')}`" in todo and '<a id="table3">' in todo
+    assert "capctl evaluate --run ID" not in index + todo
     t2 = pd.read_csv(out / "tables" / "table2.csv")
     assert len(t2) == 2 and "RMS paper" in t2.columns
     assert len(pd.read_csv(out / "tables" / "table1.csv")) >= 14
@@ -377,7 +392,7 @@ def test_missing_commands_follow_the_pipeline(tmp_path):
         repo.end_run(st, rid, status)
         return rid
 
-    broken = run("expert", "2", status="interrupted")
+    run("expert", "2", status="interrupted")
     unevaluated = run("expert", "3")
     with_rollout = run("expert", "4")
     ro = run("rollout", "4", parent=with_rollout)
@@ -386,12 +401,12 @@ def test_missing_commands_follow_the_pipeline(tmp_path):
     df = tables.paper_table(st, m, 4, profile="smoke")
     assert df.empty
     got = {(x.exp, x.row): x.commands for x in df.attrs["missing"]}
-    assert got[("2", "expert")] == ("capctl train expert --exp 2 --profile smoke --resume",
-                                    f"capctl evaluate --run {broken}")
-    assert got[("3", "expert")] == (f"capctl evaluate --run {unevaluated}",)
+    assert got[("2", "expert")] == ("capctl train expert --exp 2 --profile smoke --resume",)  # it evaluates
+    assert got[("3", "expert")] == (f"capctl evaluate --run {unevaluated} --profile smoke",)
     assert got[("3", "learner")] == ("capctl rollout --exp 3", "capctl imitate --exp 3 --profile smoke")
-    assert got[("4", "learner")] == (f"capctl evaluate --run {learner}",)
-    assert got[("4", "expert")] == (f"capctl evaluate --run {with_rollout}",)
+    assert got[("4", "learner")] == (f"capctl evaluate --run {learner} --profile smoke",)
+    assert got[("4", "expert")] == (f"capctl evaluate --run {with_rollout} --profile smoke",)
+    assert all("ID" not in c for cmds in got.values() for c in cmds)  # a real run id, or no evaluate at all
     assert got[("2", "learner")][0] == "capctl train expert --exp 2 --profile smoke"
     # an evaluation at another T does not count (and says which T it has)
     ev = run("evaluation", "3", parent=unevaluated, horizon_s=2500.0)
@@ -408,3 +423,103 @@ def test_missing_commands_follow_the_pipeline(tmp_path):
     row = df.iloc[0]
     assert (row["exp"], row["row"], row["RMS"], row["evals"]) == ("3", "expert", 4.5, str(ev20))
     assert row["RMS paper"] == 6.6081 and row["RMS diff"] == pytest.approx(4.5 - 6.6081)
+
+
+# ------------------------------------------------------------------------------------ reading the output
+def _wide_lines(text: str) -> list[str]:
+    """Lines over 80 columns, less the soft-wrapped ones that carry a command or a config hash (one
+    line to copy whole; a terminal wraps it)."""
+    return [line for line in text.splitlines() if len(line) > 80 and "capctl " not in line
+            and not re.search(r"\b[0-9a-f]{64}\b", line)]
+
+
+def test_reports_lead_with_rows_and_one_summary_line(results, tmp_path, monkeypatch):
+    """After the README's smoke run, report --baseline fits one screen: its rows, then one line on what
+    is missing with the command that lists it and the one that queues it, both of which work."""
+    monkeypatch.setenv("COLUMNS", "80")
+    r = _ok(CliRunner().invoke(app, ["--results", str(results), "report", "--baseline"], terminal_width=80))
+    lines = r.stdout.splitlines()
+    assert len(lines) <= 40, r.stdout
+    first_row = next(i for i, line in enumerate(lines) if line.strip().startswith("1    PD"))
+    summary = [i for i, line in enumerate(lines) if "missing" in line]
+    assert len(summary) == 1 and summary[0] > first_row, r.stdout
+    line = lines[summary[0]]
+    n = int(re.match(r"(\d+) runs missing: ", line).group(1))
+    assert n > 10
+    listing, queue = re.findall(r"`([^`]+)`", line)[:2]
+    assert listing == _c(results, "capctl report --baseline --profile smoke --missing")
+    assert "--profile smoke" in queue and queue.startswith(f"capctl --results {results} queue ")
+    # the list behind the flag: every entry, each with its commands
+    full = _ok(_cli(results, "report", "--baseline", "--profile", "smoke", "--missing")).stdout
+    assert f"Missing runs ({n})" in full and full.count("  - experiment ") == n
+    assert "ID" not in re.sub(r"[a-z]ID", "", full.split("Missing runs")[1])
+    # the queue hint runs as printed (on a copy: it writes jobs)
+    d = tmp_path / "results"
+    shutil.copytree(results, d)
+    args = queue.replace(f"--results {results}", f"--results {d}").split()[1:]
+    q = CliRunner().invoke(app, args)
+    assert q.exit_code == 0 and "queued" in q.output, q.output
+
+
+def test_hints_carry_db_and_profile(results, tmp_path):
+    """With --db (not --results), every suggested command names the same database and the profile."""
+    url = f"sqlite:///{results / 'capctl.db'}"
+    r = CliRunner().invoke(app, ["--db", url, "report", "--table", "3", "--missing"])
+    assert r.exit_code == 1
+    cmds = [line.strip() for line in r.stdout.splitlines() if line.strip().startswith("capctl")]
+    assert cmds and all(c.startswith(f"capctl --db {url} ") for c in cmds), cmds
+    assert all("--profile smoke" in c for c in cmds if " rollout " not in c), cmds
+    r = CliRunner().invoke(app, ["--db", url, "report", "--table", "3"])
+    assert f"`capctl --db {url} report --table 3 --profile smoke --missing`" in r.stdout
+    # a password is never printed
+    from capctl.cli import report as rep
+
+    monkey = rep.state.db
+    try:
+        rep.state.db = "postgresql://user:secret@host/db"
+        assert rep.with_globals("capctl runs") == "capctl --db postgresql://user:***@host/db runs"
+    finally:
+        rep.state.db = monkey
+
+
+def test_report_help_and_runs_show_say_the_profile(results, ids):
+    r = _ok(CliRunner().invoke(app, ["report", "--help"], terminal_width=200))
+    assert "newest finished" in r.output and "quick when it has none" in r.output
+    r = _ok(_cli(results, "runs", "show", str(ids["expert"]), "--no-config"))
+    assert re.search(r"^\s+profile\s+smoke$", r.stdout, re.M), r.stdout
+
+
+def test_80_columns_no_cell_is_cut(results, ids, monkeypatch):
+    """runs, evaluate and the reports at 80 columns, as a terminal and piped: no cell cut ("…"), every
+    table line within 80 columns (a hint line is one soft-wrapped line), numbers whole."""
+    from capctl.cli.app import console
+
+    monkeypatch.setenv("COLUMNS", "80")
+    runner = CliRunner()
+    for terminal in (True, False):
+        monkeypatch.setattr(console, "_force_terminal", terminal)
+        for args in (["runs"], ["runs", "show", str(ids["expert_eval"]), "--no-config"],
+                     ["evaluate", "--run", str(ids["expert"]), "--no-plot"],
+                     ["report", "--table", "2", "--paper"], ["report", "--baseline"],
+                     ["report", "--ablation", "expert-buffer"]):
+            r = runner.invoke(app, ["--results", str(results), *args], terminal_width=80)
+            assert r.exit_code == 0, (args, r.output)
+            assert "…" not in r.output, (terminal, args, r.output)
+            if terminal or args[0] != "runs":
+                assert not _wide_lines(r.output), (terminal, args, _wide_lines(r.output))
+    # piped, the run list is one line per run (parseable with grep / awk), whatever its width
+    monkeypatch.setattr(console, "_force_terminal", False)
+    out = _ok(runner.invoke(app, ["--results", str(results), "runs"], terminal_width=80)).stdout
+    rows = [line.split() for line in out.splitlines() if line.strip()[:1].isdigit()]
+    con = _db(results)
+    n = con.execute("select count(*) from runs").fetchone()[0]
+    con.close()
+    assert len(rows) == n and all(row[-3] == "finished" or "finished" in row for row in rows)
+    # the evaluation table keeps every number whole
+    r = _ok(runner.invoke(app, ["--results", str(results), "evaluate", "--run", str(ids["expert"]), "--no-plot"],
+                          terminal_width=80))
+    con = _db(results)
+    rms = [x[0] for x in con.execute("select rms_deg from eval_results where run_id=? order by state_index",
+                                     (ids["expert_eval"],))]
+    con.close()
+    assert all(f"{v:.4f}" in r.stdout for v in rms)

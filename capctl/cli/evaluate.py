@@ -22,7 +22,9 @@ def evaluate_cmd(
     horizon: Annotated[float | None, typer.Option("--horizon", help="override T (s)")] = None,
     profile: Annotated[str | None, typer.Option("--profile", "-p", help="profile (may shorten T)")] = None,
     force: Annotated[bool, typer.Option("--force", help="evaluate again even if stored")] = False,
-    plot: Annotated[bool, typer.Option("--plot/--no-plot", help="write the alpha(t) figure")] = True,
+    plot: Annotated[bool, typer.Option("--plot/--no-plot", help="write the alpha(t) figure "
+                                                              "(<results>/figures/<exp>_<what>_trace.png, .pdf)")
+                    ] = True,
     checkpoints: Annotated[bool, typer.Option("--checkpoints", help="with --run: evaluate every checkpoint over "
                                                                     "--horizon (default 300 s) into the run's curve")
                            ] = False,
@@ -77,7 +79,7 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
     bar, update = progress_bar("evaluating")
     with bar:
         out = pipeline.evaluate(st, m, exp=exp, controller=controller, run_id=run, profile=profile,
-                                horizon_s=horizon, force=force, progress=update, step=step)
+                                horizon_s=horizon, force=force, progress=update, step=step, figure=plot)
     ev = repo.get_run(st, out.run_id)
     title = (f"Experiment {ev.experiment.key} ({ev.experiment.description}), "
              f"{'run ' + str(run) if run else controller}"
@@ -96,30 +98,31 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
                               f"{same[1]:.3g}" + (" (reproduced exactly)" if same[1] == 0 else ""),
                               highlight=False, soft_wrap=True)
     if plot and out.trace_path is not None:
-        import numpy as np
+        from capctl.report import plots
 
-        from capctl.report.figures import plot_trace
-
-        art = next(a for a in ev.artifacts if a.kind == "trace")
-        with np.load(repo.verified_artifact_path(st, art)) as z:
-            t, a = z["time_s"], z["alpha_deg"]
-        stem = Path(state.results) / "figures" / f"{m.experiment(ev.experiment.key).label}_{out.label}_trace"
-        paths = plot_trace(t, a, stem,
-                           title=f"Experiment {ev.experiment.key}: {ev.experiment.description} ({out.label})")
-        console.print(f"figure: {paths[0]}  ({paths[1].suffix[1:]} beside it)")
+        stem = plots.trace_stem(Path(state.results) / "figures", m.experiment(ev.experiment.key).label, out.label)
+        png = stem.with_name(stem.name + ".png")
+        if out.reused or not png.exists():  # a new evaluation's figure is the pipeline's; a stored one's, drawn here
+            png = plots.evaluation_figure(st, out.run_id, stem.parent).paths[0]
+        console.print(f"figure: {png}  (pdf beside it)", highlight=False, soft_wrap=True)
 
 
 def print_rows(rows, title: str) -> None:
+    """The per-state metrics and their mean: whole numbers in 80 columns (short headers, the units and
+    meanings in the caption), each row on one line."""
     import numpy as np
+    from rich import box
 
-    t = Table(title=title)
-    for col in ("initial state", "alpha(0) deg", "RMS deg", "duty cycle", "max deg", "min deg", "rate > limit at"):
-        t.add_column(col, justify="right")
+    t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False,
+              caption="angles in deg; duty: fraction of T within 10 deg; rate limit: first time the body rate "
+                      "exceeds its limit (s)", caption_justify="left")
+    for col in ("state", "alpha(0)", "RMS", "duty", "max", "min", "rate limit"):
+        t.add_column(col, justify="right", no_wrap=True)
     for r in rows:
         ex = r["rate_limit_exceeded_s"]
         t.add_row(str(r["state_index"] + 1), f"{r['initial_error_deg']:.1f}", f"{r['rms_deg']:.4f}",
                   f"{r['duty_cycle']:.4f}", f"{r['max_deg']:.4f}", f"{r['min_deg']:.4f}",
-                  "-" if ex is None else f"{ex:.1f} s")
+                  "-" if ex is None else f"{ex:.1f}")
     t.add_section()
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("initial_error_deg", "rms_deg", "duty_cycle",
                                                                 "max_deg", "min_deg")}

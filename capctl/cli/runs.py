@@ -9,6 +9,7 @@ import typer
 from rich.table import Table
 
 from capctl.cli.app import app, console, fail, store
+from capctl.cli.report import with_globals
 from capctl.errors import CapctlError
 
 runs_app = typer.Typer(help="List and inspect recorded runs.", invoke_without_command=True)
@@ -34,18 +35,52 @@ def runs_list(
         runs = repo.list_runs(st, kind=kind, experiment_key=exp)
     except CapctlError as exc:
         fail(exc)
-    t = Table(title=f"Runs ({st.url})")
-    for col in ("id", "kind", "exp", "name", "status", "steps", "started", "ended"):
-        t.add_column(col)
-    for r in runs:
-        steps = f"{r.timesteps_done:,}" + (f"/{r.total_timesteps:,}" if r.total_timesteps else "")
-        t.add_row(str(r.id), r.kind, r.experiment.key, r.name,
-                  f"[{STATUS_STYLE.get(r.status, '')}]{r.status}[/]", steps,
-                  r.started_at.strftime("%Y-%m-%d %H:%M:%S"),
-                  r.ended_at.strftime("%Y-%m-%d %H:%M:%S") if r.ended_at else "")
-    console.print(t)
+    t = runs_table(runs, title=f"Runs ({st.url})")
+    if console.is_terminal:
+        console.print(t)
+    else:  # piped: one line per run, never wrapped, whatever the width (grep and awk keep working)
+        console.print(t, width=max(console.width, _natural_width(t)), crop=False, soft_wrap=True)
     if not runs:
-        console.print("no runs yet: try capctl train expert --exp 1 --profile smoke")
+        console.print(f"no runs yet: try {with_globals('capctl train expert --exp 1 --profile smoke')}",
+                      highlight=False, soft_wrap=True)
+
+
+def _short_name(r) -> str:
+    """The run's name less what other columns say (the experiment's ``expNN__`` prefix)."""
+    label, _, rest = r.name.partition("__")
+    return rest if rest and label.startswith("exp") else r.name
+
+
+def _steps(r) -> str:
+    """``600/600``, ``1.5M/4M``: whole numbers, never cut (exact abbreviations only)."""
+    def n(v: int) -> str:
+        for unit, div in (("M", 1_000_000), ("k", 1_000)):
+            if v >= div and v % (div // 10) == 0:
+                return f"{v / div:g}{unit}"
+        return f"{v:,}"
+
+    return n(r.timesteps_done or 0) + (f"/{n(r.total_timesteps)}" if r.total_timesteps else "")
+
+
+def runs_table(runs, title: str) -> Table:
+    """The run list: fits 80 columns (the name wraps at ``__``, every other cell is whole on one line)."""
+    from rich import box
+
+    t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    for col in ("id", "kind", "exp", "name", "profile", "status", "steps", "started"):
+        t.add_column(col, no_wrap=col != "name", overflow="fold" if col == "name" else "ellipsis",
+                     justify="right" if col in ("id", "steps") else "left")
+    for r in runs:
+        t.add_row(str(r.id), r.kind, r.experiment.key, _short_name(r).replace("__", " "), r.profile or "-",
+                  f"[{STATUS_STYLE.get(r.status, '')}]{r.status}[/]", _steps(r),
+                  r.started_at.strftime("%m-%d %H:%M"))
+    return t
+
+
+def _natural_width(t: Table) -> int:
+    from rich.console import Console
+
+    return Console(width=10_000).measure(t).maximum
 
 
 @runs_app.command("show")
@@ -67,22 +102,29 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
               "config_hash", "git_commit", "host", "pid", "started_at", "ended_at", "heartbeat_at", "error",
               "parent_run_id"):
         v = getattr(r, k)
+        if k == "profile" and v is None:  # always said: reports and hints select runs by it
+            v = "- (none recorded: the matrix's own settings)"
         if v is not None:
-            console.print(f"  {k:16s} {v}", highlight=False)
+            console.print(f"  {k:16s} {v}", highlight=False, soft_wrap=k != "error")
     console.print(f"  {'experiment':16s} {r.experiment.key}: {r.experiment.description}", highlight=False)
     console.print(f"  {'versions':16s} " + ", ".join(f"{k} {v}" for k, v in r.versions.items()), highlight=False)
     if r.artifacts:
-        t = Table(title="artifacts")
-        for col in ("id", "kind", "step", "path", "size", "sha256"):
-            t.add_column(col)
+        from rich import box
+
+        t = Table(title="artifacts", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+        for col in ("id", "kind", "step", "size", "sha256", "path"):  # the path wraps; the numbers stay whole
+            t.add_column(col, no_wrap=col != "path", overflow="fold", justify="right" if col in ("step", "size")
+                         else "left")
         for a in r.artifacts:
-            t.add_row(str(a.id), a.kind, "" if a.step is None else f"{a.step:,}", a.path, f"{a.size:,}",
-                      a.sha256[:16])
+            t.add_row(str(a.id), a.kind, "" if a.step is None else f"{a.step:,}", f"{a.size:,}", a.sha256[:12],
+                      a.path)
         console.print(t)
     if metrics:
-        t = Table(title="metrics")
+        from rich import box
+
+        t = Table(title="metrics", title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
         for col in ("name", "points", "last"):
-            t.add_column(col)
+            t.add_column(col, no_wrap=col != "name", overflow="fold", justify="left" if col == "name" else "right")
         for name, n, last in metrics:
             t.add_row(name, str(n), f"{last:.6g}")
         console.print(t)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from capctl.config import Matrix
 from capctl.errors import CapctlError, UserError
 from capctl.paper import FIGURE_GROUPS
 from capctl.report import queries
-from capctl.report.figures import _pyplot, plot_trace
+from capctl.report.figures import _pyplot, draw_trace, plot_trace, save, wrap_title, zoom_window
 from capctl.report.queries import RunRow
 from capctl.report.tables import (
     EXPERT,
@@ -41,7 +41,8 @@ from capctl.report.tables import (
 from capctl.store import repo
 from capctl.store.db import Store
 
-__all__ = ["GROUPS", "CURVE_ABLATIONS", "Figure", "load_trace", "trace_figure", "group_figure", "curves_figure"]
+__all__ = ["GROUPS", "CURVE_ABLATIONS", "Figure", "load_trace", "trace_figure", "evaluation_figure",
+           "write_evaluation_figure", "trace_stem", "group_figure", "curves_figure", "runs_figure"]
 
 GROUPS = FIGURE_GROUPS  # --exp-group name -> (experiments, the paper's figure caption): capctl.paper
 
@@ -84,7 +85,36 @@ def load_trace(store: Store, eval_run_id: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _what(ev: RunRow) -> str:
-    return f"run{ev.parent_run_id}" if ev.parent_run_id is not None else str(ev.config.get("controller") or "baseline")
+    """The file-name label of what an evaluation evaluated: ``run7``, ``run7at300000``, ``pd``
+    (the pipeline's own label of the evaluation)."""
+    if ev.parent_run_id is None:
+        return str(ev.config.get("controller") or "baseline")
+    step = ev.config.get("policy_step")
+    return f"run{ev.parent_run_id}" + ("" if step is None else f"at{int(step)}")
+
+
+def _who(parent: RunRow | None, ev: RunRow) -> str:
+    """What an evaluation evaluated, in words: ``SAC expert run 3``, ``GAIL-SAC learner run 5``, ``PD controller``."""
+    if ev.parent_run_id is None:
+        c = str(ev.config.get("controller") or "baseline")
+        return f"{c.upper()} controller"
+    step = ev.config.get("policy_step")
+    at = "" if step is None else f" at step {int(step):,}"
+    if parent is None:
+        return f"run {ev.parent_run_id}{at}"
+    c = parent.config
+    if parent.kind == "expert":
+        return f"{str((c.get('algo') or {}).get('kind') or parent.algo or '').upper()} expert run {parent.id}{at}"
+    if parent.kind == "learner":
+        m = str(c.get("method") or "gail")
+        what = f"GAIL-{str(c.get('learner') or 'sac').upper()}" if m == "gail" else m.upper()
+        return f"{what} learner run {parent.id}{at}"
+    return f"{parent.kind} run {parent.id}{at}"
+
+
+def _trace_title(ev: RunRow, parent: RunRow | None, t_end: float) -> str:
+    return (f"Experiment {ev.exp_key}: {ev.exp_description}\n{_who(parent, ev)}, evaluation run {ev.id}, "
+            f"T = {float(ev.config.get('horizon_s', t_end)):g} s")
 
 
 def resolve_evaluation(cat: Catalog, run_id: int) -> RunRow:
@@ -104,7 +134,9 @@ def resolve_evaluation(cat: Catalog, run_id: int) -> RunRow:
         raise NothingToReport(f"{run.kind} run {run_id} has no finished evaluation to plot",
                               [Missing(run.exp_key, f"{run.kind} run {run_id}",
                                        "no finished evaluation" + (f" at its T = {t:g} s" if t else ""),
-                                       (f"capctl evaluate --run {run_id}",))])
+                                       (cat.evaluate_command(run, run.profile) if run.profile
+                                        else f"capctl evaluate --run {run_id}",), EXPERT if run.kind == "expert"
+                                       else LEARNER)])
     return ev
 
 
@@ -113,19 +145,54 @@ def trace_figure(store: Store | Catalog, matrix: Matrix, run_id: int, out_dir: s
     cat = _cat(store, matrix)
     ev = resolve_evaluation(cat, run_id)
     t, alpha = load_trace(cat.store, ev.id)
-    what = _what(ev)
-    title = (f"Experiment {ev.exp_key}: {ev.exp_description} ({what}, evaluation run {ev.id}, "
-             f"T = {float(ev.config.get('horizon_s', t[-1])):g} s)")
-    paths = plot_trace(t, alpha, Path(out_dir) / f"{ev.exp_label}_{what}_trace", title=title)
-    return Figure(paths, title)
+    title = _trace_title(ev, cat.by_id.get(ev.parent_run_id), float(t[-1]))
+    paths = plot_trace(t, alpha, trace_stem(out_dir, ev.exp_label, _what(ev)), title=title)
+    return Figure(paths, title.replace("\n", ": ", 1))
+
+
+def trace_stem(out_dir: str | Path, exp_label: str, what: str) -> Path:
+    """Where an evaluation's trace figure goes: ``<out_dir>/<exp label>_<what>_trace`` (.png, .pdf)."""
+    return Path(out_dir) / f"{exp_label}_{what}_trace"
+
+
+def _run_row(run) -> RunRow:
+    """A RunRow of an ORM run (as repo.get_run returns it)."""
+    e = run.experiment
+    return RunRow(id=run.id, kind=run.kind, status=run.status, exp_key=e.key, exp_number=e.number,
+                  exp_variant=e.variant, exp_description=e.description, parent_run_id=run.parent_run_id,
+                  profile=run.profile, seed=run.seed, algo=run.algo, reward=run.reward, started_at=run.started_at,
+                  timesteps_done=int(run.timesteps_done or 0), config=dict(run.config or {}))
+
+
+def evaluation_figure(store: Store, eval_run_id: int, out_dir: str | Path | None = None) -> Figure:
+    """The trace figure of one evaluation run, from its database row and trace artifact alone (no
+    catalog of the whole database): what every evaluation writes, queued or not, under
+    ``<results>/figures`` by default."""
+    ev = _run_row(repo.get_run(store, eval_run_id))
+    if ev.kind != "evaluation":
+        raise UserError(f"run {eval_run_id} is a {ev.kind} run, not an evaluation")
+    parent = _run_row(repo.get_run(store, ev.parent_run_id)) if ev.parent_run_id is not None else None
+    t, alpha = load_trace(store, ev.id)
+    title = _trace_title(ev, parent, float(t[-1]))
+    out = Path(out_dir) if out_dir is not None else Path(store.results_dir) / "figures"
+    paths = plot_trace(t, alpha, trace_stem(out, ev.exp_label, _what(ev)), title=title)
+    return Figure(paths, title.replace("\n", ": ", 1))
+
+
+def write_evaluation_figure(store: Store, eval_run_id: int) -> list[Path] | None:
+    """:func:`evaluation_figure` for the pipeline: a figure that cannot be drawn is a note on stderr,
+    never a failed evaluation (its results are stored already). Returns the paths, or None."""
+    try:
+        return evaluation_figure(store, eval_run_id).paths
+    except Exception as exc:  # noqa: BLE001 (matplotlib, a full disk, ...: the evaluation stands)
+        import sys
+
+        print(f"capctl: no trace figure for evaluation run {eval_run_id}: {exc}", file=sys.stderr)
+        return None
 
 
 def _save(fig, stem: Path) -> list[Path]:
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    out = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
-    for p in out:
-        fig.savefig(p)
-    return out
+    return save(fig, stem)
 
 
 def _grid(n: int) -> tuple[int, int]:
@@ -136,7 +203,8 @@ def _grid(n: int) -> tuple[int, int]:
 def group_figure(store: Store | Catalog, matrix: Matrix, group: str, role: str = "expert",
                  profile: str | None = None, out_dir: str | Path = "results/figures",
                  threshold_deg: float = 10.0) -> Figure:
-    """One alpha(t) panel per experiment of a group, for the expert, the learner or the PD controller."""
+    """One alpha(t) panel per experiment of a group, for the expert, the learner or the PD controller
+    (over a long T, each a transient and a hold panel)."""
     if group not in GROUPS:
         raise UserError(f"unknown experiment group {group!r}; known: {', '.join(GROUPS)}")
     if role not in ROLES:
@@ -154,27 +222,25 @@ def group_figure(store: Store | Catalog, matrix: Matrix, group: str, role: str =
             panels.append((key, ev, *load_trace(cat.store, ev.id)))
     label = {"expert": "SAC expert", "learner": "GAIL-SAC learner", "pd": "PD controller"}[role]
     title = f"Experiment: {caption} ({label}, {how})"
-    short = f"Experiment: {caption}\n({label}, profile {prof})"
     if not panels:
         raise NothingToReport(f"nothing to plot for group {group} ({label}, profile {prof})", missing)
+    drawn = [key for key, *_ in panels]
+    short = f"{caption}: {label}, profile {prof}"
+    if len(drawn) < len(exps):
+        short += f"\n(experiments {', '.join(drawn)} drawn; the others have no evaluated run yet)"
     plt = _pyplot()
-    nrows, ncols = len(panels), 1  # stacked, as the paper's subfigures (a), (b), (c)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(8.0, 0.6 + 3.0 * nrows), dpi=110, squeeze=False)
-    for ax in axes.flat[len(panels):]:
-        ax.set_visible(False)
-    for ax, (key, ev, t, alpha) in zip(axes.flat, panels):
-        for i, a in enumerate(alpha):
-            ax.plot(t, a, lw=0.9, label=f"initial state {i + 1}")
-        ax.axhline(threshold_deg, color="red", lw=1.1, label=f"{threshold_deg:g} deg threshold")
-        ax.set_xlim(t[0], t[-1])
-        ax.set_ylim(0, max(180.0 if alpha.max() > 120 else 0, float(alpha.max()) * 1.05, threshold_deg * 2))
-        ax.set_title(f"Experiment {key}: {ev.exp_description}\n({_what(ev)}, evaluation run {ev.id})", fontsize=8)
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel(r"$\alpha$ (deg)")
-        ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=6, ncol=4, loc="upper right")
-    fig.suptitle(short, fontsize=10)
-    fig.tight_layout()
+    split = any(zoom_window(t) is not None for *_, t, _a in panels)
+    nrows = len(panels)  # stacked, as the paper's subfigures (a), (b), (c)
+    fig = plt.figure(figsize=(10.0 if split else 8.0, 1.2 + 3.1 * nrows), dpi=110, layout="constrained")
+    subs = np.atleast_1d(fig.subfigures(nrows, 1))
+    handles, texts = [], []
+    for sub, (key, ev, t, alpha) in zip(subs, panels):
+        _axes, handles, texts = draw_trace(sub, t, alpha, threshold_deg=threshold_deg)
+        sub.suptitle(wrap_title(f"Experiment {key}: {ev.exp_description} ({_who(cat.by_id.get(ev.parent_run_id), ev)}, "
+                                f"evaluation run {ev.id}, "
+                                f"T = {float(ev.config.get('horizon_s', t[-1])):g} s)", 110), fontsize=8)
+    fig.legend(handles, texts, loc="outside lower center", ncol=min(len(texts), 7), fontsize=7, frameon=False)
+    fig.suptitle(wrap_title(short, 100), fontsize=10)
     paths = _save(fig, Path(out_dir) / f"group_{group}_{role}_{prof}_trace")
     plt.close(fig)
     return Figure(paths, title, missing)
@@ -194,9 +260,29 @@ def _buffer_roles(cat: Catalog, exp: str, profile: str) -> list[tuple[Role, str]
     return [(Role(f"{k} expert transitions", "learner", expert_buffer=int(k)), LEARNER_REWARD) for k in ks]
 
 
+def _band(lines: list[tuple[np.ndarray, np.ndarray]], n: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, sample std) of several curves on a common grid over the steps they all cover."""
+    lo = max(float(s[0]) for s, _ in lines)
+    hi = min(float(s[-1]) for s, _ in lines)
+    if hi <= lo:  # no common span: the union, each curve held at its ends
+        lo, hi = min(float(s[0]) for s, _ in lines), max(float(s[-1]) for s, _ in lines)
+    grid = np.linspace(lo, hi, n) if hi > lo else np.array([lo])
+    ys = np.stack([np.interp(grid, s.astype(float), y) for s, y in lines])
+    return grid, ys.mean(axis=0), (ys.std(axis=0, ddof=1) if len(ys) > 1 else np.zeros_like(grid))
+
+
+def _series_names(labels: Sequence[str]) -> str:
+    return labels[0] if len(labels) == 1 else ", ".join(labels[:-1]) + " vs " + labels[-1]
+
+
 def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], profile: str | None = None,
-                  ablation: str | None = None, window: int = 20, out_dir: str | Path = "results/figures") -> Figure:
-    """Mean episode reward over timesteps (rolling mean over ``window`` episodes), one panel per experiment."""
+                  ablation: str | None = None, window: int = 20, out_dir: str | Path = "results/figures",
+                  band: bool = False) -> Figure:
+    """Mean episode reward over timesteps (rolling mean over ``window`` episodes), one panel per
+    experiment that has a curve; the title names what is drawn (and what the comparison lacks).
+
+    ``band``: the seeds of one series as their mean and a +-1 sample std band instead of a line each.
+    """
     if ablation == "reward":
         raise UserError("reward-ablation curves would compare two different reward functions (each run's "
                         "training reward is its own); compare their evaluations: capctl report --ablation reward")
@@ -210,6 +296,7 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
     prof, how = resolve_profile(cat, profile)
     keys = [matrix.experiment(e).key for e in exps]
     panels, missing = [], []
+    wanted: list[str] = []
     for key in keys:
         series = list(CURVE_ABLATIONS[ablation])
         if ablation == "expert-buffer":
@@ -217,60 +304,82 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
             series += extra
             if not extra:
                 k = suggested_buffer(cat, key, prof)
+                role = Role(f"{k} expert transitions", "learner", expert_buffer=k)
                 missing.append(Missing(key, "fewer expert transitions",
                                        f"no GAIL-SAC learner with --expert-buffer (profile {prof})",
-                                       (f"capctl imitate --exp {key} --expert-buffer {k} --profile {prof}",)))
+                                       (f"capctl imitate --exp {key} --expert-buffer {k} --profile {prof}",), role))
+                wanted.append("fewer expert transitions")
         lines = []
         for role, metric in series:
+            wanted.append(role.label)
             runs = cat.finished_per_seed(role, key, prof)
             if not runs:
-                missing.append(cat.missing_run(role, key, prof, cat.candidates(role, key, prof)))
+                missing.append(replace(cat.missing_run(role, key, prof, cat.candidates(role, key, prof)), role=role))
                 continue
             for run in runs:
                 steps, vals = queries.metric_series(cat.store, run.id, metric)
                 if not steps:
-                    missing.append(Missing(key, role.label, f"run {run.id} recorded no {metric} points"))
+                    missing.append(Missing(key, role.label, f"run {run.id} recorded no {metric} points", (), role))
                     continue
                 lines.append((role.label, run, metric, np.asarray(steps), _smooth(vals, window)))
         if lines:
             panels.append((key, lines))
-    what = {None: "learner vs expert", "algo": "SAC vs DDPG expert", "learner": "GAIL-SAC vs GAIL-PPO",
-            "expert-buffer": "all vs fewer expert transitions"}[ablation]
-    title = f"Mean episode reward during training: {what} (rolling mean of {window} episodes, {how})"
-    short = f"Mean episode reward during training: {what}\n(rolling mean of {window} episodes, profile {prof})"
+    wanted = list(dict.fromkeys(wanted))
     if not panels:
+        what = {None: "learner vs expert", "algo": "SAC vs DDPG expert", "learner": "GAIL-SAC vs GAIL-PPO",
+                "expert-buffer": "all vs fewer expert transitions"}[ablation]
         raise NothingToReport(f"no learning curves to plot for experiment(s) {', '.join(keys)} ({what}, "
                               f"profile {prof})", missing)
+    drawn = list(dict.fromkeys(lbl for _, lines in panels for lbl, *_ in lines))
+    lacking = [w for w in wanted if w not in drawn]
+    drawn_keys = [key for key, _ in panels]
+    what = _series_names(drawn) + (f" ({_series_names(lacking)}: no curve yet)" if lacking else "")
+    where = (f"experiment {drawn_keys[0]}" if len(drawn_keys) == 1 else f"experiments {', '.join(drawn_keys)}")
+    if len(drawn_keys) < len(keys):
+        where += f" ({len(keys) - len(drawn_keys)} of the {len(keys)} asked for have no curve yet)"
+    seeds = "mean and ±1 std band over seeds, " if band and any(
+        len([1 for lbl, *_ in lines if lbl == d]) > 1 for _, lines in panels for d in drawn) else ""
+    title = f"Mean episode reward during training: {what}; {where} ({seeds}rolling mean of {window} episodes, {how})"
+    short = (f"Mean episode reward during training: {what}\n{where}; {seeds}rolling mean of {window} episodes, "
+             f"profile {prof}")
     plt = _pyplot()
     nrows, ncols = _grid(len(panels))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(6.0 * ncols, 4.6 * nrows), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(6.0 * ncols, 4.6 * nrows), dpi=110, squeeze=False,
+                             layout="constrained")
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     styles = ["-", "--", ":", "-."]
     for ax, (key, lines) in zip(axes.flat, panels):
-        labels = list(dict.fromkeys(lbl for lbl, *_ in lines))
         imitated = {run.config.get("expert_run") for _, run, *_ in lines if run.kind == "learner"}
-        nth: dict[str, int] = {}
-        for lbl, run, _metric, steps, smooth in lines:
-            c = colors[labels.index(lbl) % len(colors)]
-            k = nth[lbl] = nth.get(lbl, -1) + 1  # one colour per role, one line style per seed within it
-            seed = f", seed {run.seed}" if run.seed is not None else ""
-            src = f", imitates run {run.config['expert_run']}" if run.config.get("expert_run") is not None else ""
-            ax.plot(steps, smooth, lw=2.2 if run.id in imitated else 1.2, color=c, ls=styles[k % len(styles)],
-                    label=f"{lbl} (run {run.id}{seed}{src})" + (": imitated" if run.id in imitated else ""))
-        ax.set_title(f"Experiment {key}: {cat.matrix.experiment(key).description}", fontsize=8)
+        groups = list(dict.fromkeys(lbl for lbl, *_ in lines))
+        for lbl in groups:
+            mine = [x for x in lines if x[0] == lbl]
+            c = colors[drawn.index(lbl) % len(colors)]  # one colour per series across panels
+            if band and len(mine) > 1:
+                grid, mu, sd = _band([(steps, smooth) for *_, steps, smooth in mine])
+                ids = ", ".join(str(run.id) for _, run, *_ in mine)
+                ax.fill_between(grid, mu - sd, mu + sd, color=c, alpha=0.2, lw=0)
+                ax.plot(grid, mu, lw=1.8, color=c, label=f"{lbl}: mean of {len(mine)} seeds (runs {ids})")
+                continue
+            for k, (_lbl, run, _metric, steps, smooth) in enumerate(mine):
+                seed = f", seed {run.seed}" if run.seed is not None else ""
+                src = f", imitates run {run.config['expert_run']}" if run.config.get("expert_run") is not None else ""
+                ax.plot(steps, smooth, lw=2.2 if run.id in imitated else 1.2, color=c, ls=styles[k % len(styles)],
+                        label=f"{lbl} (run {run.id}{seed}{src})" + (": imitated" if run.id in imitated else ""))
+        ax.set_title(wrap_title(f"Experiment {key}: {cat.matrix.experiment(key).description}"
+                                + (f"\n{_series_names(groups)}" if len(panels) > 1 else ""), 70), fontsize=8)
         ax.set_xlabel("timesteps")
         ax.set_ylabel("mean episode reward")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)  # off the lines
-    fig.suptitle(short, fontsize=9)
-    fig.tight_layout()
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)  # off the lines
+    fig.suptitle(wrap_title(short, 70 * ncols), fontsize=9)
     tag = (ablation or "learner-vs-expert")
-    which = "all" if set(keys) == {e.key for e in matrix.experiments} else "_".join(_label(matrix, k) for k in keys)
+    which = ("all" if set(drawn_keys) == {e.key for e in matrix.experiments}
+             else "_".join(_label(matrix, k) for k in drawn_keys))
     if len(which) > 60:
-        which = f"{len(keys)}exps_{_label(matrix, keys[0])}-{_label(matrix, keys[-1])}"
-    stem = f"curves_{tag}_{prof}_{which}"
+        which = f"{len(drawn_keys)}exps_{_label(matrix, drawn_keys[0])}-{_label(matrix, drawn_keys[-1])}"
+    stem = f"curves_{tag}_{prof}_{which}" + ("_band" if seeds else "")
     paths = _save(fig, Path(out_dir) / stem)
     plt.close(fig)
     return Figure(paths, title, missing)
@@ -285,9 +394,10 @@ RUN_METRICS = ("eval_300s/duty_cycle", "eval_300s/rms_deg", "train/episode_rewar
 
 
 def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = RUN_METRICS, window: int = 20,
-                out_dir: str | Path = "results/figures", name: str | None = None) -> Figure:
+                out_dir: str | Path = "results/figures", name: str | None = None, band: bool = False) -> Figure:
     """One panel per metric over timesteps, one line per run, colored by trainer (SB3, lean, lockstep),
-    or by run when they all share one trainer.
+    or by run when they all share one trainer. ``band``: the runs of each trainer as their mean and a
+    +-1 sample std band (one group when they all share one trainer).
 
     For comparing runs of one config trained differently (issue 7's learning-quality check) or
     seeds of one setting; ``eval_<H>s/*`` points come from ``capctl evaluate --run ID --checkpoints``.
@@ -325,10 +435,26 @@ def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = R
     trainers = list(dict.fromkeys(r.config.get("trainer", "sb3") for r in rows.values() if r.id in run_ids))
     order = [i for i in run_ids if i in rows]
     for ax, (metric, lines) in zip(axes.flat, panels):
-        for run, steps, y in lines:
+        marker = "o" if metric.startswith(("eval_", "val_")) else None
+        if band:
+            for k, tr in enumerate(trainers):
+                mine = [(run, steps, y) for run, steps, y in lines if run.config.get("trainer", "sb3") == tr]
+                if not mine:
+                    continue
+                c = colors[k % len(colors)]
+                ids = ", ".join(str(run.id) for run, *_ in mine)
+                if len(mine) == 1:
+                    run, steps, y = mine[0]
+                    ax.plot(steps, y, lw=1.2, marker=marker, ms=3, color=c,
+                            label=f"{tr}, seed {run.seed} (run {run.id})")
+                    continue
+                grid, mu, sd = _band([(steps, y) for _, steps, y in mine])
+                ax.fill_between(grid, mu - sd, mu + sd, color=c, alpha=0.2, lw=0)
+                ax.plot(grid, mu, lw=1.6, color=c, label=f"{tr}: mean of {len(mine)} runs ({ids})")
+        for run, steps, y in ([] if band else lines):
             tr = run.config.get("trainer", "sb3")
             k = trainers.index(tr) if len(trainers) > 1 else order.index(run.id)
-            ax.plot(steps, y, lw=1.2, marker="o" if metric.startswith(("eval_", "val_")) else None, ms=3,
+            ax.plot(steps, y, lw=1.2, marker=marker, ms=3,
                     color=colors[k % len(colors)], label=f"{tr}, seed {run.seed} (run {run.id})")
         if metric.endswith("duty_cycle"):
             ax.axhline(0.9, color="red", lw=0.8, ls="--")
@@ -338,10 +464,11 @@ def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = R
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     first = rows[run_ids[0]]
-    title = f"Experiment {first.exp_key}: runs {', '.join(map(str, run_ids))}"
+    title = f"Experiment {first.exp_key}: runs {', '.join(map(str, run_ids))}" + (
+        " (mean and ±1 std band per trainer)" if band else "")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    stem = name or f"runs_{first.exp_label}_{'-'.join(map(str, run_ids))}"
+    stem = name or f"runs_{first.exp_label}_{'-'.join(map(str, run_ids))}" + ("_band" if band else "")
     paths = _save(fig, Path(out_dir) / stem)
     plt.close(fig)
     return Figure(paths, title, missing)

@@ -242,7 +242,7 @@ class Catalog:
             if others:
                 why += " (only at T = " + ", ".join(sorted({f"{float(o.config.get('horizon_s')):g} s"
                                                            for o in others})) + ")"
-            missing.append(Missing(exp, role.label, why, (f"capctl evaluate --run {r.id}",), role))
+            missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role))
         if not finished:
             missing.append(replace(self.missing_run(role, exp, profile, cands), role=role))
         return used, missing
@@ -255,6 +255,19 @@ class Catalog:
                 per_seed[r.seed] = r  # runs are oldest first: the newest of each seed wins
         return [per_seed[s] for s in sorted(per_seed, key=lambda s: (s is None, s or 0))]
 
+    def evaluate_command(self, run: RunRow, profile: str) -> str:
+        """``capctl evaluate --run N --profile P``: the evaluation of a run at its own T (``--profile``
+        left out where that profile's T is no longer the run's: it would evaluate at another T)."""
+        cmd = f"capctl evaluate --run {run.id}"
+        try:
+            t = self.matrix.profile(profile).eval_horizon_s
+        except CapctlError:  # a profile the database knows and the matrix no longer does
+            return cmd
+        own = self.run_horizon(run)
+        if run.profile == profile and (t is None or own is None or _close(t, own)):
+            cmd += f" --profile {profile}"
+        return cmd
+
     def missing_run(self, role: Role, exp: str, profile: str, cands: list[RunRow]) -> Missing:
         desc = role.describe(profile)
         running = [r for r in cands if r.status == "running"]
@@ -263,15 +276,13 @@ class Catalog:
             flags = _expert_flags(self.matrix, role)
             if running:
                 return Missing(exp, role.label, f"no finished {desc}: run {running[-1].id} is still running")
-            if broken:
+            if broken:  # train expert evaluates what it hands on: one command makes the row
                 r = broken[-1]
                 seed = f" --seed {r.seed}" if r.seed else ""
                 return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",
-                                f"capctl evaluate --run {r.id}"))
+                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",))
             return Missing(exp, role.label, f"no finished {desc}",
-                           (f"capctl train expert --exp {exp}{flags} --profile {profile}",
-                            "capctl evaluate --run ID"))
+                           (f"capctl train expert --exp {exp}{flags} --profile {profile}",))
         flags = _imitate_flags(self, role, exp, profile)
         if running:
             return Missing(exp, role.label, f"no finished {desc}: run {running[-1].id} is still running")
@@ -582,20 +593,23 @@ def rich_table(df: pd.DataFrame):
     idx = {c: i for i, c in enumerate(cols)}
     shown = [c for c in cols if not (c.endswith(" paper") or c.endswith(" diff") or c in ("runs", "evals"))]
     ids = "runs" in idx and "evals" in idx
-    for c in shown:
-        t.add_column("n" if c == "n_seeds" else c, justify="left" if c in _TEXT_COLUMNS else "right")
+    for c in shown:  # numbers never wrap nor get cut; the row label and the ids wrap at spaces
+        text = c in _TEXT_COLUMNS and c != "exp"
+        t.add_column("n" if c == "n_seeds" else c, justify="left" if c in _TEXT_COLUMNS else "right",
+                     no_wrap=not text, overflow="fold")
     if ids:
-        t.add_column("run/eval", justify="left")
+        t.add_column("run/eval", justify="left", overflow="fold")
     for row in cells:
         out = []
         for c in shown:
-            cell = Text(row[idx[c]])
+            cell = Text(row[idx[c]].replace(" ± ", "\n± ") if c in METRICS else row[idx[c]])  # std: its own line
             if paper and c in METRICS:
                 cell.append(f"\n{row[idx[c + ' paper']]}", style="dim")
                 cell.append(f"\n{row[idx[c + ' diff']]}", style="dim italic")
             out.append(cell)
         if ids:
-            out.append(Text(row[idx["runs"]].replace(" ", ",") + "/" + row[idx["evals"]].replace(" ", ",")))
+            runs, evals = row[idx["runs"]], row[idx["evals"]]
+            out.append(Text(f"{runs}/{evals}" if " " not in runs + evals else f"{runs} / {evals}"))  # wraps at spaces
         t.add_row(*out)
     return t
 
