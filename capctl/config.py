@@ -145,6 +145,10 @@ class EnvSpec:
     eval_horizon_s: float = 2500.0
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # every number finite (a run records what it was given: inf means nothing)
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"{f.name} must be a finite number, got {v!r}")
         for name in ("antenna_axis", "target_direction"):
             v = getattr(self, name)
             if len(v) != 3 or not all(math.isfinite(float(a)) for a in v):
@@ -524,6 +528,8 @@ class _Reader:
             v, ok = float(v), True
         if not ok:
             raise self.fail(kp, f"expected {expect or _tname(typ)}, got {v!r}")
+        if _has_nonfinite(v):  # TOML reads inf and nan: no setting of capctl's means either
+            raise self.fail(kp, f"expected {expect or 'a finite number'}, got {v!r} (inf and nan are not allowed)")
         if check is not None and not check(v):
             raise self.fail(kp, f"expected {expect}, got {v!r}")
         return v
@@ -539,6 +545,14 @@ class _Reader:
         return t  # type: ignore[return-value]
 
 
+def _has_nonfinite(v: Any) -> bool:
+    if isinstance(v, float):
+        return not math.isfinite(v)
+    if isinstance(v, list):
+        return any(_has_nonfinite(a) for a in v)
+    return False
+
+
 def _tname(t: Any) -> str:
     if isinstance(t, tuple):
         return " or ".join(x.__name__ for x in t)
@@ -549,6 +563,15 @@ def _tname(t: Any) -> str:
 MODEL_SELECTION = ("final", "best_validation")
 _POS = lambda v: v > 0  # noqa: E731
 _NONNEG = lambda v: v >= 0  # noqa: E731
+_UNIT = lambda v: 0 < v <= 1  # noqa: E731
+#: the algorithm presets' numbers that have a narrower meaningful range than ">= 0"
+_ALGO_FLOATS = {
+    "gamma": (_UNIT, "a number in (0, 1] (the discount)"),
+    "tau": (_UNIT, "a number in (0, 1] (the target networks' soft-update rate)"),
+    "learning_rate_start": (_POS, "a number > 0"),
+    "learning_rate_end": (_POS, "a number > 0"),
+    "action_noise_sigma": (_NONNEG, "a number >= 0"),
+}
 
 
 def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
@@ -652,7 +675,8 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
                 kw[key] = r.get(tab, key, int, kp, check=_POS if key != "learning_starts" else _NONNEG,
                                 expect="a positive integer")
             else:
-                kw[key] = r.get(tab, key, float, kp, check=_NONNEG, expect="a number >= 0")
+                check, expect = _ALGO_FLOATS.get(key, (_NONNEG, "a number >= 0"))
+                kw[key] = r.get(tab, key, float, kp, check=check, expect=expect)
         for req in ("kind", "learning_rate_start", "learning_rate_end", "batch_size"):
             if req not in kw:
                 raise r.fail(kp, f"missing required key {req!r}")

@@ -83,6 +83,8 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     steps = timesteps if timesteps is not None else p.budget(e.timesteps)
     if steps <= 0:
         raise UserError("--timesteps must be > 0")
+    if not 0 <= seed < 2**32:  # numpy's and torch's seeding range, checked before any row is written
+        raise UserError(f"--seed must be in [0, 2**32), got {seed}")
     algo_d = asdict(a)
     algo_d["net_arch"] = list(a.net_arch)
     if p.buffer_size is not None:
@@ -555,6 +557,8 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         spec = matrix.env_spec(exp, profile=profile)
         label = controller
     if horizon_s is not None:
+        if not (np.isfinite(horizon_s) and horizon_s > 0):
+            raise UserError(f"--horizon must be a finite number of seconds > 0, got {horizon_s}")
         spec = spec.with_overrides(eval_horizon_s=float(horizon_s))
     cfg = evaluation_config(e.key, spec, controller=controller, run_id=run_id, step=step)
     h = repo.config_hash(cfg)
@@ -1024,8 +1028,6 @@ class _GailRun:
 
 def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
     """Build the GAIL learner of ``cfg`` and, for a resumed row, load its newest checkpoint."""
-    import torch
-
     from capctl.agents import imitate as im
 
     total = cfg["total_timesteps"]
@@ -1036,29 +1038,52 @@ def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
                       learning_starts=algo_spec.learning_starts, trainer="lean" if trainer == "lockstep" else trainer)
     run_id = row.run_id
     if row.resumed:
-        # the newest checkpoint saved with its discriminator (a kill between the two files leaves a
-        # checkpoint without one: the one before it is used)
-        discs = {int(a.step): a for a in repo.artifacts_of(store, run_id, "discriminator")}
-        ckpt = next((c for c in repo.artifacts_of(store, run_id, "checkpoint") if int(c.step) in discs), None)
-        if ckpt is not None:
-            g.gen.set_parameters(str(repo.verified_artifact_path(store, ckpt)), exact_match=True, device="cpu")
-            g.gen.num_timesteps = int(ckpt.step)
-            disc = discs[int(ckpt.step)]
-            state = torch.load(repo.verified_artifact_path(store, disc), weights_only=True)
-            g.trainer._reward_net.load_state_dict(state["reward_net"])
-            g.trainer._disc_opt.load_state_dict(state["disc_opt"])
-            rb = next((a for a in repo.artifacts_of(store, run_id, "replay_buffer") if a.step == ckpt.step), None)
-            if rb is not None:
-                from stable_baselines3.common.save_util import load_from_pkl
-
-                g.gen.replay_buffer.replay_buffer = load_from_pkl(repo.verified_artifact_path(store, rb))
-            repo.delete_metrics_after(store, run_id, int(ckpt.step))
-        else:
-            repo.delete_metrics_after(store, run_id, 0)
+        _resume_gail(store, run_id, g)
     per_round = g.trainer.gen_train_timesteps
     if total < per_round:
         raise UserError(f"--timesteps {total} is less than one GAIL round ({per_round} generator steps)")
     return _GailRun(store, row, cfg, g, int(g.gen.num_timesteps))
+
+
+def _resume_gail(store: Store, run_id: int, g) -> int:
+    """Load a resumed learner's newest checkpoint that still verifies, with its discriminator (a kill
+    between the two files leaves a checkpoint without one: the one before it is used); its step, or
+    0 when none is usable (the learner starts afresh). As :func:`_resume_expert`: a checkpoint whose
+    file is missing or changed is never loaded, capctl says so and falls back; the curve is cut back
+    to the checkpoint used."""
+    import torch
+
+    discs = {int(a.step): a for a in repo.artifacts_of(store, run_id, "discriminator")}
+    rbs = {int(a.step): a for a in repo.artifacts_of(store, run_id, "replay_buffer") if a.step is not None}
+    for ckpt in repo.artifacts_of(store, run_id, "checkpoint"):  # newest first
+        step = int(ckpt.step)
+        try:
+            if step not in discs:
+                raise CapctlError("its discriminator was not saved")
+            gen_path = repo.verified_artifact_path(store, ckpt)
+            disc_path = repo.verified_artifact_path(store, discs[step])
+        except CapctlError as exc:
+            warn(f"skipping checkpoint at step {step}: {exc}")
+            continue
+        g.gen.set_parameters(str(gen_path), exact_match=True, device="cpu")
+        g.gen.num_timesteps = step
+        state = torch.load(disc_path, weights_only=True)
+        g.trainer._reward_net.load_state_dict(state["reward_net"])
+        g.trainer._disc_opt.load_state_dict(state["disc_opt"])
+        try:
+            if step not in rbs:
+                raise CapctlError("its replay buffer was not kept")
+            from stable_baselines3.common.save_util import load_from_pkl
+
+            g.gen.replay_buffer.replay_buffer = load_from_pkl(repo.verified_artifact_path(store, rbs[step]))
+        except CapctlError as exc:
+            if hasattr(g.gen, "replay_buffer"):
+                warn(f"checkpoint at step {step} resumes with an empty replay buffer: {exc}")
+        repo.delete_metrics_after(store, run_id, step)
+        return step
+    warn(f"run {run_id}: no usable checkpoint, restarting from scratch")
+    repo.delete_metrics_after(store, run_id, 0)
+    return 0
 
 
 def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", learner: str = "sac",

@@ -4,23 +4,24 @@ A job is one pipeline call (train an expert, roll it out, train a learner, evalu
 arguments. Jobs depend on jobs: a rollout on its expert, a learner on its rollout, an evaluation on
 what it evaluates. Workers claim ready jobs atomically (``UPDATE ... WHERE status = 'queued'``,
 one row or none, on SQLite and PostgreSQL alike), heartbeat while they run, and record the run id
-or the error. A job whose worker died (no heartbeat for ``stale_after_s``) goes back to the queue
-and resumes from its last checkpoint; a failing job is retried up to ``max_attempts`` times; its
-dependents wait, and ``blocked()`` says why.
+or the error. A job whose worker died (:func:`capctl.store.repo.dead_reason`: no heartbeat for
+``stale_after_s``, or its process gone on this host) goes back to the queue with the runs its worker
+had open marked stale, so that its next attempt resumes them from their newest valid checkpoint; a
+failing job is retried up to ``max_attempts`` times; its dependents wait, and ``blocked()`` says why.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import socket
+import math
+import signal
 import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import timedelta
 from typing import Any
 
 from sqlalchemy import and_, exists, func, select, update
@@ -35,11 +36,25 @@ from capctl.store.db import Store, utcnow
 from capctl.store.models import Job, JobDep
 
 __all__ = ["STAGES", "ABLATIONS", "expand", "add_job", "claim", "run_job", "work", "status_counts", "blocked",
-           "parse_experiments", "JOB_STALE_AFTER_S", "execute", "drained"]
+           "parse_experiments", "JOB_STALE_AFTER_S", "HEARTBEAT_S", "execute", "drained", "check_timing",
+           "dead_jobs", "adopt"]
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
 JOB_STALE_AFTER_S = 120.0
+HEARTBEAT_S = 10.0
+#: ``stale_after_s`` must span this many heartbeats: a live job must never look dead between two
+STALE_HEARTBEATS = 3
+
+
+def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S) -> None:
+    """Refuse a heartbeat / hand-back pair under which a live job would look dead (and run twice)."""
+    if not (math.isfinite(heartbeat_s) and heartbeat_s > 0):
+        raise UserError(f"the heartbeat interval must be a finite number of seconds > 0, got {heartbeat_s:g}")
+    if not math.isfinite(stale_after_s) or stale_after_s < STALE_HEARTBEATS * heartbeat_s:
+        raise UserError(f"--stale-after {stale_after_s:g} s is too short: a job heartbeats every {heartbeat_s:g} s, "
+                        f"so a running job would look dead between heartbeats and run twice; use at least "
+                        f"{STALE_HEARTBEATS * heartbeat_s:g} s ({STALE_HEARTBEATS} heartbeats)")
 
 
 def _key(stage: str, spec: dict[str, Any], deps: Sequence[int]) -> str:
@@ -158,18 +173,57 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
 
 
 # ------------------------------------------------------------------------------------ claiming
-def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[int]:
-    """Running jobs whose worker stopped heartbeating go back to the queue (or fail, out of attempts)."""
-    cutoff = utcnow() - timedelta(seconds=stale_after_s)
+def dead_jobs(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[tuple[Job, str]]:
+    """Running jobs whose worker is dead (:func:`capctl.store.repo.dead_reason`), with why."""
+    now = utcnow()
     with store.session() as s:
-        rows = list(s.execute(select(Job.id, Job.attempts, Job.max_attempts, Job.worker)
-                              .where(Job.status == "running", Job.heartbeat_at < cutoff)))
-        for jid, attempts, maxa, worker in rows:
-            status = "queued" if attempts < maxa else "failed"
-            s.execute(update(Job).where(Job.id == jid, Job.status == "running").values(
-                status=status, worker=None,
-                error=f"worker {worker} stopped heartbeating (attempt {attempts} of {maxa})"))
-        return [r[0] for r in rows]
+        running = list(s.scalars(select(Job).where(Job.status == "running").order_by(Job.id)))
+    out = []
+    for job in running:
+        host, pid = repo.parse_process(job.worker) or (None, None)
+        why = repo.dead_reason(host, pid, job.heartbeat_at, stale_after_s, now)
+        if why:
+            out.append((job, f"worker {job.worker}: {why}"))
+    return out
+
+
+def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[int]:
+    """Jobs whose worker is dead go back to the queue (or fail, out of attempts).
+
+    The runs the dead worker had open are marked stale first, so that the job's next attempt
+    resumes them (``resume="auto"``) instead of starting a second run of their config.
+    """
+    handed = []
+    for job, why in dead_jobs(store, stale_after_s):
+        proc = repo.parse_process(job.worker)
+        if proc is not None:
+            repo.mark_process_runs_stale(store, *proc, f"{why}; its job {job.id} was handed back")
+        status = "queued" if job.attempts < job.max_attempts else "failed"
+        with store.session() as s:
+            got = s.execute(update(Job).where(Job.id == job.id, Job.status == "running", Job.worker == job.worker)
+                            .values(status=status, worker=None, finished_at=utcnow() if status == "failed" else None,
+                                    error=f"{why} (attempt {job.attempts} of {job.max_attempts})"))
+        if got.rowcount == 1:
+            handed.append(job.id)
+    return handed
+
+
+def adopt(store: Store, job_id: int, worker: str) -> Job | None:
+    """Make ``worker`` the holder of a running job (a Ray task taking over the job the driver claimed,
+    or a retry of a task whose node died); a previous holder's open runs are marked stale so that
+    this attempt resumes them. The job, or None when it is no longer running."""
+    with store.session() as s:
+        job = s.get(Job, job_id)
+        if job is None or job.status != "running":
+            return None
+        prev = job.worker
+    proc = repo.parse_process(prev)
+    if proc is not None and prev != worker:
+        repo.mark_process_runs_stale(store, *proc, f"its job {job_id} was taken over by {worker}")
+    with store.session() as s:
+        s.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(
+            worker=worker, heartbeat_at=utcnow()))
+        return s.get(Job, job_id)
 
 
 def _ready_query():
@@ -208,26 +262,43 @@ def _take(store: Store, job_id: int, worker: str, want: Callable[[Job], bool] | 
         return s.get(Job, job_id) if got.rowcount == 1 else None
 
 
-def job_heartbeat(store: Store, job_id: int) -> None:
+def _held(job_id: int, worker: str | None):
+    """The job's row while ``worker`` (if given) still holds it: a worker whose job was handed back
+    records nothing more for it."""
+    q = (Job.id == job_id,)
+    return q if worker is None else (*q, Job.status == "running", Job.worker == worker)
+
+
+def job_heartbeat(store: Store, job_id: int, worker: str | None = None) -> None:
     with store.session() as s:
-        s.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(heartbeat_at=utcnow()))
+        s.execute(update(Job).where(*_held(job_id, worker), Job.status == "running").values(heartbeat_at=utcnow()))
 
 
-def finish(store: Store, job_id: int, run_id: int | None) -> None:
+def finish(store: Store, job_id: int, run_id: int | None, worker: str | None = None) -> None:
     with store.session() as s:
-        s.execute(update(Job).where(Job.id == job_id).values(status="done", run_id=run_id, finished_at=utcnow(),
-                                                             error=None))
+        s.execute(update(Job).where(*_held(job_id, worker)).values(status="done", run_id=run_id,
+                                                                    finished_at=utcnow(), error=None))
 
 
-def fail(store: Store, job_id: int, error: str) -> str:
+def fail(store: Store, job_id: int, error: str, worker: str | None = None) -> str:
     """Record a failure: back to the queue while attempts remain, else failed. The new status."""
     with store.session() as s:
         job = s.get(Job, job_id)
+        if worker is not None and (job.status != "running" or job.worker != worker):
+            return job.status  # handed back meanwhile: the job is no longer this worker's
         status = "queued" if job.attempts < job.max_attempts else "failed"
         job.status, job.error, job.worker = status, error, None
         if status == "failed":
             job.finished_at = utcnow()
         return status
+
+
+def hand_back(store: Store, job_id: int, worker: str | None, why: str) -> None:
+    """A job its worker stops on purpose (SIGTERM, Ctrl-C): queued again at once, its attempt not counted."""
+    with store.session() as s:
+        job = s.get(Job, job_id)
+        if job is not None and job.status == "running" and (worker is None or job.worker == worker):
+            job.status, job.worker, job.error, job.attempts = "queued", None, why, max(job.attempts - 1, 0)
 
 
 # ------------------------------------------------------------------------------------ running
@@ -264,15 +335,15 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
 
 
 class _Beat(threading.Thread):
-    def __init__(self, store: Store, job_id: int, every_s: float) -> None:
+    def __init__(self, store: Store, job_id: int, every_s: float, worker: str | None = None) -> None:
         super().__init__(daemon=True)
-        self.store, self.job_id, self.every_s = store, job_id, every_s
+        self.store, self.job_id, self.every_s, self.worker = store, job_id, every_s, worker
         self.stop = threading.Event()
 
     def run(self) -> None:
         while not self.stop.wait(self.every_s):
             try:
-                job_heartbeat(self.store, self.job_id)
+                job_heartbeat(self.store, self.job_id, self.worker)
             except Exception:  # a missed beat is not fatal; the next one may land
                 pass
 
@@ -310,20 +381,28 @@ def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Jo
 def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
               work: Callable[[], Sequence[int | None]]) -> list[tuple[str, str]]:
     """Run ``work`` (the run id of each job) with the jobs' heartbeats and record each job's outcome:
-    (new status, run or error text); an exception fails every job of the call."""
-    beats = [_Beat(store, j.id, heartbeat_s) for j in jobs]
+    (new status, run or error text); an exception fails every job of the call, and any run this
+    process left running (one that failed while being set up) is marked failed with the error.
+    Ctrl-C or SIGTERM hands the jobs back at once (their runs are marked interrupted) and re-raises."""
+    beats = [_Beat(store, j.id, heartbeat_s, j.worker) for j in jobs]
     for b in beats:
         b.start()
     try:
         run_ids = work()
+    except KeyboardInterrupt:
+        repo.end_own_runs(store, "interrupted", "interrupted (Ctrl-C or SIGTERM)")
+        for j in jobs:
+            hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C); handed back")
+        raise
     except Exception as exc:
         err = "".join(traceback.format_exception_only(exc)).strip()
-        return [(fail(store, j.id, err), str(exc)) for j in jobs]
+        repo.end_own_runs(store, "failed", err)
+        return [(fail(store, j.id, err, j.worker), str(exc)) for j in jobs]
     finally:
         for b in beats:
             b.stop.set()
     for j, run_id in zip(jobs, run_ids):
-        finish(store, j.id, run_id)
+        finish(store, j.id, run_id, j.worker)
     return [("done", f"run {run_id}") for run_id in run_ids]
 
 
@@ -365,10 +444,34 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
     more ready compatible jobs of its stage with it, and they train together in one process
     (:func:`execute_lockstep`).
     """
+    check_timing(stale_after_s, heartbeat_s)
     import torch
 
     torch.set_num_threads(1)
-    worker = worker or f"{socket.gethostname()}:{os.getpid()}"
+    worker = worker or repo.process_name()
+    with _sigterm_raises():
+        return _work_loop(store, matrix, worker, stale_after_s, heartbeat_s, poll_s, until_idle, on_event, lockstep)
+
+
+@contextmanager
+def _sigterm_raises():
+    """SIGTERM unwinds the worker like Ctrl-C (its job is handed back at once), in the main thread."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not in the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, heartbeat_s: float, poll_s: float,
+               until_idle: bool, on_event, lockstep: int) -> int:
     n = 0
     while True:
         job = claim(store, worker, stale_after_s)

@@ -12,6 +12,7 @@ the same path (a shared filesystem mount).
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -28,14 +29,16 @@ def execute_job(db_url: str, results_dir: str, experiments: str, job_id: int, he
 
     from capctl import queue
     from capctl.config import load_matrix
+    from capctl.store import repo
     from capctl.store.db import Store
-    from capctl.store.models import Job
 
     torch.set_num_threads(1)
     store = Store(db_url, results_dir=results_dir)
     try:
-        with store.session() as s:
-            job = s.get(Job, job_id)
+        # the task's own process holds the job from here (a retry takes it over from a dead one)
+        job = queue.adopt(store, job_id, repo.process_name())
+        if job is None:
+            return {"job": job_id, "status": "handed-back", "detail": "no longer running: handed back meanwhile"}
         status, detail = queue.execute(store, load_matrix(experiments), job, heartbeat_s)
         return {"job": job_id, "status": status, "detail": detail}
     finally:
@@ -51,8 +54,14 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
     except ImportError:
         raise UserError("the Ray backend needs ray: pip install -e '.[ray]'") from None
     from capctl import queue
+    from capctl.store import repo
+    from capctl.store.db import is_memory_url
 
+    queue.check_timing(stale_after_s)
     url = store.engine.url.render_as_string(hide_password=False)
+    if is_memory_url(url):
+        raise UserError("an in-memory database (sqlite://) is private to one process: Ray tasks cannot share it; "
+                        "use a SQLite file or PostgreSQL")
     results = str(store.results_dir.resolve())
     if url.startswith("sqlite:///") and not url.startswith("sqlite:////"):
         url = "sqlite:///" + str(Path(url[len("sqlite:///"):]).resolve())
@@ -67,7 +76,8 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
     try:
         while True:
             while len(pending) < capacity:
-                job = queue.claim(store, f"ray:{len(pending)}", stale_after_s)
+                # the driver's claim (not a host:pid: its own liveness says nothing about the task's)
+                job = queue.claim(store, f"ray-driver/{repo.this_host()}/{os.getpid()}", stale_after_s)
                 if job is None:
                     break
                 pending[task.remote(url, results, str(experiments), job.id)] = job.id
@@ -86,6 +96,8 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
                 except Exception as exc:  # the task itself died (out of retries): record it
                     out = {"job": jid, "status": queue.fail(store, jid, f"Ray task failed: {exc}")}
                 done += out["status"] == "done"
+                if out["status"] == "handed-back":
+                    continue
                 if on_event:
                     on_event(out["status"], jid, out.get("detail", ""))
     finally:

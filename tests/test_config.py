@@ -86,6 +86,44 @@ def test_bad_file_one_clear_error(tmp_path, old, new, pattern):
     assert str(p) in str(info.value)
 
 
+# issue 22, case 6: every hyperparameter and physical setting range-checked at load; inf and nan nowhere
+@pytest.mark.parametrize(
+    ("old", "new", "pattern"),
+    [
+        ("tau = 0.005                          #", "tau = 7 #", r"algorithms\.sac\.tau: expected a number in \(0, 1\]"),
+        ("tau = 0.005                          #", "tau = 0.0 #",
+         r"algorithms\.sac\.tau: expected a number in \(0, 1\]"),
+        ("gamma = 0.99                         # SB3's default: the paper",
+         "gamma = 1.5 # the paper", r"algorithms\.sac\.gamma: expected a number in \(0, 1\]"),
+        ("gamma = 0.99                         # SB3's default: the paper",
+         "gamma = 0.0 # the paper", r"algorithms\.sac\.gamma: expected a number in \(0, 1\]"),
+        ("learning_rate_start = 1e-3           #", "learning_rate_start = 0.0 #",
+         r"algorithms\.sac\.learning_rate_start: expected a number > 0"),
+        ("learning_rate_start = 1e-3           #", "learning_rate_start = nan #",
+         r"algorithms\.sac\.learning_rate_start: .*inf and nan are not allowed"),
+        ("timesteps_scale = 1.0", "timesteps_scale = inf", r"timesteps_scale: .*inf and nan are not allowed"),
+        ("eval_horizon_s = 20.0", "eval_horizon_s = inf", r"eval_horizon_s: .*inf and nan are not allowed"),
+        ("sigma_deg_s = 0.1", "sigma_deg_s = inf", r"sigma_deg_s: .*inf and nan are not allowed"),
+        ("sigma_deg_s_sqrt_s = 0.01", "sigma_deg_s_sqrt_s = nan", r"inf and nan are not allowed"),
+        ("max_torque_nm = 0.1 ", "max_torque_nm = inf ", r"env\.max_torque_nm: .*inf and nan are not allowed"),
+        ("disc_learning_rate = 3e-4", "disc_learning_rate = inf", r"imitation\.disc_learning_rate: .*not allowed"),
+    ],
+)
+def test_out_of_range_or_non_finite_numbers_fail_at_load_with_their_line(tmp_path, old, new, pattern):
+    p = _broken(tmp_path, old, new)
+    line = next(i for i, s in enumerate(p.read_text().splitlines(), 1) if s.strip().startswith(new.split("#")[0]))
+    with pytest.raises(ConfigError, match=pattern) as info:
+        load_matrix(p)
+    assert f"{p}:{line}:" in str(info.value), (str(info.value), line)
+
+
+def test_env_spec_refuses_non_finite_numbers():
+    spec = load_matrix(TOML).env_spec(1)
+    for bad in (float("inf"), float("nan")):
+        with pytest.raises(ConfigError, match="eval_horizon_s must be a finite number"):
+            spec.with_overrides(eval_horizon_s=bad)
+
+
 def test_error_names_the_line(tmp_path):
     p = _broken(tmp_path, "frame_skip = 10", 'frame_skip = "ten"')
     line = next(i for i, s in enumerate(p.read_text().splitlines(), 1) if s.startswith("frame_skip"))

@@ -119,3 +119,55 @@ def test_claims_are_atomic_on_postgres(pg_url, tmp_path):
         assert {j.status for j in queue.jobs(s) if j.id in ids} == {"running"}
     finally:
         s.dispose()
+
+
+def _fresh_database(pg_url: str, name: str) -> str:
+    """A new, empty database on the test cluster; its URL."""
+    from sqlalchemy import create_engine, text
+
+    eng = create_engine(pg_url, isolation_level="AUTOCOMMIT")
+    try:
+        with eng.connect() as c:
+            c.execute(text(f"DROP DATABASE IF EXISTS {name}"))
+            c.execute(text(f"CREATE DATABASE {name}"))
+    finally:
+        eng.dispose()
+    return pg_url.replace("/postgres?", f"/{name}?")
+
+
+def test_killed_workers_jobs_resume_on_another_host_on_postgres(pg_url, tmp_path):
+    """Issue 22 on PostgreSQL, the documented multi-machine set-up: the expert's worker on host A and
+    then the learner's worker on host B are SIGKILLed after a checkpoint; each job is handed back
+    and its run resumed on the other host: one finished run per config, the killed runs' steps kept."""
+    from recovery import two_host_recovery
+
+    url = _fresh_database(pg_url, "recovery")
+    results = tmp_path / "results"
+    s = Store(url, results_dir=results)
+    try:
+        two_host_recovery(s, results, db=url)
+    finally:
+        s.dispose()
+
+
+def test_schema_is_created_once_by_concurrent_openers_on_postgres(pg_url, tmp_path):
+    """Two commands opening a new database at once: the schema is created once (an advisory lock)."""
+    import threading
+
+    url = _fresh_database(pg_url, "concurrent")
+    errors: list[BaseException] = []
+    go = threading.Barrier(5)
+
+    def open_it() -> None:
+        go.wait()
+        try:
+            Store(url, results_dir=tmp_path).dispose()
+        except BaseException as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=open_it) for _ in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert errors == []

@@ -35,9 +35,12 @@ def store(results):
 
 
 def _worker(results, name, stale_after=120.0):
+    """A worker process (``name`` is only the test's; workers name themselves host:pid)."""
     env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "capctl", "worker", "--name", name, "--stale-after",
-                             str(stale_after)], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    env.pop("CAPCTL_HOST", None)
+    return subprocess.Popen([sys.executable, "-m", "capctl", "worker", "--stale-after", str(stale_after),
+                             "--heartbeat", str(min(10.0, stale_after / 3))], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
 def test_expansion_has_dependencies_and_is_idempotent(store):
@@ -82,7 +85,7 @@ def test_two_workers_run_every_job_exactly_once(store, results):
     assert len({j.run_id for j in jobs}) == n  # one evaluation run per job, none twice
     assert len(repo.list_runs(store, kind="evaluation")) == n
     workers = {j.worker for j in jobs}
-    assert workers <= {"w0", "w1"}
+    assert workers <= {repo.process_name(p.pid) for p in procs}  # host:pid, unique
     del m
 
 
@@ -108,7 +111,7 @@ def test_killed_worker_job_is_recovered_and_resumed(store, results):
     out = p2.communicate(timeout=300)[0].decode()
     assert p2.returncode == 0, out
     (job,) = queue.jobs(store)
-    assert job.status == "done" and job.attempts == 2 and job.worker == "rescuer"
+    assert job.status == "done" and job.attempts == 2 and job.worker == repo.process_name(p2.pid)
     (run,) = repo.list_runs(store, kind="expert")
     assert run.id == job.run_id and run.status == "finished" and run.timesteps_done == 600
     steps = [s for s, _, _ in repo.metrics_of(store, run.id, "train/episode_reward")]

@@ -2,15 +2,70 @@
 
 from __future__ import annotations
 
+import errno
+import math
 import os
 import sys
+import traceback
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 
 from capctl.errors import CapctlError, UserError
+
+console = Console()
+err_console = Console(stderr=True)
+
+#: OS errors that a bad path or permission causes: one line and exit 2, as bad input
+_PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENOENT}
+
+
+def finite(option: str, minimum: float | None = None):
+    """A typer callback for a float option: refuses ``inf``, ``nan`` (and values below ``minimum``) as
+    one line, exit 2, as every number capctl reads."""
+    def check(value: float | None) -> float | None:
+        if value is not None and not math.isfinite(value):
+            raise UserError(f"{option} must be a finite number, got {value}")
+        if value is not None and minimum is not None and value < minimum:
+            raise UserError(f"{option} must be >= {minimum:g}, got {value:g}")
+        return value
+
+    return check
+
+
+class _Edge(TyperGroup):
+    """The CLI's one edge: every command runs inside it.
+
+    A :class:`CapctlError` (or a path that cannot be read or written) ends as one line and its exit
+    code; whatever the failure, a run this process left ``running`` (one that failed while being set
+    up) is marked failed (interrupted, for Ctrl-C and SIGTERM) with the error, so no row is orphaned.
+    """
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except CapctlError as exc:
+            fail(exc)
+        except OSError as exc:
+            _end_own_runs("failed", "".join(traceback.format_exception_only(exc)).strip())
+            if exc.errno not in _PATH_ERRNOS:
+                raise
+            where = f" {exc.filename}" if exc.filename else ""
+            err_console.print(f"[bold red]Error:[/] cannot use{where}: {exc.strerror}", highlight=False,
+                              soft_wrap=True)
+            raise typer.Exit(code=2) from None
+        except KeyboardInterrupt:
+            _end_own_runs("interrupted", "interrupted (Ctrl-C or SIGTERM)")
+            raise
+        except typer.Exit:
+            raise
+        except Exception as exc:
+            _end_own_runs("failed", "".join(traceback.format_exception_only(exc)).strip())
+            raise
+
 
 app = typer.Typer(
     name="capctl",
@@ -18,9 +73,8 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=_Edge,
 )
-console = Console()
-err_console = Console(stderr=True)
 
 
 class State:
@@ -29,9 +83,23 @@ class State:
     experiments: Path | None = None
     results: Path = Path("results")
     db: str | None = None
+    opened: list = []  # the stores this invocation opened (to close out its orphaned runs on failure)
 
 
 state = State()
+
+
+def _end_own_runs(status: str, error: str) -> None:
+    """Mark the runs this process left running (in the stores it opened) ``status``, with the error."""
+    from capctl.store import repo
+
+    for st in state.opened:
+        if st.read_only:
+            continue
+        try:
+            repo.end_own_runs(st, status, error)
+        except Exception:  # the database may be what failed; nothing more can be done here
+            pass
 
 
 @app.callback()
@@ -48,6 +116,7 @@ def _root(
     state.experiments = experiments
     state.results = results
     state.db = db
+    state.opened = []
 
 
 def matrix():
@@ -61,7 +130,9 @@ def store():
     """The results database for this invocation (created on first use)."""
     from capctl.store.db import Store, default_db_url
 
-    return Store(state.db or default_db_url(state.results), results_dir=state.results)
+    st = Store(state.db or default_db_url(state.results), results_dir=state.results)
+    state.opened.append(st)
+    return st
 
 
 def progress_bar(label: str):
@@ -100,6 +171,7 @@ def with_progress(label: str, work):
         with bar:
             return work(update)
     except KeyboardInterrupt:
+        _end_own_runs("interrupted", "interrupted (Ctrl-C or SIGTERM)")
         err_console.print("interrupted: the run is marked interrupted; continue it with --resume")
         raise typer.Exit(code=130) from None
 
@@ -113,6 +185,7 @@ def int_list(text: str, option: str) -> list[int]:
 
 
 def fail(exc: CapctlError) -> None:
+    _end_own_runs("failed", f"{type(exc).__name__}: {exc}")
     err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=exc.exit_code)
 

@@ -12,7 +12,7 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from capctl.cli.app import app, console, err_console, fail, int_list, matrix, state, store
+from capctl.cli.app import app, console, err_console, fail, finite, int_list, matrix, state, store
 from capctl.errors import CapctlError, UserError
 
 
@@ -54,21 +54,39 @@ def queue_cmd(
                   "run them with: capctl run")
 
 
+def _refuse_memory_db() -> None:
+    from capctl.store.db import default_db_url, is_memory_url
+
+    if is_memory_url(state.db or default_db_url(state.results)):
+        raise UserError("an in-memory database (sqlite://) is private to one process: workers cannot share it, "
+                        "so nothing would run; use a SQLite file (the default) or PostgreSQL")
+
+
 @app.command("worker", hidden=True)
-def worker_cmd(name: Annotated[str, typer.Option("--name")] = "",
-               stale_after: Annotated[float, typer.Option("--stale-after")] = 120.0,
+def worker_cmd(name: Annotated[str, typer.Option("--name", help="ignored (older drivers pass it): a worker is "
+                                                                "named host:pid")] = "",
+               stale_after: Annotated[float, typer.Option("--stale-after", callback=finite("--stale-after"))] = 120.0,
+               heartbeat: Annotated[float, typer.Option("--heartbeat", callback=finite("--heartbeat"))] = 10.0,
                lockstep: Annotated[int, typer.Option("--lockstep")] = 1) -> None:
-    """One worker process (what ``capctl run --workers N`` starts N of)."""
+    """One worker process (what ``capctl run --workers N`` starts N of), named host:pid."""
+    from capctl.store import repo
+
+    me = repo.process_name()
     try:
         from capctl import queue
 
+        _refuse_memory_db()
+        queue.check_timing(stale_after, heartbeat)
         m, st = matrix(), store()
-        n = queue.work(st, m, worker=name or None, stale_after_s=stale_after, lockstep=lockstep,
-                       on_event=lambda ev, job, msg: err_console.print(f"{name}: {ev} job {job.id} {job.label} {msg}",
+        n = queue.work(st, m, stale_after_s=stale_after, heartbeat_s=heartbeat, lockstep=lockstep,
+                       on_event=lambda ev, job, msg: err_console.print(f"{me}: {ev} job {job.id} {job.label} {msg}",
                                                                       highlight=False, markup=False))
     except CapctlError as exc:
         fail(exc)
-    err_console.print(f"{name}: idle, {n} job(s) done", markup=False)
+    except KeyboardInterrupt:
+        err_console.print(f"{me}: stopped; its job was handed back to the queue", markup=False)
+        raise typer.Exit(code=130) from None
+    err_console.print(f"{me}: idle, {n} job(s) done", markup=False)
 
 
 @app.command("run")
@@ -77,8 +95,11 @@ def run_cmd(
     exp: Annotated[str | None, typer.Option("--exp", "-e", help="queue this experiment's pipeline first")] = None,
     profile: Annotated[str, typer.Option("--profile", "-p", help="profile for --exp")] = "quick",
     seeds: Annotated[str, typer.Option("--seeds")] = "0",
-    stale_after: Annotated[float, typer.Option("--stale-after", help="s without heartbeat before a job is "
-                                                                      "handed back")] = 120.0,
+    stale_after: Annotated[float, typer.Option("--stale-after", callback=finite("--stale-after"),
+                                               help="s without heartbeat before a job is handed back (at least 3 "
+                                                    "heartbeats)")] = 120.0,
+    heartbeat: Annotated[float, typer.Option("--heartbeat", callback=finite("--heartbeat"),
+                                             help="s between a running job's heartbeats")] = 10.0,
     table: Annotated[bool, typer.Option("--table/--no-table", help="print the experiment's paper table after")
                      ] = True,
     backend: Annotated[str, typer.Option("--backend", help="local (worker processes) | ray")] = "local",
@@ -88,22 +109,31 @@ def run_cmd(
                                                              "(or GAIL-SAC learner) jobs together in one process "
                                                              "(docs/lockstep.md)")] = 1,
 ) -> None:
-    """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first."""
+    """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first.
+
+    Exits 1 when a job failed or was left unfinished (queued, blocked or still running), 0 when every
+    job of the queue is done."""
     try:
+        from capctl import queue
+
         m = matrix()
         if exp is not None:
             m.experiment(exp)
             m.profile(profile)
-        st = store()
-        if exp is not None:
-            out = _queue(m, st, exp, None, None, seeds, profile, 3)
-            console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
         if backend not in ("local", "ray"):
             raise UserError(f"unknown backend {backend!r}; known: local, ray")
+        if workers < 0:
+            raise UserError(f"--workers must be >= 0 (0: one per core), got {workers}")
         if lockstep < 1:
             raise UserError("--lockstep must be >= 1")
         if lockstep > 1 and backend == "ray":
             raise UserError("--lockstep is for local workers; Ray tasks train one run each")
+        queue.check_timing(stale_after, heartbeat)
+        _refuse_memory_db()
+        st = store()
+        if exp is not None:
+            out = _queue(m, st, exp, None, None, seeds, profile, 3)
+            console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
         if backend == "ray":
             from capctl.config import default_matrix_path
             from capctl.ray_backend import run_with_ray
@@ -115,16 +145,38 @@ def run_cmd(
             console.print(f"ray: {n} job(s) done")
         else:
             n = workers or os.cpu_count() or 1
-            _drain(st, n, stale_after, lockstep)
+            _drain(st, n, stale_after, lockstep, heartbeat)
     except CapctlError as exc:
         fail(exc)
-    _print_status(st)
+    _print_status(st, stale_after)
     if exp is not None and table:
         _paper_table_for(m, st, exp, profile)
+    unfinished = _unfinished(st)
+    if unfinished:
+        err_console.print(f"[bold red]Error:[/] {unfinished}", highlight=False, soft_wrap=True)
+        raise typer.Exit(code=1)
 
 
-def _drain(st, n: int, stale_after: float, lockstep: int = 1) -> None:
+def _unfinished(st) -> str | None:
+    """Why the queue is not done (failed or unfinished jobs), or None when every job is done."""
     from capctl import queue
+
+    counts: dict[str, int] = {}
+    for c in queue.status_counts(st).values():
+        for k, v in c.items():
+            counts[k] = counts.get(k, 0) + v
+    parts = [f"{counts[k]} job(s) {what}" for k, what in (("failed", "failed"), ("queued", "left queued"),
+                                                          ("running", "still running")) if counts.get(k)]
+    if not parts:
+        return None
+    return ", ".join(parts) + " (capctl status says which and why; capctl run again continues the queue)"
+
+
+def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float = 10.0) -> None:
+    """Run ``n`` worker processes until every one has exited (each is reaped as it ends, so a dead
+    one is never taken for alive); then hand back the jobs of any that died."""
+    from capctl import queue
+    from capctl.store import repo
 
     base = [sys.executable, "-m", "capctl"]
     if state.experiments is not None:
@@ -132,21 +184,27 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1) -> None:
     base += ["--results", str(state.results)]
     if state.db:
         base += ["--db", state.db]
-    procs = [subprocess.Popen([*base, "worker", "--name", f"w{i}", "--stale-after", str(stale_after),
+    procs = [subprocess.Popen([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
                                "--lockstep", str(lockstep)])
-             for i in range(n)]
+             for _ in range(n)]
     try:
         with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=2,
                   transient=True) as live:
-            while any(p.poll() is None for p in procs):
+            while [p for p in procs if p.poll() is None]:  # poll() every one: it reaps those that ended
                 live.update(_status_table(queue.status_counts(st)))
                 time.sleep(0.5)
     except KeyboardInterrupt:
         for p in procs:
-            p.terminate()
+            p.terminate()  # SIGTERM: each worker hands its job back
         for p in procs:
             p.wait()
         raise
+    for p in procs:
+        if p.returncode != 0:
+            how = f"signal {-p.returncode}" if p.returncode < 0 else f"exit code {p.returncode}"
+            err_console.print(f"worker {repo.process_name(p.pid)} died ({how})", highlight=False)
+    for jid in queue.requeue_stale(st, stale_after):
+        err_console.print(f"job {jid} of a dead worker handed back to the queue", highlight=False)
 
 
 def _status_table(counts) -> Table:
@@ -158,11 +216,25 @@ def _status_table(counts) -> Table:
     return t
 
 
-def _print_status(st) -> None:
+def _print_status(st, stale_after: float = 120.0) -> None:
     from capctl import queue
+    from capctl.store.db import utcnow
 
     console.print(_status_table(queue.status_counts(st)))
     blocked = queue.blocked(st)
+    dead = {j.id: why for j, why in queue.dead_jobs(st, stale_after)}
+    now = utcnow()
+    for j in queue.jobs(st):
+        if j.status != "running":
+            continue
+        age = (now - j.heartbeat_at).total_seconds() if j.heartbeat_at else float("inf")
+        if j.id in dead:
+            console.print(f"[red]dead[/] job {j.id} ({j.label}): {dead[j.id]}; handed back to the queue by the "
+                          "next worker that looks (capctl run)", highlight=False)
+        else:
+            console.print(f"[yellow]running[/] job {j.id} ({j.label}) in worker {j.worker}, attempt {j.attempts}: "
+                          f"heartbeat {age:.0f} s ago; handed back if it stays silent for {stale_after - age:.0f} s "
+                          "more", highlight=False)
     failed = [j for j in queue.jobs(st) if j.status == "failed"]
     for j in failed:
         console.print(f"[red]failed[/] job {j.id} ({j.label}) after {j.attempts} attempt(s): {j.error}",
@@ -188,8 +260,12 @@ def _paper_table_for(m, st, exp: str, profile: str) -> None:
 
 
 @app.command("status")
-def status_cmd(watch: Annotated[bool, typer.Option("--watch", help="live view until Ctrl-C")] = False) -> None:
-    """The queue per stage (queued, running, done, failed), failures and waiting jobs."""
+def status_cmd(watch: Annotated[bool, typer.Option("--watch", help="live view until Ctrl-C")] = False,
+               stale_after: Annotated[float, typer.Option("--stale-after", callback=finite("--stale-after", 0),
+                                                          help="the workers' --stale-after (when a silent job is "
+                                                               "handed back)")] = 120.0) -> None:
+    """The queue per stage (queued, running, done, failed), running jobs and whether their workers
+    live (and when a silent one's job is handed back), failures and waiting jobs."""
     try:
         from capctl import queue
 
@@ -204,4 +280,4 @@ def status_cmd(watch: Annotated[bool, typer.Option("--watch", help="live view un
                     pass
     except CapctlError as exc:
         fail(exc)
-    _print_status(st)
+    _print_status(st, stale_after)

@@ -3,20 +3,26 @@
 from __future__ import annotations
 
 import os
+import sqlite3
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
+from urllib.parse import quote
 
-from sqlalchemy import create_engine, event, inspect, select, update
+from sqlalchemy import create_engine, event, inspect, select, text, update
 from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import ArgumentError, OperationalError
+from sqlalchemy.exc import ArgumentError, DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from capctl.errors import CapctlError, UserError
 from capctl.store.models import SCHEMA_VERSION, Base, SchemaInfo
 
 __all__ = ["Store", "default_db_url", "utcnow"]
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+#: any fixed number: the PostgreSQL advisory lock that serializes creating the schema
+_PG_CREATE_LOCK = 0x6361_7063
 
 
 def utcnow() -> datetime:
@@ -31,56 +37,134 @@ def default_db_url(results_dir: str | os.PathLike[str] = "results") -> str:
     return f"sqlite:///{Path(results_dir) / 'capctl.db'}"
 
 
+def is_memory_url(url: str) -> bool:
+    """Whether ``url`` is an in-memory SQLite database (one per connection: no other process sees it)."""
+    try:
+        u = make_url(url)
+    except ArgumentError:
+        return False
+    return u.get_backend_name() == "sqlite" and (not u.database or u.database == ":memory:"
+                                                 or "mode=memory" in u.database)
+
+
 class Store:
-    """A results database: ``Store(url)``; ``with store.session() as s: ...`` commits or rolls back."""
+    """A results database: ``Store(url)``; ``with store.session() as s: ...`` commits or rolls back.
+
+    A SQLite file that this process cannot write (a read-only mount, a shipped copy) is opened
+    read-only: every command that only reads works on it, and a write is refused with one line.
+    """
 
     def __init__(self, url: str, results_dir: str | os.PathLike[str] = "results", create: bool = True) -> None:
         self.results_dir = Path(results_dir)
+        self.read_only = False
+        if self.results_dir.exists() and not self.results_dir.is_dir():
+            raise UserError(f"the results directory {self.results_dir} is a file, not a directory")
         try:
             u = make_url(url)
         except ArgumentError:
             raise UserError(f"not a database URL: {url!r} (e.g. sqlite:///results/capctl.db, "
                             "postgresql+psycopg://user@host/db)") from None
+        self.url = u.render_as_string(hide_password=True)
         kwargs: dict = {}
-        if u.get_backend_name() == "sqlite" and u.database and u.database != ":memory:":
-            Path(u.database).parent.mkdir(parents=True, exist_ok=True)
-            kwargs["connect_args"] = {"timeout": 30}
+        sqlite_file = u.get_backend_name() == "sqlite" and not is_memory_url(url)
+        if sqlite_file:
+            path = Path(u.database)
+            self._check_sqlite_file(path)
+            if path.exists() and not (os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)):
+                self.read_only = True
+                kwargs["creator"] = lambda: _connect_read_only(path)
+            else:
+                try:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                except OSError as exc:
+                    raise UserError(f"cannot create the database {path}: {exc.strerror} "
+                                    f"({exc.filename or path.parent})") from None
+                if not os.access(path.parent, os.W_OK):
+                    raise UserError(f"cannot create the database {path}: {path.parent} is not writable")
+                kwargs["connect_args"] = {"timeout": 30}
         try:
             self.engine: Engine = create_engine(u, **kwargs)
         except Exception as exc:  # missing driver, bad options
-            raise UserError(f"cannot open database {u.render_as_string(hide_password=True)}: {exc}") from None
+            raise UserError(f"cannot open database {self.url}: {exc}") from None
         if u.get_backend_name() == "sqlite":
-            event.listen(self.engine, "connect", _sqlite_pragmas)
+            event.listen(self.engine, "connect", _sqlite_pragmas_ro if self.read_only else _sqlite_pragmas)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
-        self.url = u.render_as_string(hide_password=True)
-        self._check_schema(create)
+        try:
+            self._check_schema(create)
+        except BaseException:
+            self.engine.dispose()
+            raise
+
+    def _check_sqlite_file(self, path: Path) -> None:
+        """One line for a path that is not a SQLite database: a directory, another file, a truncated one."""
+        if path.is_dir():
+            raise UserError(f"the database {path} is a directory, not a SQLite file")
+        if not path.exists() or path.stat().st_size == 0:
+            return
+        try:
+            with open(path, "rb") as f:
+                head = f.read(100)
+        except OSError as exc:
+            raise UserError(f"cannot read the database {path}: {exc.strerror}") from None
+        if not head.startswith(_SQLITE_MAGIC):
+            raise UserError(f"{path} is not a SQLite database (a capctl results database is made by capctl)")
+        if len(head) == 100:
+            page = int.from_bytes(head[16:18], "big")
+            page = 65536 if page == 1 else page
+            pages = int.from_bytes(head[28:32], "big")
+            counter_valid = head[24:28] == head[92:96]
+            # only while no connection has it open (no -wal file): a checkpoint writes the header first
+            idle = not Path(f"{path}-wal").exists()
+            if idle and counter_valid and pages and path.stat().st_size < page * pages:
+                raise UserError(f"the database {path} is truncated ({path.stat().st_size:,} bytes of "
+                                f"{page * pages:,}): restore it from a copy")
+        else:
+            raise UserError(f"the database {path} is truncated ({len(head)} bytes): restore it from a copy")
 
     def _check_schema(self, create: bool) -> None:
         try:
             names = set(inspect(self.engine).get_table_names())
-        except OperationalError as exc:
-            raise CapctlError(f"cannot open database {self.url}: {exc.orig}") from None
+        except DBAPIError as exc:
+            raise UserError(f"cannot open database {self.url}: {_reason(exc)}") from None
         if "schema_info" not in names:
             if names - {"schema_info"}:
                 raise UserError(f"{self.url} holds tables but no capctl schema version: not a capctl database")
             if not create:
                 raise UserError(f"{self.url} is not a capctl database (no schema)")
-            Base.metadata.create_all(self.engine)
-            from capctl import __version__
-
-            with self.session() as s:
-                s.add(SchemaInfo(id=1, version=SCHEMA_VERSION, created_at=utcnow(), capctl_version=__version__))
+            if self.read_only:
+                raise UserError(f"{self.url} is read-only and holds no capctl schema: not a capctl database")
+            self._create()
             return
         with self.session() as s:
             info = s.scalar(select(SchemaInfo).where(SchemaInfo.id == 1))
         if info is not None and info.version in MIGRATIONS and info.version < SCHEMA_VERSION:
+            if self.read_only:
+                raise UserError(f"{self.url} has schema version {info.version} and is read-only: this capctl needs "
+                                f"{SCHEMA_VERSION}; open it once where it is writable to migrate it "
+                                "(docs/results-db.md, Migrations)")
             self._migrate(info.version)
             with self.session() as s:
                 info = s.scalar(select(SchemaInfo).where(SchemaInfo.id == 1))
         if info is None or info.version != SCHEMA_VERSION:
             found = None if info is None else info.version
             raise UserError(f"{self.url} has schema version {found}; this capctl needs {SCHEMA_VERSION} "
-                            "(see docs/results-db.md for migrating)")
+                            "(docs/results-db.md, Migrations)")
+
+    def _create(self) -> None:
+        """Create the schema in one transaction that holds the database's write lock, so that two
+        processes opening a new database at once create it once (the second finds it made)."""
+        from capctl import __version__
+
+        with self.engine.connect() as conn:
+            if self.engine.dialect.name == "sqlite":
+                conn.exec_driver_sql("BEGIN IMMEDIATE")  # waits (busy timeout) for a concurrent creator
+            elif self.engine.dialect.name == "postgresql":
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_CREATE_LOCK})
+            if not inspect(conn).has_table("schema_info"):
+                Base.metadata.create_all(conn)
+                conn.execute(SchemaInfo.__table__.insert().values(id=1, version=SCHEMA_VERSION, created_at=utcnow(),
+                                                                  capctl_version=__version__))
+            conn.commit()
 
     def _migrate(self, version: int) -> None:
         """Bring an older schema up to date, one recorded step at a time, in one transaction each."""
@@ -96,6 +180,12 @@ class Store:
         try:
             yield s
             s.commit()
+        except DBAPIError as exc:
+            s.rollback()
+            mapped = _db_error(self, exc)
+            if mapped is exc:
+                raise
+            raise mapped from exc
         except BaseException:
             s.rollback()
             raise
@@ -104,6 +194,24 @@ class Store:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+def _reason(exc: DBAPIError) -> str:
+    return str(exc.orig).strip().splitlines()[0] if exc.orig is not None else str(exc).splitlines()[0]
+
+
+def _db_error(store: Store, exc: DBAPIError) -> Exception:
+    """A database error that the user must act on, as one line; any other one unchanged."""
+    why = _reason(exc)
+    low = why.lower()
+    if "readonly" in low or "read-only" in low or "read only" in low:
+        return UserError(f"the database {store.url} is read-only: this command writes to it (only runs, status, "
+                         "report, plot and experiments read a read-only database)")
+    if "malformed" in low or "not a database" in low:
+        return UserError(f"the database {store.url} is damaged ({why}): restore it from a copy")
+    if "unable to open database file" in low or "disk i/o error" in low:
+        return CapctlError(f"cannot use the database {store.url}: {why}")
+    return exc
 
 
 def _v1_to_v2(engine: Engine) -> None:
@@ -117,9 +225,32 @@ def _v1_to_v2(engine: Engine) -> None:
 MIGRATIONS = {1: _v1_to_v2}
 
 
+def _connect_read_only(path: Path) -> sqlite3.Connection:
+    """A read-only connection; where SQLite cannot share the file's WAL index (a read-only directory
+    without it), the file is read as immutable, which needs its write-ahead log folded in."""
+    base = f"file:{quote(str(path.resolve()))}?mode=ro"
+    con = sqlite3.connect(base, uri=True, timeout=30, check_same_thread=False)
+    try:
+        con.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        return con
+    except sqlite3.OperationalError:
+        con.close()
+    wal = Path(f"{path}-wal")
+    if wal.exists() and wal.stat().st_size > 0:
+        raise UserError(f"the read-only database {path} has changes in {wal.name} that SQLite can only read where "
+                        "the directory is writable: copy the directory somewhere writable and read it there")
+    return sqlite3.connect(base + "&immutable=1", uri=True, timeout=30, check_same_thread=False)
+
+
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur = dbapi_conn.cursor()
     cur.execute("PRAGMA journal_mode=WAL")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.execute("PRAGMA synchronous=NORMAL")
+    cur.close()
+
+
+def _sqlite_pragmas_ro(dbapi_conn, _record) -> None:
+    cur = dbapi_conn.cursor()
+    cur.execute("PRAGMA foreign_keys=ON")
     cur.close()

@@ -1,0 +1,419 @@
+"""Issue 22: a killed worker's job resumes its run; run set-up failures, exit codes, settings, bad
+paths, read-only and concurrently created databases.
+
+The kill tests are real: worker processes SIGKILLed while they hold a job (``tests/recovery.py``),
+recovered by a worker that lives on, or by one on another host name (``CAPCTL_HOST``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from datetime import timedelta
+from pathlib import Path
+
+import pytest
+from recovery import (
+    ROOT,
+    capctl,
+    check_one_finished_run_per_config,
+    check_resumed,
+    kill_holder,
+    stop,
+    wait_for,
+    worker,
+)
+from sqlalchemy import update
+from typer.testing import CliRunner
+
+from capctl import queue
+from capctl.cli import app
+from capctl.config import load_matrix
+from capctl.errors import UserError
+from capctl.store import repo
+from capctl.store.db import Store, utcnow
+from capctl.store.models import SCHEMA_VERSION, Job, Run, SchemaInfo
+
+PIPELINE_RUNS = {"expert": 1, "rollout": 1, "learner": 1, "evaluation": 3}
+
+
+@pytest.fixture
+def results(tmp_path):
+    return tmp_path / "results"
+
+
+@pytest.fixture
+def store(results):
+    s = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    yield s
+    s.dispose()
+
+
+def _cli(results: Path, *args: str):
+    return CliRunner().invoke(app, ["--results", str(results), *args])
+
+
+def _one_line_error(r, code: int = 2) -> str:
+    assert r.exit_code == code, (r.exit_code, r.output, r.exception)
+    lines = [line for line in r.output.strip().splitlines() if "ETA" not in line]  # but a progress bar
+    assert len(lines) == 1 and lines[0].startswith("Error:"), r.output
+    assert "Traceback" not in r.output
+    return lines[0]
+
+
+def _set(store: Store, model, row_id: int, **values) -> None:
+    with store.session() as s:
+        s.execute(update(model).where(model.id == row_id).values(**values))
+
+
+def _fake_run(store: Store) -> int:
+    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
+    return repo.create_run(store, name="r", kind="expert", experiment_id=eid, config={"k": 1}, versions={},
+                           git_commit=None, seed=0, total_timesteps=10)
+
+
+def _running_job(store: Store, worker_name: str, beat_age_s: float) -> int:
+    jid, _ = queue.add_job(store, "evaluate", "1", "job", {"exp": "1", "controller": "pd", "profile": "smoke",
+                                                           "horizon_s": 1.0 + len(queue.jobs(store))})
+    _set(store, Job, jid, status="running", worker=worker_name, attempts=1,
+         heartbeat_at=utcnow() - timedelta(seconds=beat_age_s))
+    return jid
+
+
+def _zombie() -> int:
+    """A child process that has exited and is not reaped yet (what a pool that stops polling leaves)."""
+    pid = os.fork()
+    if pid == 0:
+        os._exit(0)
+    wait_for(lambda: open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] == "Z", "a zombie", 10)
+    return pid
+
+
+# ------------------------------------------------------------------------------------ 1: recovery resumes
+def test_handed_back_job_marks_the_dead_workers_run_stale(store):
+    """Case 1's mechanism: the run's heartbeat is newer than the job's (it moves at checkpoints); the
+    job is handed back, and its run must count as dead with it, so that the retry resumes it."""
+    rid = _fake_run(store)
+    _set(store, Run, rid, host="hosta", pid=4242, heartbeat_at=utcnow())  # fresh run heartbeat, other host
+    jid = _running_job(store, "hosta:4242", beat_age_s=10)
+    assert queue.requeue_stale(store, stale_after_s=5) == [jid]
+    assert repo.get_run(store, rid).status == "stale"
+    assert repo.find_run(store, repo.config_hash({"k": 1}), "expert", ["interrupted", "failed", "stale"]).id == rid
+    assert queue.jobs(store)[0].status == "queued"
+
+
+def test_a_zombie_worker_is_dead_at_once(store):
+    """On this host a worker whose process is gone (a zombie counts as gone) is dead without waiting."""
+    pid = _zombie()
+    try:
+        jid = _running_job(store, repo.process_name(pid), beat_age_s=0)
+        alive = _running_job(store, repo.process_name(), beat_age_s=0)  # this process: alive
+        assert queue.requeue_stale(store, stale_after_s=120) == [jid]
+        assert {j.id: j.status for j in queue.jobs(store)} == {jid: "queued", alive: "running"}
+    finally:
+        os.waitpid(pid, 0)
+
+
+def test_run_kills_expert_and_learner_workers_while_another_lives(results):
+    """`capctl run --workers 3` on the smoke pipeline: the worker holding the expert job and then the
+    one holding the learner job are SIGKILLed after a checkpoint; a worker that lives on resumes
+    each run from its checkpoint (same run, curve kept); one finished run per config; exit 0."""
+    # one host: a dead worker's job is handed back because its process is gone, not for its silence
+    p = capctl(results, "run", "--exp", "1", "--profile", "smoke", "--workers", "3", "--no-table",
+               "--heartbeat", "1", "--stale-after", "120")
+    try:
+        wait_for(lambda: (results / "capctl.db").exists(), "the database", procs=[p])
+        store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+        wait_for(lambda: queue.jobs(store), "the queue", procs=[p])
+        expert = kill_holder(store, "expert", procs=[p])
+        learner = kill_holder(store, "imitate", procs=[p])
+        out = p.communicate(timeout=900)[0].decode()
+    finally:
+        stop(p)
+    assert p.returncode == 0, out
+    check_resumed(store, expert)
+    check_resumed(store, learner)
+    check_one_finished_run_per_config(store, PIPELINE_RUNS)
+    workers = {j.worker for j in queue.jobs(store)}
+    assert all(re.fullmatch(rf"{re.escape(repo.this_host())}:\d+", w) for w in workers), workers
+    finals = {j.id: j.worker for j in queue.jobs(store)}
+    assert finals[expert["job"]] != expert["worker"] and finals[learner["job"]] != learner["worker"]  # survivors
+    assert f"worker {expert['worker']} died (signal 9)" in out
+
+
+def test_smoke_pipeline_killed_and_recovered_on_two_hosts(results, store):
+    """The issue's "done when": the expert's worker on host A is killed after a checkpoint, a worker
+    on host B resumes it; the learner's worker on B is killed, one on A resumes it. Exactly one
+    finished run per config, the killed runs' steps kept."""
+    from recovery import two_host_recovery
+
+    two_host_recovery(store, results)
+
+
+# ------------------------------------------------------------------------------------ 2: --stale-after
+def test_stale_after_below_the_heartbeat_is_refused(results, store):
+    queue.add_job(store, "evaluate", "1", "pd", {"exp": "1", "profile": "smoke", "controller": "pd",
+                                                 "horizon_s": 0.5})
+    err = _one_line_error(_cli(results, "run", "--workers", "1", "--stale-after", "0"))
+    assert "--stale-after 0 s is too short" in err and "at least 30 s" in err
+    _one_line_error(_cli(results, "run", "--workers", "1", "--stale-after", "5", "--heartbeat", "2"))
+    _one_line_error(_cli(results, "worker", "--stale-after", "10"))
+    with pytest.raises(UserError, match="too short"):
+        queue.work(store, load_matrix(), stale_after_s=1.0, heartbeat_s=10.0)
+    assert [j.status for j in queue.jobs(store)] == ["queued"]  # nothing ran
+
+
+# ------------------------------------------------------------------------------------ 3: set-up failures
+def test_run_setup_failure_marks_the_run_failed(results, store):
+    """An artifacts folder that cannot be made (``runs`` is a file): one line, exit 2, and the run row
+    it had opened is failed with the error (not left running)."""
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "runs").write_text("not a folder")
+    err = _one_line_error(_cli(results, "train", "expert", "--exp", "1", "--profile", "smoke"))
+    assert "runs" in err
+    (run,) = repo.list_runs(store)
+    assert run.status == "failed" and "runs" in run.error
+    # the same in a worker: each attempt fails the one run (resumed), none is left running or orphaned
+    queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None, "seed": 0,
+                                                   "profile": "smoke"}, max_attempts=2)
+    queue.work(store, load_matrix(), poll_s=0.05)
+    (job,) = queue.jobs(store)
+    assert job.status == "failed" and job.attempts == 2
+    assert [(r.id, r.status) for r in repo.list_runs(store)] == [(run.id, "failed")]
+
+
+def test_bad_seed_is_one_line_and_writes_no_run(results, store):
+    _one_line_error(_cli(results, "train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "-1"))
+    assert repo.list_runs(store) == []
+
+
+# ------------------------------------------------------------------------------------ 3 and 4: learners
+def test_learner_setup_failure_and_resume_falls_back_to_the_previous_checkpoint(results, store):
+    """A learner that fails while being set up (``--timesteps`` below one GAIL round) is marked failed;
+    ``imitate --resume`` with its newest checkpoint corrupted continues from the one before, and with
+    none left starts afresh, saying so (as ``train expert --resume``), instead of failing every retry."""
+    assert _cli(results, "train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate").exit_code == 0
+    assert _cli(results, "rollout", "--exp", "1").exit_code == 0
+    err = _one_line_error(_cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--timesteps", "100"))
+    assert "less than one GAIL round" in err
+    (bad,) = repo.list_runs(store, kind="learner")
+    assert bad.status == "failed" and "less than one GAIL round" in bad.error
+
+    args = ["imitate", "--exp", "1", "--profile", "smoke", "--timesteps", "1000", "--no-evaluate"]
+    r = _cli(results, *args)
+    assert r.exit_code == 0, r.output
+    (run,) = [x for x in repo.list_runs(store, kind="learner") if x.id != bad.id]
+    ckpts = {int(a.step): a for a in repo.artifacts_of(store, run.id, "checkpoint")}
+    assert sorted(ckpts) == [400, 800]
+    _set(store, Run, run.id, status="interrupted")
+    (results / ckpts[800].path).write_bytes(b"corrupt")
+    r = _cli(results, *args, "--resume")
+    assert r.exit_code == 0, r.output
+    assert "skipping checkpoint at step 800" in r.output and "changed since it was recorded" in r.output
+    again = repo.get_run(store, run.id)
+    assert again.status == "finished" and again.timesteps_done == 1000
+    # every checkpoint corrupted: afresh, with a message
+    _set(store, Run, run.id, status="interrupted")
+    for a in repo.artifacts_of(store, run.id, "checkpoint"):
+        (results / a.path).write_bytes(b"corrupt")
+    r = _cli(results, *args, "--resume")
+    assert r.exit_code == 0, r.output
+    assert "no usable checkpoint, restarting from scratch" in r.output
+    assert repo.get_run(store, run.id).status == "finished"
+    assert len(repo.list_runs(store, kind="learner")) == 2  # the failed one and this one: no other
+
+
+# ------------------------------------------------------------------------------------ 5: capctl run, status, SIGTERM
+def test_run_exits_nonzero_when_a_job_failed(results, store):
+    queue.add_job(store, "expert", "1", "bad expert", {"exp": "1", "algo": "ppo", "reward": None, "seed": 0,
+                                                       "profile": "smoke"}, max_attempts=1)
+    r = _cli(results, "run", "--workers", "1", "--no-table")
+    assert r.exit_code == 1, r.output
+    out = " ".join(r.output.split())
+    assert "Error: 1 job(s) failed" in out and "ppo is a learner ablation" in out
+
+
+def test_run_refuses_settings_under_which_nothing_runs(results):
+    assert "--workers must be >= 0" in _one_line_error(_cli(results, "run", "--workers", "-1"))
+    r = CliRunner().invoke(app, ["--db", "sqlite://", "run", "--workers", "2"])
+    assert "in-memory database" in _one_line_error(r)
+    r = CliRunner().invoke(app, ["--db", "sqlite:///:memory:", "worker"])
+    assert "in-memory database" in _one_line_error(r)
+
+
+def test_run_whose_only_worker_is_killed_exits_nonzero_and_hands_the_job_back(results, store):
+    queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None, "seed": 3,
+                                                   "profile": "smoke"})
+    p = capctl(results, "run", "--workers", "1", "--no-table")
+    try:
+        kill_holder(store, "expert", procs=[p])
+        out = p.communicate(timeout=120)[0].decode()
+    finally:
+        stop(p)
+    assert p.returncode == 1, out
+    assert "left queued" in out and "handed back" in out
+    (job,) = queue.jobs(store)
+    assert job.status == "queued" and job.worker is None
+    assert repo.list_runs(store)[0].status == "stale"  # and the next attempt resumes it
+
+
+def test_status_shows_dead_workers_and_when_jobs_are_handed_back(results, store):
+    pid = _zombie()
+    try:
+        dead = _running_job(store, repo.process_name(pid), beat_age_s=0)
+        live = _running_job(store, "elsewhere:12", beat_age_s=30)
+        r = _cli(results, "status")
+    finally:
+        os.waitpid(pid, 0)
+    assert r.exit_code == 0, r.output
+    out = " ".join(r.output.split())
+    assert re.search(rf"dead job {dead} .*process {pid} on {re.escape(repo.this_host())} is gone.*handed back", out)
+    m = re.search(rf"running job {live} .*worker elsewhere:12.*heartbeat (\d+) s ago; handed back if it stays "
+                  r"silent for (\d+) s more", out)
+    assert m and int(m[1]) >= 30 and int(m[1]) + int(m[2]) == 120, out
+
+
+def test_sigterm_hands_the_job_back_at_once(results, store):
+    queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None, "seed": 4,
+                                                   "profile": "smoke"})
+    w = worker(results)
+    try:
+        job = wait_for(lambda: next((j for j in queue.jobs(store) if j.status == "running"
+                                     and any(r.status == "running" for r in repo.list_runs(store))), None),
+                       "the job to start", procs=[w])
+        assert job.worker == repo.process_name(w.pid)
+        w.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        out = w.communicate(timeout=30)[0].decode()
+        took = time.monotonic() - t0
+    finally:
+        stop(w)
+    assert w.returncode == 130, out
+    assert took < 15, took
+    (job,) = queue.jobs(store)
+    assert job.status == "queued" and job.attempts == 0 and "stopped" in job.error
+    assert repo.list_runs(store)[0].status == "interrupted"
+
+
+# ------------------------------------------------------------------------------------ 6: numbers on the CLI
+@pytest.mark.parametrize("value", ["inf", "nan", "-inf"])
+def test_cli_float_options_refuse_inf_and_nan(results, value):
+    err = _one_line_error(_cli(results, "evaluate", "--exp", "1", "--controller", "pd", "--horizon", value))
+    assert "--horizon must be a finite number" in err
+    _one_line_error(_cli(results, "run", "--stale-after", value))
+    assert not (results / "capctl.db").exists() or not repo.list_runs(Store(
+        f"sqlite:///{results / 'capctl.db'}", results_dir=results))
+
+
+# ------------------------------------------------------------------------------------ 7: bad paths
+def test_bad_paths_are_one_line(tmp_path, results):
+    text = tmp_path / "notes.txt"
+    text.write_text("not a database\n" * 100)
+    assert "is not a SQLite database" in _one_line_error(CliRunner().invoke(app, ["--db", f"sqlite:///{text}",
+                                                                                  "runs"]))
+    assert "is a file, not a directory" in _one_line_error(_cli(text, "runs"))
+    # a truncated database
+    Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results).dispose()
+    assert _cli(results, "experiments").exit_code == 0
+    con = sqlite3.connect(results / "capctl.db")
+    con.execute("create table pad(x)")
+    con.executemany("insert into pad values (?)", [("x" * 1000,)] * 200)
+    con.commit()
+    con.close()
+    size = (results / "capctl.db").stat().st_size
+    os.truncate(results / "capctl.db", size // 2)
+    for cmd in (["runs"], ["status"], ["train", "expert", "--exp", "1", "--profile", "smoke"]):
+        assert "truncated" in _one_line_error(_cli(results, *cmd))
+
+
+# ------------------------------------------------------------------------------------ 8: read-only databases
+def _unshare_ok() -> bool:
+    if shutil.which("unshare") is None or os.geteuid() != 0:
+        return False
+    return subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _unshare_ok(), reason="needs unshare -m (root) for a read-only bind mount")
+def test_read_only_results_are_readable_by_every_reading_command(tmp_path, results):
+    """Results (and a bundle, read in place) on a read-only mount: runs, status, report, plot and
+    experiments read them; a command that writes says so in one line."""
+    r = _cli(results, "train", "expert", "--exp", "1", "--profile", "smoke")
+    assert r.exit_code == 0, r.output
+    assert _cli(results, "evaluate", "--run", "1", "--no-plot").exit_code == 0
+    bundle = tmp_path / "bundle"
+    r = _cli(results, "export", "--out", str(bundle), "--profile", "smoke")
+    assert r.exit_code == 0, r.output
+    before = {p: p.read_bytes() for p in (results / "capctl.db", bundle / "capctl.db")}
+    figs = tmp_path / "figs"
+    cap = f"{sys.executable} -m capctl"
+    script = "\n".join([
+        "set -u",
+        f"for d in {results} {bundle}; do mount --bind $d $d && mount -o remount,ro,bind $d $d || exit 99; done",
+        f"for d in {results} {bundle}; do",
+        f"  {cap} --results $d runs >/dev/null 2>&1; echo \"runs $?\"",
+        f"  {cap} --results $d status >/dev/null 2>&1; echo \"status $?\"",
+        f"  {cap} --results $d experiments >/dev/null 2>&1; echo \"experiments $?\"",
+        f"  {cap} --results $d report --baseline --exp 1 --profile smoke 2>&1 | grep -c expert; ",
+        f"  {cap} --results $d plot trace --run 2 --out {figs} >/dev/null 2>&1; echo \"plot $?\"",
+        "done",
+        f"{cap} --results {results} evaluate --exp 1 --controller pd --profile smoke --no-plot 2>&1; echo \"write $?\"",
+    ])
+    out = subprocess.run(["unshare", "-m", "sh", "-c", script], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600, env={**os.environ, "CAPCTL_RESULTS": ""}).stdout
+    lines = out.strip().splitlines()
+    assert lines[:5] == lines[5:10] and lines[0:3] == ["runs 0", "status 0", "experiments 0"], out
+    assert int(lines[3]) > 0 and lines[4] == "plot 0", out
+    assert "is read-only: this command writes to it" in out and lines[-1] == "write 2", out
+    assert sum("Error:" in line for line in lines) == 1 and "Traceback" not in out, out
+    assert {p: p.read_bytes() for p in before} == before  # nothing changed
+
+
+# ------------------------------------------------------------------------------------ 9: concurrent creation
+def _create(d: str, go, q) -> None:
+    go.wait()
+    try:
+        Store(f"sqlite:///{d}/capctl.db", results_dir=d).dispose()
+        q.put("ok")
+    except Exception as exc:  # what the old code raised: table schema_info already exists
+        q.put(repr(exc))
+
+
+def test_two_commands_create_a_new_database_at_once(tmp_path):
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    for k in range(4):
+        d = tmp_path / f"r{k}"
+        go, q = ctx.Event(), ctx.Queue()
+        procs = [ctx.Process(target=_create, args=(str(d), go, q)) for _ in range(5)]
+        for p in procs:
+            p.start()
+        go.set()
+        for p in procs:
+            p.join(timeout=120)
+        assert [q.get(timeout=5) for _ in procs] == ["ok"] * 5
+        s = Store(f"sqlite:///{d}/capctl.db", results_dir=d)
+        with s.session() as ss:
+            assert [i.version for i in ss.query(SchemaInfo)] == [SCHEMA_VERSION]
+        s.dispose()
+
+
+# ------------------------------------------------------------------------------------ 10: docs
+def test_docs_describe_the_schema_version_and_migrations(tmp_path):
+    doc = (ROOT / "docs" / "results-db.md").read_text()
+    assert "## Migrations" in doc
+    assert f"version {SCHEMA_VERSION}" in doc and "Alembic migrations keyed" not in doc
+    s = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    with s.session() as ss:
+        ss.execute(update(SchemaInfo).values(version=SCHEMA_VERSION + 1))
+    s.dispose()
+    with pytest.raises(UserError, match=r"docs/results-db\.md, Migrations"):
+        Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    queue_doc = (ROOT / "docs" / "queue.md").read_text()
+    assert "host:pid" in queue_doc and "--heartbeat" in queue_doc
