@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces as gym_spaces
 from imitation.algorithms import bc as bc_algo
 from imitation.algorithms.adversarial.gail import GAIL
 from imitation.data import rollout as im_rollout
@@ -44,9 +45,10 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from capctl.agents.experts import linear_schedule
+from capctl.agents.experts import FreshInfoVecEnv, linear_schedule
 from capctl.agents.lean_sac import LeanSAC
 from capctl.config import AlgoSpec, EnvSpec, ImitationSpec
 from capctl.sim.env import CapstoneAttitudeEnv
@@ -63,9 +65,12 @@ __all__ = ["RolloutStats", "make_venv", "generate_rollouts", "save_rollouts", "l
            "LearnerPPO", "GAIL_TRAINERS"]
 
 
-def make_venv(spec: EnvSpec, seed: int) -> DummyVecEnv:
-    """One env: task -> Monitor (true env reward per episode) -> RolloutInfoWrapper, vectorized."""
-    venv = DummyVecEnv([lambda: RolloutInfoWrapper(Monitor(CapstoneAttitudeEnv(spec=spec)))])
+def make_venv(spec: EnvSpec, seed: int, fresh_infos: bool = False) -> DummyVecEnv:
+    """One env: task -> Monitor (true env reward per episode) -> RolloutInfoWrapper, vectorized;
+    ``fresh_infos``: in the lean trainers' ``FreshInfoVecEnv`` (no deepcopy of the step infos, which
+    the env builds afresh every step)."""
+    cls = FreshInfoVecEnv if fresh_infos else DummyVecEnv
+    venv = cls([lambda: RolloutInfoWrapper(Monitor(CapstoneAttitudeEnv(spec=spec)))])
     venv.seed(seed)
     return venv
 
@@ -195,24 +200,40 @@ class _TrueRewardCallback(BaseCallback):
 
 
 class ProcessedReward:
-    """GAIL's processed reward, exactly ``reward_train.predict_processed``, minus its mode switching.
+    """GAIL's processed reward, exactly ``reward_train.predict_processed``, minus its overhead.
 
     imitation's ``predict_th`` switches the whole reward net to eval mode and back on every call
     (a recursive ``Module.train``), which costs more than the net itself at SAC's batch of 64.
     capctl keeps the reward net in eval mode between discriminator updates (imitation's
     ``networks.training`` context restores that mode after each update), so the switch is not
-    needed; when the net is found in training mode this falls back to ``predict_processed``.
+    needed; when the net is found in training mode this falls back to ``predict_processed``. Its
+    ``preprocess`` looks the net's device up by walking its parameters, four times a call; for flat
+    ``Box`` spaces on the CPU (this task's) the conversion it makes is done here directly: each array
+    as a tensor (copied when read-only, as ``safe_to_tensor`` does), cast to float32.
     """
 
     def __init__(self, reward_train) -> None:
         self.net = reward_train
+        spaces_ = (reward_train.observation_space, reward_train.action_space)
+        self.direct = (all(isinstance(sp, gym_spaces.Box) and not is_image_space(sp) for sp in spaces_)
+                       and all(p.device.type == "cpu" for p in reward_train.parameters()))
 
     def __call__(self, state, action, next_state, done) -> np.ndarray:
         if self.net.training:
             return self.net.predict_processed(state, action, next_state, done)
-        s, a, ns, d = self.net.preprocess(state, action, next_state, done)
+        if self.direct:
+            s, a, ns, d = (_as_float_tensor(x) for x in (state, action, next_state, done))
+        else:
+            s, a, ns, d = self.net.preprocess(state, action, next_state, done)
         with torch.no_grad():
             return self.net(s, a, ns, d).cpu().numpy()
+
+
+def _as_float_tensor(x) -> torch.Tensor:
+    """What ``RewardNet.preprocess`` makes of an array of a flat Box space on the CPU."""
+    if isinstance(x, np.ndarray) and not x.flags.writeable:
+        x = x.copy()
+    return torch.as_tensor(x).float()
 
 
 @dataclass
@@ -271,7 +292,7 @@ def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     np.random.seed(seed)  # imitation's buffers draw from numpy's global generator
-    venv = make_venv(spec, seed)
+    venv = make_venv(spec, seed, fresh_infos=learner == "sac" and trainer == "lean")
     sched = linear_schedule(algo.learning_rate_start, algo.learning_rate_end)
     holder: dict[str, Any] = {}
 

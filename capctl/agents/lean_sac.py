@@ -7,7 +7,10 @@ against ``target_entropy``, Polyak-averaged targets) with the per-operation over
 * the target update is two fused ``torch._foreach_*`` calls instead of two ops per tensor;
 * no ``.item()`` host round trips per gradient step: losses stay tensors and are converted only
   when the logger's values are read;
-* the train/eval mode switch (a recursive ``Module.train``) only when the mode really changes;
+* no train/eval mode switch for the MLP policies, whose layers compute the same in both modes (SB3
+  switches the whole policy, a recursive ``Module.train``, to eval before every env step and back to
+  train before every update); a policy with dropout or normalisation layers still switches, and
+  only when the mode really changes;
 * parameter lists built once; Adam's fused kernel called on the optimizers' own state without the
   ``Optimizer.step`` / ``zero_grad`` wrappers (``_FusedAdam``), ReLU in place;
 * the replay batch gathered straight from the buffer's arrays (SB3's own index draws);
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import types
 from collections.abc import Iterator
 
 import numpy as np
@@ -59,6 +63,14 @@ def denormals_flushed() -> Iterator[bool]:
     finally:
         if on:
             th.set_flush_denormal(False)
+
+
+def _set_training_mode_if_changed(policy, mode: bool) -> None:
+    """``SACPolicy.set_training_mode``, skipped when the policy, its actor and critics are in ``mode``
+    already (bound to the policy instance; a deep copy rebinds it to the copy)."""
+    if policy.training == mode and policy.actor.training == mode and policy.critic.training == mode:
+        return
+    type(policy).set_training_mode(policy, mode)
 
 
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
@@ -190,6 +202,8 @@ class LeanSAC(SAC):
 
     def _setup_model(self) -> None:
         super()._setup_model()
+        # SB3's collect_rollouts sets eval mode before every env step: a no-op when already there
+        self.policy.set_training_mode = types.MethodType(_set_training_mode_if_changed, self.policy)
         if self.ent_coef_optimizer is not None:  # SB3 builds this one without optimizer_kwargs
             fused = self.policy_kwargs.get("optimizer_kwargs", {}).get("fused", False)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=fused)
@@ -205,7 +219,7 @@ class LeanSAC(SAC):
                     group["fused"], group["foreach"] = True, None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_lean_params"]
+        return [*super()._excluded_save_params(), "_lean_params", "_lean_mode"]
 
     def _param_lists(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
         cache = getattr(self, "_lean_params", None)
@@ -214,6 +228,17 @@ class LeanSAC(SAC):
                      self.critic)
             self._lean_params = cache
         return cache[0], cache[1]
+
+    def _mode_matters(self) -> bool:
+        """Whether the policy computes differently in train and eval mode (dropout, normalisation
+        layers); the Linear/ReLU MLPs of the paper's SAC do not."""
+        cached = getattr(self, "_lean_mode", None)
+        if cached is None or cached[1] is not self.policy:
+            dependent = (nn.modules.dropout._DropoutNd, nn.modules.batchnorm._NormBase)
+            cached = (not self._fast_path() or any(isinstance(m, dependent) for m in self.policy.modules()),
+                      self.policy)
+            self._lean_mode = cached
+        return cached[0]
 
     def _fast_path(self) -> bool:
         a, c = self.actor, self.critic
@@ -299,7 +324,7 @@ class LeanSAC(SAC):
                                    th.from_numpy(dones), th.from_numpy(rewards))
 
     def _train(self, gradient_steps: int, batch_size: int, log_prob_fn, q_fn, sample_fn) -> None:
-        if not self.policy.training:
+        if not self.policy.training and self._mode_matters():
             self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
