@@ -3,7 +3,9 @@
 * ``sac``: ``SAC.learn(N)`` with the expert's hyperparameters (what ``capctl train expert`` runs);
 * ``gail``: N generator steps of ``capctl.agents.imitate.build_gail`` (imitation's GAIL, SAC
   generator with the relabeling replay buffer, ``gen_train_timesteps`` per round, 4
-  discriminator updates per round), from smoke rollouts of an untrained expert.
+  discriminator updates per round), from smoke rollouts of an untrained expert; its generator on
+  SB3's own update (``trainer="sb3"``) like the expert here, so the difference is GAIL's
+  (``bench_gail_lean.py`` compares the lean generator with it).
 
 The GAIL overhead (gail time - sac time) is the discriminator's training plus the relabeling of
 every sampled SAC batch; it is reported as a fraction of the SAC update time (sac time minus
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def gail() -> None:
         g = imitate.build_gail(algo, "sac", spec, demos, cfg, seed=0, total_timesteps=args.timesteps,
-                               log_dir=tmp / "log", buffer_size=100_000)
+                               log_dir=tmp / "log", buffer_size=100_000, trainer="sb3")
         while g.gen.num_timesteps + g.trainer.gen_train_timesteps <= args.timesteps:
             g.round()
 

@@ -1,0 +1,136 @@
+"""The GAIL-SAC learner on LeanSAC's update against today's SB3 learner: training steps/s, one thread.
+
+Both are ``capctl.agents.imitate.build_gail`` learners of experiment 1 (imitation's GAIL, the paper's
+SAC preset for the generator, the relabeling replay buffer, 4 discriminator updates per round), from
+the same demonstrations (rollouts of an untrained expert: the speed does not depend on their
+quality) and the same seed, and play ``--timesteps`` generator steps in rounds of ``--round``; after
+the 1000 learning-start steps every step is a gradient update. ``lean``: ``trainer="lean"``
+(:class:`LearnerSAC`, the default of ``capctl imitate``); ``sb3``: ``trainer="sb3"``
+(:class:`LearnerSB3SAC`, SB3's own ``SAC.train``, what every learner trained with before issue 19).
+Timed in ABBA order in the same run. Issue 19's target: >= 1.5 x.
+
+    python bench/bench_gail_lean.py [--timesteps 3000] [--repeats 2] [--round 1000] [--ftz-baseline]
+
+``--ftz-baseline`` also times the SB3 learner with denormals flushed to zero for its whole run (the
+lean update flushes them, ``capctl.agents.lean_sac.denormals_flushed``): the ratio against it is the
+part of the speed-up that is not the flush (reported, no target). The three then run in rotated order.
+
+Every repeat is timed twice: wall clock (the house style, ``_util``) and the process's CPU time
+(``time.process_time``: with one torch thread, the work the process did, whatever share of the cores
+the scheduler gave it). On an idle core the two agree; on a machine whose cores are busy with other
+trainings the wall clock measures the scheduler as much as the code, and the CPU-time ratio is the
+one to read. Both ratios are printed against the target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import _util
+
+from capctl.agents import experts, imitate  # noqa: E402
+from capctl.agents.lean_sac import denormals_flushed  # noqa: E402
+from capctl.config import load_matrix  # noqa: E402
+
+TARGET = 1.5
+
+
+def demonstrations(spec, algo, tmp: Path):
+    """Rollouts of an untrained expert (4 episodes), in imitation's format, as transitions."""
+    expert = experts.build_model(algo, experts.make_env(spec), seed=0, buffer_size=1000)
+    trajs, _ = imitate.generate_rollouts(experts.policy_function(expert), spec, seed=0, episodes=4)
+    imitate.save_rollouts(trajs, tmp / "demos")
+    return imitate.load_transitions(tmp / "demos")
+
+
+def learner(spec, algo, cfg, demos, tmp: Path, *, seed: int, steps: int, trainer: str, buffer: int,
+            learning_starts: int | None = None):
+    return imitate.build_gail(algo, "sac", spec, demos, cfg, seed=seed, total_timesteps=steps,
+                              log_dir=tmp / f"log-{trainer}-{seed}", buffer_size=buffer, trainer=trainer,
+                              learning_starts=learning_starts)
+
+
+def train(g, steps: int) -> None:
+    """Rounds while a whole round fits (``capctl.pipeline``'s loop)."""
+    while g.gen.num_timesteps + g.trainer.gen_train_timesteps <= steps:
+        g.round()
+
+
+def timed(fn) -> tuple[float, float]:
+    """(wall s, CPU s of this process) of one call of ``fn``."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def report(label: str, times: dict[str, list[tuple[float, float]]], base: str, cand: str, steps: int, n: int,
+           target: float | None) -> None:
+    """Each side's repeats (wall / CPU s) and, for wall clock and CPU time, ``cand``'s steps/s (x ``n`` runs)
+    against ``base``'s with the ratio (and PASS / FAIL against ``target``, when there is one)."""
+    for name in (base, cand):
+        print(f"  {name:8s} per repeat (wall / CPU s): " + " ".join(f"{w:.1f}/{c:.1f}" for w, c in times[name]))
+    for k, clock in ((0, "wall clock"), (1, "CPU time")):
+        rc = n * steps / statistics.median(t[k] for t in times[cand])
+        rb = steps / statistics.median(t[k] for t in times[base])
+        if target is None:
+            print(f"{label} ({clock}, no target): {rc:,.0f} steps/s vs {rb:,.0f} steps/s, ratio {rc / rb:.3f}",
+                  flush=True)
+        else:
+            _util.result_line(f"{label} ({clock})", rc, rb, target)
+
+
+def setup(round_steps: int):
+    m = load_matrix(_util.REPO_ROOT / "experiments.toml")
+    spec, algo = m.env_spec("1"), m.algorithm("sac")
+    cfg = dataclasses.replace(m.imitation, gen_train_timesteps=round_steps)
+    tmp = Path(tempfile.mkdtemp(prefix="capctl-bench-gail-"))
+    demos = demonstrations(spec, algo, tmp)
+    _util.limit_torch_threads()
+    return spec, algo, cfg, demos, tmp
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--timesteps", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--round", type=int, default=1000, help="gen_train_timesteps per GAIL round")
+    ap.add_argument("--buffer", type=int, default=100_000)
+    ap.add_argument("--ftz-baseline", action="store_true", help="also time the SB3 learner with denormals flushed")
+    args = ap.parse_args(argv)
+    print(_util.machine_line())
+    spec, algo, cfg, demos, tmp = setup(args.round)
+    steps = args.timesteps - args.timesteps % args.round  # whole rounds
+
+    def run(trainer: str) -> None:
+        train(learner(spec, algo, cfg, demos, tmp, seed=0, steps=steps, trainer=trainer, buffer=args.buffer), steps)
+
+    def sb3() -> None:
+        run("sb3")
+
+    def lean() -> None:
+        run("lean")
+
+    def sb3_ftz() -> None:
+        with denormals_flushed():
+            sb3()
+
+    fns = {"sb3": sb3, "lean": lean, **({"sb3_ftz": sb3_ftz} if args.ftz_baseline else {})}
+    items = list(fns.items())
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in fns}
+    for i in range(args.repeats):  # ABBA for two, rotated for three
+        order = (items if i % 2 == 0 else items[::-1]) if len(items) == 2 else items[i % 3:] + items[:i % 3]
+        for name, fn in order:
+            times[name].append(timed(fn))
+    report("GAIL-SAC learner on LeanSAC vs SB3 learner", times, "sb3", "lean", steps, 1, TARGET)
+    if args.ftz_baseline:
+        report("lean learner vs SB3 learner with denormals flushed", times, "sb3_ftz", "lean", steps, 1, None)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
