@@ -15,6 +15,7 @@ search finds attitudes it cannot tell apart whose true errors differ by tens of 
 
 from __future__ import annotations
 
+import json
 import math
 
 import mujoco
@@ -106,3 +107,47 @@ def test_the_inertial_frame_misalignment_is_caught(matrix: Matrix):
     assert found >= 12
     assert math.degrees(gap_body) < 0.05
     assert math.degrees(gap_old) > 10.0, f"the old product went unnoticed (gap {math.degrees(gap_old):.2f} deg)"
+
+
+def test_runs_recorded_with_the_old_misalignment_never_mix_in(tmp_path, matrix):
+    """A run whose recorded env names the misalignment without its frame (every run of experiments
+    5-8 before the fix) is refused when rebuilt and left out of every report row, with a note."""
+    from capctl import pipeline
+    from capctl.config import ConfigError, env_spec_from_dict
+    from capctl.report import tables
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", tmp_path)
+    e = matrix.experiment(8)
+    exp_id = repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
+    new = pipeline.expert_config(matrix, "8", "sac", None, 0, "quick", None)
+    old = json.loads(json.dumps(new))
+    for p in old["env"]["perturbations"]:
+        if p["kind"] == "misalignment":
+            del p["params"]["frame"]
+    assert repo.config_hash(old) != repo.config_hash(new)
+    with pytest.raises(ConfigError, match="without its frame"):
+        env_spec_from_dict(old["env"], matrix.env.model_path.parent)
+    env_spec_from_dict(new["env"], matrix.env.model_path.parent)  # the new record rebuilds
+
+    ids = {}
+    for name, cfg in (("new", new), ("old", old)):  # the old run is the newer: per seed the newest would win
+        rid = repo.create_run(st, name=name, kind="expert", experiment_id=exp_id, config=cfg, versions={},
+                              git_commit=None, seed=0, algo="sac", reward="refined", profile="quick")
+        repo.finish_run(st, rid)
+        ev_cfg = {**pipeline.evaluation_config("8", matrix.env_spec(8), run_id=rid), "env": cfg["env"]}
+        eid = repo.create_run(st, name=f"{name}-eval", kind="evaluation", experiment_id=exp_id, config=ev_cfg,
+                              versions={}, git_commit=None, parent_run_id=rid, profile="quick")
+        repo.add_eval_results(st, eid, [{"state_index": i, "initial_error_deg": 90.0, "rms_deg": 5.0,
+                                         "duty_cycle": 0.9 if name == "new" else 0.1, "max_deg": 90.0,
+                                         "min_deg": 1.0, "episode_return": 0.0, "rate_limit_exceeded_s": None}
+                                        for i in range(6)])
+        repo.finish_run(st, eid)
+        ids[name] = rid
+    df = tables.paper_table(st, matrix, 3, profile="quick")
+    expert = df[df["row"] == "expert"]
+    assert list(expert["runs"]) == [str(ids["new"])]  # the old run is never taken
+    assert expert["duty cycle"].iloc[0] == pytest.approx(0.9)
+    assert any("pre-fix misalignment" in n and str(ids["old"]) in n for n in df.attrs["notes"])
+    st.dispose()
