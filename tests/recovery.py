@@ -96,7 +96,8 @@ def kill_holder(store: Store, stage: str, procs=()) -> dict:
     with store.session() as s:
         kept = set(s.scalars(select(Metric.id).where(Metric.run_id == run.id, Metric.step <= step)))
         status = s.scalar(select(Run.status).where(Run.id == run.id))
-    assert status == "running", f"run {run.id} ended ({status}) before the kill: the test lost its race"
+    # running, or already marked stale by a worker that saw its process gone: not finished
+    assert status in ("running", "stale"), f"run {run.id} ended ({status}) before the kill: the test lost its race"
     assert kept, "no curve before the checkpoint"
     return {"job": job.id, "run": run.id, "step": step, "kept": kept, "worker": job.worker, "pid": pid}
 

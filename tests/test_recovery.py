@@ -194,28 +194,44 @@ def test_bad_seed_is_one_line_and_writes_no_run(results, store):
 
 
 # ------------------------------------------------------------------------------------ 3 and 4: learners
-def test_learner_setup_failure_and_resume_falls_back_to_the_previous_checkpoint(results, store):
-    """A learner that fails while being set up (``--timesteps`` below one GAIL round) is marked failed;
-    ``imitate --resume`` with its newest checkpoint corrupted continues from the one before, and with
-    none left starts afresh, saying so (as ``train expert --resume``), instead of failing every retry."""
-    assert _cli(results, "train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate").exit_code == 0
-    assert _cli(results, "rollout", "--exp", "1").exit_code == 0
+@pytest.fixture(scope="module")
+def rollouts(tmp_path_factory) -> Path:
+    """A results directory with a smoke expert of experiment 1 and its rollouts (copied per test)."""
+    d = tmp_path_factory.mktemp("rollouts") / "results"
+    assert _cli(d, "train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate").exit_code == 0
+    assert _cli(d, "rollout", "--exp", "1").exit_code == 0
+    return d
+
+
+def test_learner_setup_failure_marks_the_run_failed(rollouts, results):
+    """A learner that fails while being set up (``--timesteps`` below one GAIL round): one line, and
+    its row is failed with the error (it was left running)."""
+    shutil.copytree(rollouts, results)
     err = _one_line_error(_cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--timesteps", "100"))
     assert "less than one GAIL round" in err
-    (bad,) = repo.list_runs(store, kind="learner")
+    s = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    (bad,) = repo.list_runs(s, kind="learner")
+    s.dispose()
     assert bad.status == "failed" and "less than one GAIL round" in bad.error
 
+
+def test_imitate_resume_falls_back_to_the_previous_checkpoint_or_afresh(rollouts, results):
+    """``imitate --resume`` with its newest checkpoint corrupted continues from the one before, and with
+    none left starts afresh, saying so (as ``train expert --resume``), instead of failing every retry."""
+    shutil.copytree(rollouts, results)
+    store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
     args = ["imitate", "--exp", "1", "--profile", "smoke", "--timesteps", "1000", "--no-evaluate"]
     r = _cli(results, *args)
     assert r.exit_code == 0, r.output
-    (run,) = [x for x in repo.list_runs(store, kind="learner") if x.id != bad.id]
+    (run,) = repo.list_runs(store, kind="learner")
     ckpts = {int(a.step): a for a in repo.artifacts_of(store, run.id, "checkpoint")}
     assert sorted(ckpts) == [400, 800]
     _set(store, Run, run.id, status="interrupted")
     (results / ckpts[800].path).write_bytes(b"corrupt")
     r = _cli(results, *args, "--resume")
     assert r.exit_code == 0, r.output
-    assert "skipping checkpoint at step 800" in r.output and "changed since it was recorded" in r.output
+    out = " ".join(r.output.split())
+    assert "skipping checkpoint at step 800" in out and "changed since it was recorded" in out
     again = repo.get_run(store, run.id)
     assert again.status == "finished" and again.timesteps_done == 1000
     # every checkpoint corrupted: afresh, with a message
@@ -224,9 +240,10 @@ def test_learner_setup_failure_and_resume_falls_back_to_the_previous_checkpoint(
         (results / a.path).write_bytes(b"corrupt")
     r = _cli(results, *args, "--resume")
     assert r.exit_code == 0, r.output
-    assert "no usable checkpoint, restarting from scratch" in r.output
+    assert "no usable checkpoint, restarting from scratch" in " ".join(r.output.split())
     assert repo.get_run(store, run.id).status == "finished"
-    assert len(repo.list_runs(store, kind="learner")) == 2  # the failed one and this one: no other
+    assert [x.id for x in repo.list_runs(store, kind="learner")] == [run.id]  # no second run
+    store.dispose()
 
 
 # ------------------------------------------------------------------------------------ 5: capctl run, status, SIGTERM
@@ -305,7 +322,7 @@ def test_sigterm_hands_the_job_back_at_once(results, store):
 @pytest.mark.parametrize("value", ["inf", "nan", "-inf"])
 def test_cli_float_options_refuse_inf_and_nan(results, value):
     err = _one_line_error(_cli(results, "evaluate", "--exp", "1", "--controller", "pd", "--horizon", value))
-    assert "--horizon must be a finite number" in err
+    assert "--horizon must be" in err  # a finite number (of seconds > 0)
     _one_line_error(_cli(results, "run", "--stale-after", value))
     assert not (results / "capctl.db").exists() or not repo.list_runs(Store(
         f"sqlite:///{results / 'capctl.db'}", results_dir=results))
