@@ -172,8 +172,9 @@ def test_pd_rollouts_feed_a_learner_that_is_no_paper_row(tmp_path):
     cfg = json.loads(lr["config"])
     assert lr["status"] == "finished" and cfg["expert_controller"] == "pd" and cfg["expert_run"] is None
     assert cfg["algo"]["buffer_size"] == load_matrix().profile("smoke").buffer_size
-    r = _cli(d, "report", "--table", "2", "--format", "csv")  # the learner was evaluated, yet is no row
-    assert "no row yet" in r.output and "no finished GAIL-SAC learner" in r.output
+    r = _cli(d, "report", "--table", "2", "--format", "csv", "--missing")  # the learner was evaluated, yet is no row
+    assert "no finished GAIL-SAC learner" in r.output
+    assert not any(line.startswith("1,learner") for line in r.output.splitlines()), r.output
     # bad input: both sources at once
     r = _cli(d, "rollout", "--exp", "1", "--controller", "pd", "--run", "1")
     assert r.exit_code == 2 and "not both" in r.output

@@ -141,7 +141,7 @@ def test_pd_evaluation_recorded_and_reused(tmp_path):
 
 def test_same_seed_same_result(tmp_path):
     """Reproducible: two identical trainings (forced) give identical curves and models."""
-    args = ["train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "400", "--seed", "7"]
+    args = ["train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "400", "--seed", "7", "--no-evaluate"]
     assert _cli(tmp_path, *args).exit_code == 0
     assert _cli(tmp_path, *args, "--force").exit_code == 0
     con = _db(tmp_path)
@@ -173,7 +173,7 @@ def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(tmp_path):
 
 def test_checkpoint_curve_records_the_papers_metrics_per_checkpoint(tmp_path):
     """``capctl evaluate --run ID --checkpoints``: each checkpoint evaluated once, into the run's curve."""
-    assert _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke").exit_code == 0
+    assert _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate").exit_code == 0
     r = _cli(tmp_path, "evaluate", "--run", "1", "--checkpoints", "--horizon", "5")
     assert r.exit_code == 0, r.output
     con = _db(tmp_path)
@@ -224,7 +224,7 @@ def test_checkpoint_curve_records_the_papers_metrics_per_checkpoint(tmp_path):
     png = tmp_path / "results" / "figures" / "ck.png"
     assert png.stat().st_size > 5000 and png.with_suffix(".pdf").exists()
     none = _cli(tmp_path, "plot", "runs", "--run", "1", "--metric", "eval_77s/duty_cycle")
-    assert none.exit_code == 1 and "capctl evaluate --run 1 --checkpoints --horizon 77" in none.output
+    assert none.exit_code == 1 and "evaluate --run 1 --checkpoints --horizon 77" in none.output
     assert _cli(tmp_path, "plot", "runs", "--run", "1,x").exit_code == 2
 
 
@@ -235,10 +235,10 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
     import json
 
     _, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n')
-    r = cli("train", "expert", "--exp", "1", "--profile", "smoke")
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate")
     assert r.exit_code == 0, r.output
     assert "Its model: the" in r.output and "validation states" in r.output
-    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep")
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep", "--no-evaluate")
     assert r.exit_code == 0, r.output
     con = _db(tmp_path)
     for run_id in (1, 2, 3):
@@ -295,8 +295,8 @@ def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
 
     toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n'
                                          "validation_every = 100\n")
-    assert cli("train", "expert", "--exp", "1", "--profile", "smoke").exit_code == 0
-    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep")
+    assert cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate").exit_code == 0
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--seeds", "1,2", "--lockstep", "--no-evaluate")
     assert r.exit_code == 0, r.output
     vspec = load_matrix(toml).env_spec(1, profile="smoke").with_overrides(eval_seed=7000001, eval_horizon_s=5.0)
     con = _db(tmp_path)
