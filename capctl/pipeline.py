@@ -45,7 +45,7 @@ class EvalOutcome:
 
 
 @contextmanager
-def _sigterm_as_interrupt():
+def sigterm_as_interrupt():
     """Let ``kill`` (SIGTERM) unwind like Ctrl-C, so the run is marked interrupted on the way out."""
     def handler(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")
@@ -489,7 +489,7 @@ class RunRecorder:
     def recording(self, steps_done: Callable[[], int]):
         """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed."""
         try:
-            with _sigterm_as_interrupt():
+            with sigterm_as_interrupt():
                 yield self
         except KeyboardInterrupt:
             _safe_flush(self.flush)
@@ -580,7 +580,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
                               parent_run_id=run_id, algo=controller or src.algo,
                               reward=spec.reward_name, profile=src.profile if run_id is not None else profile)
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             res = evaluate_policy(spec, policy, progress=progress)
     except KeyboardInterrupt:
         repo.end_run(store, eval_id, "interrupted", "interrupted")

@@ -15,12 +15,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import signal
 import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -449,25 +447,10 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
 
     torch.set_num_threads(1)
     worker = worker or repo.process_name()
-    with _sigterm_raises():
+    from capctl.pipeline import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():  # SIGTERM unwinds the worker like Ctrl-C: its job is handed back at once
         return _work_loop(store, matrix, worker, stale_after_s, heartbeat_s, poll_s, until_idle, on_event, lockstep)
-
-
-@contextmanager
-def _sigterm_raises():
-    """SIGTERM unwinds the worker like Ctrl-C (its job is handed back at once), in the main thread."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    try:
-        old = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not in the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
 
 
 def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, heartbeat_s: float, poll_s: float,
