@@ -135,6 +135,7 @@ def _fresh_database(pg_url: str, name: str) -> str:
     return pg_url.replace("/postgres?", f"/{name}?")
 
 
+@pytest.mark.slow  # 30-50 s of real kills and recoveries: run with -m slow
 def test_killed_workers_jobs_resume_on_another_host_on_postgres(pg_url, tmp_path):
     """Issue 22 on PostgreSQL, the documented multi-machine set-up: the expert's worker on host A and
     then the learner's worker on host B are SIGKILLed after a checkpoint; each job is handed back

@@ -120,6 +120,7 @@ def test_a_zombie_worker_is_dead_at_once(store):
         os.waitpid(pid, 0)
 
 
+@pytest.mark.slow  # 30-50 s of real kills and recoveries: run with -m slow
 def test_run_kills_expert_and_learner_workers_while_another_lives(results):
     """`capctl run --workers 3` on the smoke pipeline: the worker holding the expert job and then the
     one holding the learner job are SIGKILLed after a checkpoint; a worker that lives on resumes
@@ -147,6 +148,7 @@ def test_run_kills_expert_and_learner_workers_while_another_lives(results):
     assert f"worker {expert['worker']} died (signal 9)" in out
 
 
+@pytest.mark.slow  # 30-50 s of real kills and recoveries: run with -m slow
 def test_smoke_pipeline_killed_and_recovered_on_two_hosts(results, store):
     """The issue's "done when": the expert's worker on host A is killed after a checkpoint, a worker
     on host B resumes it; the learner's worker on B is killed, one on A resumes it. Exactly one
