@@ -9,6 +9,11 @@ itself in the tests.
 from __future__ import annotations
 
 import math
+import os
+import pwd
+import shutil
+import subprocess
+import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -144,6 +149,52 @@ def rollout() -> Callable:
         return all_obs, rewards, terms, truncs, infos
 
     return _rollout
+
+
+# --------------------------------------------------------------------------- PostgreSQL
+def _pg_bin(name: str) -> str | None:
+    found = shutil.which(name)
+    if found:
+        return found
+    for d in sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True):
+        if (d / name).exists():
+            return str(d / name)
+    return None
+
+
+@pytest.fixture(scope="module")
+def pg_url():
+    """A throwaway PostgreSQL cluster on a unix socket, one per test module (skips where none can start)."""
+    pytest.importorskip("psycopg", reason="psycopg is not installed (pip install -e '.[test]')")
+    initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
+    if not initdb or not pg_ctl:
+        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on this machine")
+    root = Path(tempfile.mkdtemp(prefix="capctl-pg-"))
+    data, sock = root / "data", root / "sock"
+    sock.mkdir()
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # initdb refuses to run as root
+        try:
+            user = pwd.getpwnam("postgres")
+        except KeyError:
+            user = pwd.getpwnam("nobody")
+        os.chown(root, user.pw_uid, user.pw_gid)
+        os.chown(sock, user.pw_uid, user.pw_gid)
+        root.chmod(0o755)
+        prefix = ["runuser", "-u", user.pw_name, "--"]
+    run = lambda *a: subprocess.run([*prefix, *a], check=True, capture_output=True, text=True, timeout=120)  # noqa
+    try:
+        run(initdb, "-D", str(data), "-U", "capctl", "--auth=trust", "-E", "UTF8")
+        run(pg_ctl, "-D", str(data), "-w", "-l", str(root / "log"), "-o",
+            f"-k {sock} -c listen_addresses='' -c fsync=off", "start")
+    except (subprocess.CalledProcessError, FileNotFoundError) as exc:
+        shutil.rmtree(root, ignore_errors=True)
+        pytest.skip(f"could not start a PostgreSQL server: {getattr(exc, 'stderr', exc)}")
+    try:
+        yield f"postgresql+psycopg://capctl@/postgres?host={sock}"
+    finally:
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(root, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- independent helpers
