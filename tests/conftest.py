@@ -151,6 +151,23 @@ def rollout() -> Callable:
     return _rollout
 
 
+# --------------------------------------------------------------------------- results databases
+@pytest.fixture
+def results(tmp_path: Path) -> Path:
+    """A results directory in the test's temp dir (not created: the first command makes it)."""
+    return tmp_path / "results"
+
+
+@pytest.fixture
+def store(results: Path):
+    """The SQLite results database of ``results``."""
+    from capctl.store.db import Store
+
+    s = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    yield s
+    s.dispose()
+
+
 # --------------------------------------------------------------------------- PostgreSQL
 def _pg_bin(name: str) -> str | None:
     found = shutil.which(name)

@@ -17,21 +17,8 @@ from capctl import queue
 from capctl.cli import app
 from capctl.config import load_matrix
 from capctl.store import repo
-from capctl.store.db import Store
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def results(tmp_path):
-    return tmp_path / "results"
-
-
-@pytest.fixture
-def store(results):
-    s = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
-    yield s
-    s.dispose()
 
 
 def _worker(results, name, stale_after=120.0):

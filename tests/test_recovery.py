@@ -43,18 +43,6 @@ from capctl.store.models import SCHEMA_VERSION, Job, Run, SchemaInfo
 PIPELINE_RUNS = {"expert": 1, "rollout": 1, "learner": 1, "evaluation": 3}
 
 
-@pytest.fixture
-def results(tmp_path):
-    return tmp_path / "results"
-
-
-@pytest.fixture
-def store(results):
-    s = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
-    yield s
-    s.dispose()
-
-
 def _cli(results: Path, *args: str):
     return CliRunner().invoke(app, ["--results", str(results), *args])
 
