@@ -29,7 +29,7 @@ from recovery import (
     wait_for,
     worker,
 )
-from sqlalchemy import update
+from sqlalchemy import text, update
 from typer.testing import CliRunner
 
 from capctl import queue
@@ -409,6 +409,26 @@ def test_two_commands_create_a_new_database_at_once(tmp_path):
         with s.session() as ss:
             assert [i.version for i in ss.query(SchemaInfo)] == [SCHEMA_VERSION]
         s.dispose()
+
+
+
+def test_a_new_database_opens_while_another_process_holds_its_write_lock(tmp_path):
+    """SQLite answers "database is locked" at once, without the busy timeout, to a connection that
+    switches a new file to WAL while another holds its write lock: the race the test above loses
+    about 1 time in 100 (CI, session 10). Held here on purpose for 1 s: the store waits, then opens."""
+    import threading
+
+    holder = sqlite3.connect(tmp_path / "capctl.db", check_same_thread=False, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")
+    threading.Timer(1.0, lambda: holder.execute("COMMIT")).start()
+    t0 = time.monotonic()
+    s = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    assert time.monotonic() - t0 >= 0.9  # it waited for the holder rather than racing it
+    with s.session() as ss:
+        assert [i.version for i in ss.query(SchemaInfo)] == [SCHEMA_VERSION]
+        assert ss.execute(text("PRAGMA journal_mode")).scalar() == "wal"
+    s.dispose()
+    holder.close()
 
 
 # ------------------------------------------------------------------------------------ 10: docs

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import random
 import sqlite3
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -242,12 +244,32 @@ def _connect_read_only(path: Path) -> sqlite3.Connection:
     return sqlite3.connect(base + "&immutable=1", uri=True, timeout=30, check_same_thread=False)
 
 
+#: how long a new connection retries switching a database to WAL while others hold it (seconds)
+WAL_SWITCH_WAIT_S = 30.0
+
+
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA journal_mode=WAL")
+    _set_wal(cur)
     cur.execute("PRAGMA foreign_keys=ON")
     cur.execute("PRAGMA synchronous=NORMAL")
     cur.close()
+
+
+def _set_wal(cur) -> None:
+    """Switch to WAL, retrying while another connection holds the file. Switching a new database's
+    journal mode needs its exclusive lock, and SQLite answers "database is locked" at once, without
+    the busy timeout, to a connection that reads while another takes that lock (five processes
+    opening one new database: about 3 in 100 failed); WAL is then set by whichever won."""
+    deadline = time.monotonic() + WAL_SWITCH_WAIT_S
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.02 + 0.08 * random.random())
 
 
 def _sqlite_pragmas_ro(dbapi_conn, _record) -> None:
