@@ -38,6 +38,7 @@ __all__ = ["STAGES", "ABLATIONS", "expand", "add_job", "claim", "run_job", "work
            "dead_jobs", "adopt"]
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
+TRAINERS = ("lean", "lockstep", "sb3")
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
 JOB_STALE_AFTER_S = 120.0
 HEARTBEAT_S = 10.0
@@ -104,9 +105,19 @@ class Expansion:
 
 def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
            ablations: Sequence[str] = (), seeds: Sequence[int] = (0,), profile: str = "quick",
-           baseline: bool = True, max_attempts: int = 3) -> Expansion:
-    """Queue the pipeline for these experiments (idempotent: queuing twice adds nothing)."""
+           baseline: bool = True, max_attempts: int = 3, trainer: str | None = None) -> Expansion:
+    """Queue the pipeline for these experiments (idempotent: queuing twice adds nothing).
+
+    ``trainer`` fixes how the SAC experts and GAIL-SAC learners train (``lean``, ``lockstep``,
+    ``sb3``; None: each one's default, :func:`capctl.pipeline.default_trainer`). It is part of the
+    job, so the run a job makes never depends on the worker that claims it: only ``lockstep`` jobs
+    train together under ``capctl run --lockstep N``, and one of them alone is a lockstep group of one.
+    DDPG experts and GAIL-PPO learners have one trainer each and ignore it.
+    """
     from capctl import pipeline
+
+    if trainer is not None and trainer not in TRAINERS:
+        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
 
     bad = [s for s in stages if s not in STAGES]
     if bad:
@@ -144,9 +155,13 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
                     continue
                 spec = {"exp": e.key, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
-                cfg = pipeline.expert_config(matrix, e.key, algo, reward, seed, profile, None)
+                kind = matrix.algorithm(algo).kind
+                t = _job_trainer(trainer, pipeline.default_trainer(kind) if kind == "sac" else None)
+                if t is not None:
+                    spec["trainer"] = t
+                cfg = pipeline.expert_config(matrix, e.key, algo, reward, seed, profile, None, t)
                 done = repo.find_run(store, repo.config_hash(cfg), "expert", ["finished"])
-                label = f"expert {algo}{'/' + reward if reward else ''} exp {e.key} seed {seed}"
+                label = f"expert {algo}{'/' + reward if reward else ''} exp {e.key} seed {seed}{f' ({t})' if t else ''}"
                 ex = add("expert", e.key, label, spec, done_run=done.id if done else None)
                 evaluate(ex, e.key, label)
                 if algo != "sac" or reward is not None or e.key not in LEARNER_EXPERIMENTS:
@@ -164,10 +179,23 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 for learner, buf in learners:
                     lspec = {"exp": e.key, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
                              "profile": profile}
-                    llabel = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {e.key} seed {seed}"
+                    lt = _job_trainer(trainer, pipeline.default_learner_trainer("gail", learner)
+                                      if learner == "sac" else None)
+                    if lt is not None:
+                        lspec["trainer"] = lt
+                    llabel = (f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {e.key} seed {seed}"
+                              f"{f' ({lt})' if lt else ''}")
                     lj = add("imitate", e.key, llabel, lspec, deps=[ro])
                     evaluate(lj, e.key, llabel)
     return Expansion(ids, created)
+
+
+def _job_trainer(asked: str | None, default: str | None) -> str | None:
+    """The trainer a job records: none for its default (so that jobs queued before trainers were
+    part of a job keep their keys) or where the run has a single trainer (``default`` None)."""
+    if asked is None or default is None or asked == default:
+        return None
+    return asked
 
 
 # ------------------------------------------------------------------------------------ claiming
@@ -315,15 +343,19 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
 
     sp = job.spec
     if job.stage == "expert":
+        if sp.get("trainer") == "lockstep":  # a lockstep job alone: a lockstep group of one
+            return pipeline.train_experts_lockstep(store, matrix, pairs=[(sp["exp"], sp["seed"])], algo=sp["algo"],
+                                                   reward=sp["reward"], profile=sp["profile"],
+                                                   timesteps=sp.get("timesteps"), resume="auto")[0].run_id
         return pipeline.train_expert(store, matrix, exp=sp["exp"], algo=sp["algo"], reward=sp["reward"],
                                      seed=sp["seed"], profile=sp["profile"], timesteps=sp.get("timesteps"),
-                                     resume="auto").run_id
+                                     resume="auto", trainer=sp.get("trainer")).run_id
     if job.stage == "rollout":
         return pipeline.rollout(store, matrix, exp=sp["exp"], run_id=_dep_run(store, job), seed=sp["seed"])[0]
     if job.stage == "imitate":
         return pipeline.imitate(store, matrix, exp=sp["exp"], method=sp["method"], learner=sp["learner"],
                                 expert_buffer=sp["expert_buffer"], seed=sp["seed"], profile=sp["profile"],
-                                rollout_run=_dep_run(store, job), resume="auto").run_id
+                                rollout_run=_dep_run(store, job), resume="auto", trainer=sp.get("trainer")).run_id
     if job.stage == "evaluate":
         if sp.get("controller"):
             return pipeline.evaluate(store, matrix, exp=sp["exp"], controller=sp["controller"],
@@ -350,8 +382,11 @@ def _lockstep_key(job: Job) -> tuple | None:
     """Jobs with the same key train together in lockstep: SAC expert jobs of the same algorithm preset,
     reward, profile and budget override (the same network shapes and update rule), and GAIL-SAC
     learner jobs of the same profile and budget override (their generators' preset is their experts',
-    the profile's SAC; any expert buffer: the discriminators stay separate)."""
+    the profile's SAC; any expert buffer: the discriminators stay separate). Only jobs queued with
+    the lockstep trainer: any other job trains alone, as its trainer says."""
     sp = job.spec
+    if sp.get("trainer") != "lockstep":
+        return None
     if job.stage == "imitate" and sp.get("method") == "gail" and sp.get("learner") == "sac":
         return ("imitate", sp["profile"], sp.get("timesteps"))
     if job.stage != "expert" or sp.get("algo") != "sac":

@@ -349,13 +349,14 @@ def test_queue_groups_ready_learner_jobs_in_lockstep(results):
     jobs = []
     for seed in (7, 8):
         spec = {"exp": "1", "method": "gail", "learner": "sac", "expert_buffer": None, "seed": seed,
-                "profile": "smoke"}
+                "profile": "smoke", "trainer": "lockstep"}
         jobs.append(queue.add_job(store, "imitate", "1", f"gail-sac exp 1 seed {seed}", spec, deps=[ro])[0])
     expert_job, _ = queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None,
                                                                    "seed": 0, "profile": "smoke"})
     by_id = {j.id: j for j in queue.jobs(store)}
     assert queue._lockstep_key(by_id[jobs[0]]) == queue._lockstep_key(by_id[jobs[1]]) is not None
     assert queue._lockstep_key(by_id[jobs[0]]) != queue._lockstep_key(by_id[expert_job])
+    assert queue._lockstep_key(by_id[expert_job]) is None  # queued with its default trainer (lean): alone
     events = []
     queue.work(store, load_matrix(), worker="t", poll_s=0.05, lockstep=3,
                on_event=lambda what, job, detail: events.append((what, job.id, detail)))

@@ -13,10 +13,12 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from capctl import queue
+from capctl import pipeline, queue
 from capctl.cli import app
 from capctl.config import load_matrix
+from capctl.errors import UserError
 from capctl.store import repo
+from capctl.store.db import Store
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,9 +138,11 @@ def test_run_exp_smoke_prints_table_2(results):
 
 
 def test_worker_trains_ready_experts_in_lockstep(store, results):
-    """Three ready SAC expert jobs, one worker with --lockstep 4: one lockstep group, three runs."""
+    """Four ready SAC expert jobs queued with the lockstep trainer, one worker with --lockstep 3: a
+    lockstep group of three, then the fourth alone as a lockstep group of one (its trainer is the job's)."""
     m = load_matrix()
-    queue.expand(store, m, experiments=["1", "2"], stages=["expert"], profile="smoke", seeds=[0, 1])
+    queue.expand(store, m, experiments=["1", "2"], stages=["expert"], profile="smoke", seeds=[0, 1],
+                 trainer="lockstep")
     assert sum(j.stage == "expert" for j in queue.jobs(store)) == 4
     events = []
     n = queue.work(store, m, worker="w", lockstep=3, on_event=lambda ev, job, msg: events.append((ev, job.id, msg)))
@@ -147,6 +151,54 @@ def test_worker_trains_ready_experts_in_lockstep(store, results):
     assert sum(1 for ev, _, msg in events if ev == "start" and msg == "lockstep x3") == 3
     runs = repo.list_runs(store, kind="expert")
     assert len(runs) == 4 and {r.status for r in runs} == {"finished"}
-    # three trained together; the fourth, alone, with the single-run default (LeanSAC)
-    assert sorted(r.config.get("trainer", "sb3") for r in runs) == ["lean", "lockstep", "lockstep", "lockstep"]
+    assert [r.config.get("trainer") for r in runs] == ["lockstep"] * 4
     assert {j.run_id for j in queue.jobs(store) if j.stage == "expert"} == {r.id for r in runs}
+
+
+def test_a_jobs_run_never_depends_on_the_worker_that_claims_it(tmp_path):
+    """The same queue drained by a worker with --lockstep 1 and by one with --lockstep 3 makes runs of
+    the same identities; jobs queued with the default trainer are never grouped."""
+    m = load_matrix()
+    made = {}
+    for trainer in (None, "lockstep"):
+        for n in (1, 3):
+            d = tmp_path / f"{trainer}-{n}"
+            st = Store(f"sqlite:///{d / 'capctl.db'}", results_dir=d)
+            queue.expand(st, m, experiments=["1", "2"], stages=["expert"], profile="smoke", trainer=trainer,
+                         baseline=False)
+            events = []
+            queue.work(st, m, worker="w", lockstep=n, on_event=lambda ev, job, msg: events.append(msg))
+            made[trainer, n] = sorted(r.config_hash for r in repo.list_runs(st, kind="expert"))
+            if trainer is None:
+                assert "lockstep x2" not in events  # a lean job trains alone under any worker
+            st.dispose()
+        assert made[trainer, 1] == made[trainer, 3]
+    assert made[None, 1] != made["lockstep", 1]  # the trainer is part of the run's identity
+    expected = sorted(repo.config_hash(pipeline.expert_config(m, k, "sac", None, 0, "smoke", None, "lockstep"))
+                      for k in ("1", "2"))
+    assert made["lockstep", 3] == expected
+
+
+def test_queue_trainer_is_checked_and_named_in_the_job(store, results):
+    m = load_matrix()
+    with pytest.raises(UserError, match="unknown trainer 'fast'"):
+        queue.expand(store, m, experiments=["1"], stages=["expert"], profile="smoke", trainer="fast")
+    assert queue.jobs(store) == []
+    # DDPG has one trainer: an ablation queued with --trainer lockstep keeps SB3's own update
+    queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
+                 trainer="lockstep", baseline=False)
+    specs = {j.spec["algo"]: j for j in queue.jobs(store)}
+    assert specs["sac"].spec["trainer"] == "lockstep" and "(lockstep)" in specs["sac"].label
+    assert "trainer" not in specs["ddpg"].spec
+    # --trainer lean is the default: the same jobs as none
+    assert queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
+                        trainer="lean", baseline=False).created == 1  # the lean SAC expert; DDPG's is there
+    assert queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
+                        baseline=False).created == 0
+    r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--trainer", "fast",
+                                 "--profile", "smoke"])
+    assert r.exit_code == 2 and "unknown trainer 'fast'" in r.output
+    r = CliRunner().invoke(app, ["--results", str(results), "run", "--trainer", "lockstep"])
+    assert r.exit_code == 2 and "--trainer goes with --exp" in r.output
+
+

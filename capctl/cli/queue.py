@@ -21,13 +21,17 @@ def _list(text: str | None, default: tuple[str, ...] = ()) -> list[str]:
 
 
 def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: str, profile: str,
-           max_attempts: int):
+           max_attempts: int, trainer: str | None = None):
     from capctl import queue
 
     keys = queue.parse_experiments(m, exp)
     return queue.expand(st, m, experiments=keys, stages=_list(stages, queue.STAGES),
                         ablations=_list(ablations), seeds=int_list(seeds, "--seeds"), profile=profile,
-                        max_attempts=max_attempts)
+                        max_attempts=max_attempts, trainer=trainer)
+
+
+_TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean (the default), lockstep (what run "
+                 "--lockstep N groups), sb3; part of each job (docs/queue.md)")
 
 
 @app.command("queue")
@@ -39,6 +43,7 @@ def queue_cmd(
     seeds: Annotated[str, typer.Option("--seeds", help="seeds, e.g. 0,1,2")] = "0",
     profile: Annotated[str, typer.Option("--profile", "-p")] = "quick",
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="tries per job before it fails")] = 3,
+    trainer: Annotated[str | None, typer.Option("--trainer", help=_TRAINER_HELP)] = None,
 ) -> None:
     """Expand the matrix into jobs with their dependencies (queuing twice adds nothing)."""
     try:
@@ -47,7 +52,7 @@ def queue_cmd(
         if max_attempts < 1:
             raise UserError("--max-attempts must be >= 1")
         st = store()
-        out = _queue(m, st, exp, stages, ablations, seeds, profile, max_attempts)
+        out = _queue(m, st, exp, stages, ablations, seeds, profile, max_attempts, trainer)
     except CapctlError as exc:
         fail(exc)
     console.print(f"{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
@@ -106,8 +111,10 @@ def run_cmd(
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address (default: "
                                                                    "RAY_ADDRESS or a local Ray)")] = None,
     lockstep: Annotated[int, typer.Option("--lockstep", help="local workers: train up to N ready SAC expert "
-                                                             "(or GAIL-SAC learner) jobs together in one process "
-                                                             "(docs/lockstep.md)")] = 1,
+                                                             "(or GAIL-SAC learner) jobs queued with --trainer "
+                                                             "lockstep together in one process (docs/lockstep.md)")
+                        ] = 1,
+    trainer: Annotated[str | None, typer.Option("--trainer", help="for --exp: " + _TRAINER_HELP)] = None,
 ) -> None:
     """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first.
 
@@ -126,13 +133,15 @@ def run_cmd(
             raise UserError(f"--workers must be >= 0 (0: one per core), got {workers}")
         if lockstep < 1:
             raise UserError("--lockstep must be >= 1")
+        if trainer is not None and exp is None:
+            raise UserError("--trainer goes with --exp: it is part of the jobs it queues (queued jobs keep theirs)")
         if lockstep > 1 and backend == "ray":
             raise UserError("--lockstep is for local workers; Ray tasks train one run each")
         queue.check_timing(stale_after, heartbeat)
         _refuse_memory_db()
         st = store()
         if exp is not None:
-            out = _queue(m, st, exp, None, None, seeds, profile, 3)
+            out = _queue(m, st, exp, None, None, seeds, profile, 3, trainer)
             console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
         if backend == "ray":
             from capctl.config import default_matrix_path
