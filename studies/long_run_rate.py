@@ -1,0 +1,65 @@
+"""Long-run training rates from checkpoint times: steps/s of real runs, experts beside learners.
+
+    python studies/long_run_rate.py --results DIR RUN [RUN ...]      # e.g. 2 3 22 23
+    python studies/long_run_rate.py --results DIR --after 200000 --all
+
+A run's rate between two consecutive checkpoints is (step difference) / (time between their
+``created_at``). Intervals that span a stop and a resume (longer than 3 x the run's median
+interval) are left out, so a run resumed in a later session is measured on its training time
+only. Printed per run: its kind, trainer, the median rate over the intervals that start at or
+after ``--after`` steps (long-run: the replay buffer full, the networks large in their Adam state),
+the min-max of those rates, and how many intervals. Runs of one lockstep process each report
+their own rate; their sum is the process's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+from capctl.store import repo
+from capctl.store.db import Store, default_db_url
+
+
+def intervals(store: Store, run_id: int) -> list[tuple[int, float]]:
+    """(start step, steps/s) of each interval between consecutive checkpoints of a run."""
+    cks = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step or 0)
+    out = []
+    for a, b in zip(cks, cks[1:]):
+        dt = (b.created_at - a.created_at).total_seconds()
+        if dt > 0 and b.step > a.step:
+            out.append((a.step, (b.step - a.step) / dt, dt))
+    if not out:
+        return []
+    typical = statistics.median(dt for _, _, dt in out)
+    return [(s, r) for s, r, dt in out if dt <= 3 * typical]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", type=Path, default=Path("results"))
+    ap.add_argument("--db", default=None)
+    ap.add_argument("--after", type=int, default=200_000, help="long run: intervals from this step on")
+    ap.add_argument("--all", action="store_true", help="every expert and learner run")
+    ap.add_argument("runs", nargs="*", type=int)
+    a = ap.parse_args()
+    store = Store(a.db or default_db_url(a.results), results_dir=a.results, create=False)
+    ids = a.runs or ([r.id for r in repo.list_runs(store) if r.kind in ("expert", "learner")] if a.all else [])
+    print(f"| run | kind | exp | trainer | steps/s from {a.after:,} (median) | min-max | intervals |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for rid in ids:
+        run = repo.get_run(store, rid)
+        rates = [r for s, r in intervals(store, rid) if s >= a.after]
+        trainer = run.config.get("trainer", "sb3")
+        exp = run.config.get("experiment", "?")
+        if not rates:
+            print(f"| {rid} | {run.kind} | {exp} | {trainer} | - | - | 0 |")
+            continue
+        print(f"| {rid} | {run.kind} | {exp} | {trainer} | {statistics.median(rates):.0f} | "
+              f"{min(rates):.0f}-{max(rates):.0f} | {len(rates)} |")
+    store.dispose()
+
+
+if __name__ == "__main__":
+    main()
