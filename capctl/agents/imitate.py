@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -46,9 +47,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from capctl.agents.experts import FreshInfoVecEnv, linear_schedule
+from capctl.agents.experts import FreshInfoVecEnv, linear_schedule, policy_function
 from capctl.agents.lean_sac import LeanSAC
 from capctl.config import AlgoSpec, EnvSpec, ImitationSpec
 from capctl.sim.env import CapstoneAttitudeEnv
@@ -274,6 +276,31 @@ class GailLearner:
         """GAIL's current processed reward (what SAC's sampled batches are relabeled with)."""
         return self.trainer.reward_train.predict_processed(obs, acts, next_obs, dones)
 
+    # A checkpoint is three files: the generator's SB3 zip (``gen.save``), the discriminator and, for
+    # SAC, the generator's replay buffer. imitation has no public accessor for the discriminator's
+    # network and optimiser as it trains them (``_reward_net``, ``_disc_opt``): they are reached here only.
+    def save_discriminator(self, path: Path) -> None:
+        """The discriminator's weights and its optimiser's state (a plain tensor file)."""
+        torch.save({"reward_net": self.trainer._reward_net.state_dict(),
+                    "disc_opt": self.trainer._disc_opt.state_dict()}, path)
+
+    def load_discriminator(self, path: Path) -> None:
+        state = torch.load(path, weights_only=True)
+        self.trainer._reward_net.load_state_dict(state["reward_net"])
+        self.trainer._disc_opt.load_state_dict(state["disc_opt"])
+
+    def load_generator(self, path: Path, step: int) -> None:
+        """The generator's weights from its checkpoint zip, its step count set back to ``step``."""
+        self.gen.set_parameters(str(path), exact_match=True, device="cpu")
+        self.gen.num_timesteps = step
+
+    def save_replay_buffer(self, path: Path) -> None:
+        """The SAC generator's replay buffer (the one inside imitation's ReplayBufferRewardWrapper)."""
+        save_to_pkl(path, self.gen.replay_buffer.replay_buffer)
+
+    def load_replay_buffer(self, path: Path) -> None:
+        self.gen.replay_buffer.replay_buffer = load_from_pkl(path)
+
 
 GAIL_TRAINERS = {"sac": ("lean", "sb3"), "ppo": ("sb3",)}
 
@@ -350,6 +377,12 @@ def load_bc_policy(spec: EnvSpec, cfg: ImitationSpec, path: Path) -> ActorCritic
     policy = bc_policy(spec, cfg)
     policy.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
     return policy
+
+
+def bc_policy_function(policy: ActorCriticPolicy) -> Callable[[np.ndarray], np.ndarray]:
+    """The batched deterministic policy of a BC network (:func:`capctl.agents.experts.policy_function`,
+    which takes an algorithm: anything with a ``.policy``)."""
+    return policy_function(SimpleNamespace(policy=policy))  # type: ignore[arg-type]
 
 
 def train_bc(spec: EnvSpec, demos: Transitions, cfg: ImitationSpec, *, seed: int, log_dir: Path,

@@ -1,0 +1,116 @@
+"""Rollout runs: a finished expert's (or a controller's) demonstrations in imitation's format."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from typing import Any
+
+from capctl.config import Matrix, env_spec_from_dict, env_spec_to_dict
+from capctl.errors import UserError
+from capctl.evaluation.runner import make_controller
+from capctl.pipeline.runs import RunRecorder, run_dir, start_run
+from capctl.pipeline.weights import _load_policy
+from capctl.store import repo
+from capctl.store.db import Store
+
+
+def _latest_finished(store: Store, kind: str, exp_key: str, **where: Any):
+    runs = [r for r in repo.list_runs(store, kind=kind, experiment_key=exp_key) if r.status == "finished"
+            and all(getattr(r, k) == v for k, v in where.items())]
+    return runs[-1] if runs else None
+
+
+def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None, episodes: int | None = None,
+            timesteps: int | None = None, seed: int = 0, force: bool = False, controller: str | None = None,
+            profile: str = "quick", checkpoint: int | None = None) -> tuple[int, dict[str, Any], bool]:
+    """Roll out a finished expert (deterministically) into imitation's format; (run id, stats, reused).
+
+    ``controller="pd"`` rolls out the classical baseline instead (on the matrix's env of ``profile``):
+    demonstrations from a controller that already points, for studying the imitation step on its own.
+    Learners of such rollouts are never rows of the paper's tables (those imitate a SAC expert).
+    ``checkpoint``: roll out the expert's checkpoint at that step instead of its model (recorded as
+    ``expert_step``).
+    """
+    e = matrix.experiment(exp)
+    if controller is not None:
+        return _controller_rollout(store, matrix, e, controller, profile, episodes, timesteps, seed, force)
+    if run_id is not None:
+        expert = repo.get_run(store, run_id)
+        if expert.kind != "expert" or expert.status != "finished":
+            raise UserError(f"run {run_id} is a {expert.status} {expert.kind} run, not a finished expert")
+        if expert.experiment.key != e.key:
+            raise UserError(f"run {run_id} is an expert of experiment {expert.experiment.key}, not {e.key}")
+    else:
+        expert = _latest_finished(store, "expert", e.key, algo="sac", reward="refined")
+        if expert is None:
+            raise UserError(f"no finished SAC expert for experiment {e.key}: train one with "
+                            f"`capctl train expert --exp {e.key}`")
+    if episodes is None and timesteps is None:
+        episodes = matrix.imitation_for(expert.profile or "quick").rollout_episodes
+    if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
+        raise UserError("--episodes and --timesteps must be > 0")
+    cfg = rollout_config(e.key, expert.id, expert.config["env"], episodes=episodes, timesteps=timesteps, seed=seed,
+                         checkpoint=checkpoint)
+    stored = None if force else _stored_rollout(store, cfg)
+    if stored is not None:
+        return stored
+    spec = env_spec_from_dict(expert.config["env"], matrix.env.model_path.parent)
+    policy = _load_policy(store, expert, matrix.env.model_path.parent, checkpoint)
+    at = f"at{checkpoint}" if checkpoint is not None else ""
+    rid = start_run(store, e, name=f"{e.label}__rollout__expert{expert.id}{at}__seed{seed}", kind="rollout",
+                    config=cfg, seed=seed, algo=expert.algo, reward=expert.reward, profile=expert.profile,
+                    parent_run_id=expert.id)
+    return rid, _record_rollout(store, rid, e, policy, spec, seed, episodes, timesteps), False
+
+
+def rollout_config(exp_key: str, expert_run: int, env: dict[str, Any], *, episodes: int | None,
+                   timesteps: int | None, seed: int, checkpoint: int | None = None) -> dict[str, Any]:
+    """The resolved config (the identity) of a rollout of expert run ``expert_run``."""
+    cfg = {"kind": "rollout", "experiment": exp_key, "expert_run": expert_run, "episodes": episodes,
+           "timesteps": timesteps, "seed": seed, "deterministic": True, "env": env}
+    if checkpoint is not None:  # recorded only when given, so rollouts of the model keep their identity
+        cfg["expert_step"] = int(checkpoint)
+    return cfg
+
+
+def _stored_rollout(store: Store, cfg: dict[str, Any]) -> tuple[int, dict[str, Any], bool] | None:
+    """(run id, stats, True) of a finished rollout of exactly ``cfg`` that kept its artifact, else None."""
+    done = repo.find_run(store, repo.config_hash(cfg), "rollout", ["finished"])
+    art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
+    return (done.id, dict(art.meta or {}), True) if art is not None else None
+
+
+def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profile: str, episodes: int | None,
+                        timesteps: int | None, seed: int, force: bool) -> tuple[int, dict[str, Any], bool]:
+    spec = matrix.env_spec(e.key, profile=profile)
+    ctrl = make_controller(spec, controller)  # unknown names: a UserError listing the known ones
+    if episodes is None and timesteps is None:
+        episodes = matrix.imitation_for(profile).rollout_episodes
+    if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
+        raise UserError("--episodes and --timesteps must be > 0")
+    cfg = {"kind": "rollout", "experiment": e.key, "expert_run": None, "controller": controller,
+           "episodes": episodes, "timesteps": timesteps, "seed": seed, "deterministic": True,
+           "env": env_spec_to_dict(spec)}
+    stored = None if force else _stored_rollout(store, cfg)
+    if stored is not None:
+        return stored
+    rid = start_run(store, e, name=f"{e.label}__rollout__{controller}__seed{seed}", kind="rollout", config=cfg,
+                    seed=seed, algo=controller, reward=spec.reward_name, profile=profile)
+    return rid, _record_rollout(store, rid, e, ctrl.act, spec, seed, episodes, timesteps), False
+
+
+def _record_rollout(store: Store, rid: int, e, policy, spec, seed: int, episodes: int | None,
+                    timesteps: int | None) -> dict[str, Any]:
+    from capctl.agents import imitate
+
+    rec = RunRecorder(store, rid)
+    with rec.recording(lambda: 0):
+        trajs, stats = imitate.generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
+        path = run_dir(store, rid, f"{e.label}-rollout") / "trajectories"
+        imitate.save_rollouts(trajs, path)
+        meta = asdict(stats)
+        repo.add_artifact(store, rid, "rollouts", path, meta=meta)
+        rec.metrics(0, {f"rollout/{k}": float(v) for k, v in meta.items()})
+        repo.heartbeat(store, rid, stats.transitions)
+    repo.end_run(store, rid, "finished", timesteps_done=stats.transitions)
+    return meta

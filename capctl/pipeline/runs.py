@@ -1,0 +1,153 @@
+"""What every stage shares: a run's outcome, its row (:func:`start_run`) and directory, the recorder
+of its curve and status, and its recorded config read back as specs."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import sys
+import traceback
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from capctl.config import AlgoSpec, ImitationSpec
+from capctl.evaluation.batch import EvaluationResult
+from capctl.provenance import git_commit, package_versions
+from capctl.store import repo
+from capctl.store.db import Store
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class TrainOutcome:
+    run_id: int
+    status: str  # "finished" | "already-finished"
+    timesteps: int
+    steps_per_s: float | None = None
+    selected: dict[str, Any] | None = None  # model_selection: the model artifact's meta
+
+
+@dataclass
+class EvalOutcome:
+    run_id: int
+    result: EvaluationResult | None
+    reused: bool
+    per_state: list[dict[str, Any]]
+    trace_path: Path | None
+    label: str  # what was evaluated: ``run7``, ``run7at300000`` (``step``) or the controller's name
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Let ``kill`` (SIGTERM) unwind like Ctrl-C, so the run is marked interrupted on the way out."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not in the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], **columns: Any) -> int:
+    """The id of a new run row of experiment ``e`` (a ``capctl.config`` experiment; its row is made or
+    refreshed first) with ``config`` as its identity, the package versions and git commit it runs
+    with, and ``columns`` (seed, algo, reward, profile, total_timesteps, parent_run_id). Every stage
+    opens its runs here."""
+    exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
+    return repo.create_run(store, name=name, kind=kind, experiment_id=exp_id, config=config,
+                           versions=package_versions(), git_commit=git_commit(), **columns)
+
+
+def run_dir(store: Store, run_id: int, name: str) -> Path:
+    d = store.results_dir / "runs" / f"{run_id:05d}-{name}"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _imitation_from(cfg: dict[str, Any]):
+    """The ImitationSpec a learner run recorded (JSON lists back to tuples)."""
+    return ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+
+
+def _algo_from(cfg: dict[str, Any]):
+    """The AlgoSpec a run recorded (its ``net_arch`` list back to a tuple)."""
+    d = dict(cfg)
+    d["net_arch"] = tuple(d["net_arch"])
+    return AlgoSpec(**d)
+
+
+def warn(msg: str) -> None:
+    """A note for the user on stderr (the pipeline's only output of its own)."""
+    print(f"capctl: {msg}", file=sys.stderr)
+
+
+def _drop_artifacts_after(store: Store, run_id: int, kind: str, step: int) -> None:
+    """Remove a run's ``kind`` artifacts (rows and files) recorded after ``step`` (a resume's start)."""
+    _remove_artifacts(store, [a for a in repo.artifacts_of(store, run_id, kind)
+                              if a.step is not None and int(a.step) > step])
+
+
+def _remove_artifacts(store: Store, arts) -> None:
+    """Delete these artifacts' files (or folders) under the results directory, and their rows."""
+    for a in arts:
+        p = store.results_dir / a.path
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        repo.remove_artifact(store, a.id)
+
+
+class RunRecorder:
+    """Buffered learning-curve writes, heartbeats, and the run's status on the way out."""
+
+    def __init__(self, store: Store, run_id: int) -> None:
+        self.store, self.run_id = store, run_id
+        self._buf: list[tuple[int, str, float]] = []
+
+    def metrics(self, step: int, vals: dict[str, float]) -> None:
+        self._buf.extend((step, k, v) for k, v in vals.items())
+        if len(self._buf) > 200:
+            self.flush()
+
+    def flush(self) -> None:
+        repo.add_metrics(self.store, self.run_id, self._buf)
+        self._buf.clear()
+
+    def replace_artifact(self, kind: str, path: Path, save: Callable[[Path], None], step: int) -> None:
+        """Write a new artifact of this kind and drop the older ones (the big replay buffers)."""
+        _remove_artifacts(self.store, repo.artifacts_of(self.store, self.run_id, kind))
+        save(path)
+        repo.add_artifact(self.store, self.run_id, kind, path, step=step)
+
+    @contextmanager
+    def recording(self, steps_done: Callable[[], int]):
+        """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed."""
+        try:
+            with sigterm_as_interrupt():
+                yield self
+        except KeyboardInterrupt:
+            _safe_flush(self.flush)
+            repo.end_run(self.store, self.run_id, "interrupted", "interrupted (Ctrl-C or SIGTERM)", steps_done())
+            raise
+        except BaseException as exc:
+            _safe_flush(self.flush)
+            repo.end_run(self.store, self.run_id, "failed", "".join(traceback.format_exception_only(exc)).strip(),
+                         steps_done())
+            raise
+        self.flush()
+        repo.finish_run(self.store, self.run_id, steps_done())
+
+
+def _safe_flush(flush: Callable[[], None]) -> None:
+    try:
+        flush()
+    except Exception:  # the database may be what failed; the run row still gets its status
+        pass

@@ -1,0 +1,95 @@
+"""Model selection: validation scores of an expert's weights, their ranking, and the paper's
+metrics of every checkpoint as a learning curve."""
+
+from __future__ import annotations
+
+from collections.abc import Container, Iterator
+from typing import Any
+
+from capctl.config import Matrix, env_spec_from_dict
+from capctl.errors import UserError
+from capctl.evaluation.batch import EvaluationResult, evaluate_policy
+from capctl.pipeline.runs import Progress
+from capctl.pipeline.weights import _load_weights, model_candidates
+from capctl.store import repo
+from capctl.store.db import Store
+
+
+def _validation_prefix(sel: dict[str, Any]) -> str:
+    return f"val_{float(sel['horizon_s']):g}s/"
+
+
+def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
+    """The paper's four metrics of ``model``'s deterministic policy from the validation states of
+    ``sel`` (``eval_states`` states drawn from ``sel["seed"]``, over ``sel["horizon_s"]``), as
+    ``val_<H>s/<metric>`` curve entries. The training's random streams are not touched."""
+    from capctl.agents import experts
+
+    vspec = spec.with_overrides(eval_seed=int(sel["seed"]), eval_horizon_s=float(sel["horizon_s"]))
+    res = evaluate_policy(vspec, experts.policy_function(model))
+    return {_validation_prefix(sel) + k: float(v) for k, v in res.mean.items()}
+
+
+def ranked(scores: dict[int, dict[str, float]]) -> list[int]:
+    """Steps from best to worst: highest validation duty cycle, then lowest RMS error, then latest."""
+    return sorted(scores, key=lambda k: (scores[k]["duty_cycle"], -scores[k]["rms_deg"], k), reverse=True)
+
+
+def validation_scores(store: Store, run_id: int, sel: dict[str, Any]) -> dict[int, dict[str, float]]:
+    """``{step: {metric: value}}`` of the validation entries recorded in a run's curve."""
+    return _curve_points(store, run_id, _validation_prefix(sel))
+
+
+def _curve_points(store: Store, run_id: int, prefix: str) -> dict[int, dict[str, float]]:
+    """``{step: {metric: value}}`` of a run's curve entries named ``<prefix><metric>``."""
+    out: dict[int, dict[str, float]] = {}
+    for step, name, v in repo.metrics_of(store, run_id):
+        if name.startswith(prefix):
+            out.setdefault(int(step), {})[name[len(prefix):]] = v
+    return out
+
+
+def checkpoint_evaluations(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
+                           skip: Container[int] = (), progress: Progress | None = None
+                           ) -> Iterator[tuple[int, EvaluationResult]]:
+    """``(step, result)`` for every verified checkpoint and the final weights of an expert run
+    (:func:`model_candidates`, by step), each evaluated deterministically from the six states over
+    ``horizon_s``; steps in ``skip`` are passed over. The run and horizon are checked here, before
+    the first evaluation; nothing is written. ``progress(k, n)`` once the caller has taken each result."""
+    from capctl.agents import experts
+
+    run = repo.get_run(store, run_id)
+    if run.kind != "expert":
+        raise UserError(f"run {run_id} is a {run.kind} run; checkpoint curves are for expert runs")
+    if not horizon_s > 0:
+        raise UserError("--horizon must be > 0")
+    spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
+        eval_horizon_s=float(horizon_s))
+    ckpts = [art for _, art in sorted(model_candidates(store, run_id).items())]
+
+    def results() -> Iterator[tuple[int, EvaluationResult]]:
+        for k, art in enumerate(ckpts):
+            if art.step in skip:
+                continue
+            model = _load_weights(store, run, art)
+            yield int(art.step), evaluate_policy(spec, experts.policy_function(model))
+            if progress:  # once the caller has taken the result (checkpoint_curve: recorded it)
+                progress(k + 1, len(ckpts))
+
+    return results()
+
+
+def checkpoint_curve(store: Store, matrix: Matrix, *, run_id: int, horizon_s: float = 300.0,
+                     progress: Progress | None = None) -> dict[int, dict[str, float]]:
+    """Evaluate every verified checkpoint of an expert run (deterministic, the six states, ``horizon_s``)
+    and record the mean metrics in the run's curve as ``eval_<H>s/<metric>`` at the checkpoint's
+    step: the paper's metrics as a learning curve. Checkpoints already recorded are not redone.
+    Returns every recorded point, ``{step: {metric: value}}``."""
+    prefix = f"eval_{horizon_s:g}s/"
+    curve = _curve_points(store, run_id, prefix)
+    for step, res in checkpoint_evaluations(store, matrix, run_id=run_id, horizon_s=horizon_s, skip=set(curve),
+                                            progress=progress):
+        mean = {name: float(v) for name, v in res.mean.items()}
+        repo.add_metrics(store, run_id, [(step, prefix + name, v) for name, v in mean.items()])
+        curve[step] = mean
+    return curve
