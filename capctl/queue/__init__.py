@@ -1,0 +1,42 @@
+"""The job queue: the experiment matrix expanded into dependent jobs in the results database.
+
+A job is one pipeline call (train an expert, roll it out, train a learner, evaluate a run) with its
+arguments. Jobs depend on jobs: a rollout on its expert, a learner on its rollout, an evaluation on
+what it evaluates. Workers claim ready jobs atomically (``UPDATE ... WHERE status = 'queued'``,
+one row or none, on SQLite and PostgreSQL alike), heartbeat while they run, and record the run id
+or the error. A job whose worker died (:func:`capctl.store.repo.dead_reason`: no heartbeat for
+``stale_after_s``, or its process gone on this host) goes back to the queue with the runs its worker
+had open marked stale, so that its next attempt resumes them from their newest valid checkpoint; a
+failing job is retried up to ``max_attempts`` times; its dependents wait, and ``blocked()`` says why.
+
+One module a part, each importing only those before it: :mod:`~capctl.queue.expand` (the matrix
+as jobs), :mod:`~capctl.queue.claiming` (who holds which job), :mod:`~capctl.queue.status` (counts,
+blocked jobs), :mod:`~capctl.queue.worker` (running jobs through the pipeline). ``capctl.queue.X``
+re-exports their names as the CLI, the Ray backend and the tests call them.
+"""
+
+from capctl.queue.claiming import (
+    HEARTBEAT_S,
+    JOB_STALE_AFTER_S,
+    STALE_HEARTBEATS,
+    adopt,
+    check_timing,
+    claim,
+    dead_jobs,
+    fail,
+    finish,
+    hand_back,
+    job_heartbeat,
+    requeue_stale,
+)
+from capctl.queue.expand import ABLATIONS, STAGES, TRAINERS, Expansion, add_job, expand, parse_experiments
+from capctl.queue.status import any_ready_later, blocked, drained, jobs, queued_ids, status_counts
+from capctl.queue.worker import _lockstep_key as _lockstep_key
+from capctl.queue.worker import claim_lockstep, execute, execute_lockstep, run_job, work
+
+__all__ = [
+    "ABLATIONS", "HEARTBEAT_S", "JOB_STALE_AFTER_S", "STAGES", "STALE_HEARTBEATS", "TRAINERS", "Expansion", "add_job",
+    "adopt", "any_ready_later", "blocked", "check_timing", "claim", "claim_lockstep", "dead_jobs", "drained",
+    "execute", "execute_lockstep", "expand", "fail", "finish", "hand_back", "job_heartbeat", "jobs",
+    "parse_experiments", "queued_ids", "requeue_stale", "run_job", "status_counts", "work",
+]

@@ -1,0 +1,217 @@
+"""A worker: claim ready jobs, run each through the pipeline (alone or a lockstep group) with
+heartbeats, record its outcome."""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from collections.abc import Callable, Sequence
+
+from sqlalchemy import select
+
+from capctl.config import Matrix
+from capctl.queue.claiming import (
+    JOB_STALE_AFTER_S,
+    _ready_query,
+    _take,
+    check_timing,
+    claim,
+    fail,
+    finish,
+    hand_back,
+    job_heartbeat,
+)
+from capctl.queue.status import drained
+from capctl.store import repo
+from capctl.store.db import Store
+from capctl.store.models import Job, JobDep
+
+
+def _dep_run(store: Store, job: Job) -> int:
+    with store.session() as s:
+        runs = list(s.scalars(select(Job.run_id).join(JobDep, JobDep.depends_on == Job.id)
+                              .where(JobDep.job_id == job.id)))
+    if len(runs) != 1 or runs[0] is None:
+        raise RuntimeError(f"job {job.id} needs exactly one finished dependency, found {runs}")
+    return runs[0]
+
+
+def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
+    """Execute one job through the pipeline; the run id it produced."""
+    from capctl import pipeline
+
+    sp = job.spec
+    if job.stage == "expert":
+        if sp.get("trainer") == "lockstep":  # a lockstep job alone: a lockstep group of one
+            return pipeline.train_experts_lockstep(store, matrix, pairs=[(sp["exp"], sp["seed"])], algo=sp["algo"],
+                                                   reward=sp["reward"], profile=sp["profile"],
+                                                   timesteps=sp.get("timesteps"), resume="auto")[0].run_id
+        return pipeline.train_expert(store, matrix, exp=sp["exp"], algo=sp["algo"], reward=sp["reward"],
+                                     seed=sp["seed"], profile=sp["profile"], timesteps=sp.get("timesteps"),
+                                     resume="auto", trainer=sp.get("trainer")).run_id
+    if job.stage == "rollout":
+        return pipeline.rollout(store, matrix, exp=sp["exp"], run_id=_dep_run(store, job), seed=sp["seed"])[0]
+    if job.stage == "imitate":
+        return pipeline.imitate(store, matrix, exp=sp["exp"], method=sp["method"], learner=sp["learner"],
+                                expert_buffer=sp["expert_buffer"], seed=sp["seed"], profile=sp["profile"],
+                                rollout_run=_dep_run(store, job), resume="auto", trainer=sp.get("trainer")).run_id
+    if job.stage == "evaluate":
+        if sp.get("controller"):
+            return pipeline.evaluate(store, matrix, exp=sp["exp"], controller=sp["controller"],
+                                     profile=sp["profile"], horizon_s=sp.get("horizon_s")).run_id
+        return pipeline.evaluate(store, matrix, run_id=_dep_run(store, job), profile=sp["profile"]).run_id
+    raise RuntimeError(f"unknown stage {job.stage!r}")
+
+
+class _Beat(threading.Thread):
+    def __init__(self, store: Store, job_id: int, every_s: float, worker: str | None = None) -> None:
+        super().__init__(daemon=True)
+        self.store, self.job_id, self.every_s, self.worker = store, job_id, every_s, worker
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.every_s):
+            try:
+                job_heartbeat(self.store, self.job_id, self.worker)
+            except Exception:  # a missed beat is not fatal; the next one may land
+                pass
+
+
+def _lockstep_key(job: Job) -> tuple | None:
+    """Jobs with the same key train together in lockstep: SAC expert jobs of the same algorithm preset,
+    reward, profile and budget override (the same network shapes and update rule), and GAIL-SAC
+    learner jobs of the same profile and budget override (their generators' preset is their experts',
+    the profile's SAC; any expert buffer: the discriminators stay separate). Only jobs queued with
+    the lockstep trainer: any other job trains alone, as its trainer says."""
+    sp = job.spec
+    if sp.get("trainer") != "lockstep":
+        return None
+    if job.stage == "imitate" and sp.get("method") == "gail" and sp.get("learner") == "sac":
+        return ("imitate", sp["profile"], sp.get("timesteps"))
+    if job.stage != "expert" or sp.get("algo") != "sac":
+        return None
+    return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
+
+
+def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Job]:
+    """``first`` plus up to ``limit - 1`` more ready jobs of its stage that can train in lockstep with it."""
+    key = _lockstep_key(first)
+    group = [first]
+    if key is None:
+        return group
+    with store.session() as s:
+        candidates = list(s.scalars(_ready_query().where(Job.stage == first.stage).limit(200)))
+    for jid in candidates:
+        if len(group) >= limit:
+            break
+        job = _take(store, jid, worker, want=lambda j: _lockstep_key(j) == key)
+        if job is not None:
+            group.append(job)
+    return group
+
+
+def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
+              work: Callable[[], Sequence[int | None]]) -> list[tuple[str, str]]:
+    """Run ``work`` (the run id of each job) with the jobs' heartbeats and record each job's outcome:
+    (new status, run or error text); an exception fails every job of the call, and any run this
+    process left running (one that failed while being set up) is marked failed with the error.
+    Ctrl-C or SIGTERM hands the jobs back at once (their runs are marked interrupted) and re-raises."""
+    beats = [_Beat(store, j.id, heartbeat_s, j.worker) for j in jobs]
+    for b in beats:
+        b.start()
+    try:
+        run_ids = work()
+    except KeyboardInterrupt:
+        repo.end_own_runs(store, "interrupted", "interrupted (Ctrl-C or SIGTERM)")
+        for j in jobs:
+            hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C); handed back")
+        raise
+    except Exception as exc:
+        err = "".join(traceback.format_exception_only(exc)).strip()
+        repo.end_own_runs(store, "failed", err)
+        return [(fail(store, j.id, err, j.worker), str(exc)) for j in jobs]
+    finally:
+        for b in beats:
+            b.stop.set()
+    for j, run_id in zip(jobs, run_ids):
+        finish(store, j.id, run_id, j.worker)
+    return [("done", f"run {run_id}") for run_id in run_ids]
+
+
+def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbeat_s: float = 10.0
+                     ) -> list[tuple[str, str]]:
+    """Run claimed expert (or GAIL-SAC learner) jobs together in lockstep; each job's outcome as
+    :func:`execute` gives it."""
+    from capctl import pipeline
+
+    if len(group) == 1:
+        return [execute(store, matrix, group[0], heartbeat_s)]
+    sp = group[0].spec
+    if group[0].stage == "imitate":
+        def learners() -> list[int]:
+            outs = pipeline.imitate_lockstep(
+                store, matrix, learners=[{"exp": j.spec["exp"], "seed": j.spec["seed"],
+                                          "expert_buffer": j.spec["expert_buffer"],
+                                          "rollout_run": _dep_run(store, j)} for j in group],
+                profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto")
+            return [o.run_id for o in outs]
+
+        return _recorded(store, group, heartbeat_s, learners)
+
+    def work() -> list[int]:
+        outs = pipeline.train_experts_lockstep(
+            store, matrix, pairs=[(j.spec["exp"], j.spec["seed"]) for j in group], algo=sp["algo"],
+            reward=sp["reward"], profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto")
+        return [o.run_id for o in outs]
+
+    return _recorded(store, group, heartbeat_s, work)
+
+
+def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after_s: float = JOB_STALE_AFTER_S,
+         heartbeat_s: float = 10.0, poll_s: float = 1.0, until_idle: bool = True,
+         on_event: Callable[[str, Job, str], None] | None = None, lockstep: int = 1) -> int:
+    """A worker: claim and run ready jobs until none is left (and none is running); jobs done.
+
+    ``lockstep > 1``: a claimed SAC expert job (or GAIL-SAC learner job) takes up to ``lockstep - 1``
+    more ready compatible jobs of its stage with it, and they train together in one process
+    (:func:`execute_lockstep`).
+    """
+    check_timing(stale_after_s, heartbeat_s)
+    import torch
+
+    torch.set_num_threads(1)
+    worker = worker or repo.process_name()
+    from capctl.pipeline import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():  # SIGTERM unwinds the worker like Ctrl-C: its job is handed back at once
+        return _work_loop(store, matrix, worker, stale_after_s, heartbeat_s, poll_s, until_idle, on_event, lockstep)
+
+
+def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, heartbeat_s: float, poll_s: float,
+               until_idle: bool, on_event, lockstep: int) -> int:
+    n = 0
+    while True:
+        job = claim(store, worker, stale_after_s)
+        if job is None:
+            if not until_idle:
+                time.sleep(poll_s)
+                continue
+            if drained(store):
+                return n
+            time.sleep(poll_s)  # dependencies still running in other workers
+            continue
+        group = claim_lockstep(store, worker, job, lockstep) if lockstep > 1 else [job]
+        for j in group:
+            if on_event:
+                on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
+        results = execute_lockstep(store, matrix, group, heartbeat_s)
+        for j, (status, detail) in zip(group, results):
+            n += status == "done"
+            if on_event:
+                on_event("retry" if status == "queued" else status, j, detail)
+
+
+def execute(store: Store, matrix: Matrix, job: Job, heartbeat_s: float = 10.0) -> tuple[str, str]:
+    """Run a claimed job with heartbeats and record the outcome: (new status, run or error text)."""
+    return _recorded(store, [job], heartbeat_s, lambda: [run_job(store, matrix, job)])[0]
