@@ -202,3 +202,23 @@ def test_queue_trainer_is_checked_and_named_in_the_job(store, results):
     assert r.exit_code == 2 and "--trainer goes with --exp" in r.output
 
 
+
+
+def test_local_pool_reaps_every_worker_and_says_how_each_died(store):
+    procs = queue.start_workers([sys.executable, "-c", "import sys; sys.exit(3)"], 2)
+    ticks: list[int] = []
+    queue.wait_workers(procs, on_tick=lambda: ticks.append(1), poll_s=0.01)
+    died, handed = queue.reap_workers(store, procs, 120.0)
+    assert [p.returncode for p in procs] == [3, 3]
+    assert len(died) == 2 and all(d.endswith("died (exit code 3)") for d in died) and handed == []
+
+
+def test_local_pool_stops_its_workers_with_sigterm_on_ctrl_c():
+    procs = queue.start_workers([sys.executable, "-c", "import time; time.sleep(60)"], 2)
+
+    def ctrl_c() -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        queue.wait_workers(procs, on_tick=ctrl_c)
+    assert [p.returncode for p in procs] == [-signal.SIGTERM] * 2

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import time
 from typing import Annotated
@@ -182,10 +181,9 @@ def _unfinished(st) -> str | None:
 
 
 def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float = 10.0) -> None:
-    """Run ``n`` worker processes until every one has exited (each is reaped as it ends, so a dead
-    one is never taken for alive); then hand back the jobs of any that died."""
+    """Run ``n`` local worker processes (:mod:`capctl.queue.pool`) under a live status table until every
+    one has exited; then say which died and hand back their jobs."""
     from capctl import queue
-    from capctl.store import repo
 
     base = [sys.executable, "-m", "capctl"]
     if state.experiments is not None:
@@ -193,26 +191,14 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float =
     base += ["--results", str(state.results)]
     if state.db:
         base += ["--db", state.db]
-    procs = [subprocess.Popen([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
-                               "--lockstep", str(lockstep)])
-             for _ in range(n)]
-    try:
-        with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=2,
-                  transient=True) as live:
-            while [p for p in procs if p.poll() is None]:  # poll() every one: it reaps those that ended
-                live.update(_status_table(queue.status_counts(st)))
-                time.sleep(0.5)
-    except KeyboardInterrupt:
-        for p in procs:
-            p.terminate()  # SIGTERM: each worker hands its job back
-        for p in procs:
-            p.wait()
-        raise
-    for p in procs:
-        if p.returncode != 0:
-            how = f"signal {-p.returncode}" if p.returncode < 0 else f"exit code {p.returncode}"
-            err_console.print(f"worker {repo.process_name(p.pid)} died ({how})", highlight=False)
-    for jid in queue.requeue_stale(st, stale_after):
+    procs = queue.start_workers([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
+                                 "--lockstep", str(lockstep)], n)
+    with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=2, transient=True) as live:
+        queue.wait_workers(procs, on_tick=lambda: live.update(_status_table(queue.status_counts(st))))
+    died, handed = queue.reap_workers(st, procs, stale_after)
+    for why in died:
+        err_console.print(why, highlight=False)
+    for jid in handed:
         err_console.print(f"job {jid} of a dead worker handed back to the queue", highlight=False)
 
 

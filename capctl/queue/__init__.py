@@ -11,8 +11,9 @@ failing job is retried up to ``max_attempts`` times; its dependents wait, and ``
 
 One module a part, each importing only those before it: :mod:`~capctl.queue.expand` (the matrix
 as jobs), :mod:`~capctl.queue.claiming` (who holds which job), :mod:`~capctl.queue.status` (counts,
-blocked jobs), :mod:`~capctl.queue.worker` (running jobs through the pipeline). ``capctl.queue.X``
-re-exports their names as the CLI, the Ray backend and the tests call them.
+blocked jobs), :mod:`~capctl.queue.worker` (running jobs through the pipeline),
+:mod:`~capctl.queue.pool` (local worker processes). ``capctl.queue.X`` re-exports their names as
+the CLI, the Ray backend and the tests call them.
 """
 
 from capctl.queue.claiming import (
@@ -30,6 +31,7 @@ from capctl.queue.claiming import (
     requeue_stale,
 )
 from capctl.queue.expand import ABLATIONS, STAGES, TRAINERS, Expansion, add_job, expand, parse_experiments
+from capctl.queue.pool import reap_workers, start_workers, wait_workers
 from capctl.queue.status import any_ready_later, blocked, drained, jobs, queued_ids, status_counts
 from capctl.queue.worker import _lockstep_key as _lockstep_key
 from capctl.queue.worker import claim_lockstep, execute, execute_lockstep, run_job, work
@@ -38,5 +40,6 @@ __all__ = [
     "ABLATIONS", "HEARTBEAT_S", "JOB_STALE_AFTER_S", "STAGES", "STALE_HEARTBEATS", "TRAINERS", "Expansion", "add_job",
     "adopt", "any_ready_later", "blocked", "check_timing", "claim", "claim_lockstep", "dead_jobs", "drained",
     "execute", "execute_lockstep", "expand", "fail", "finish", "hand_back", "job_heartbeat", "jobs",
-    "parse_experiments", "queued_ids", "requeue_stale", "run_job", "status_counts", "work",
+    "parse_experiments", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts",
+    "wait_workers", "work",
 ]
