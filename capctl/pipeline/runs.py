@@ -41,11 +41,20 @@ class EvalOutcome:
     label: str  # what was evaluated: ``run7``, ``run7at300000`` (``step``) or the controller's name
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, unwinding as Ctrl-C does (every ``except KeyboardInterrupt`` catches it).
+
+    A subclass, not KeyboardInterrupt itself: CPython marks a KeyboardInterrupt "unhandled" when it
+    passes through code evaluated from C (``PyRun_String``, as native extensions' ``exec`` do) and
+    then ends the process by SIGINT (exit -2) even after Python code caught it, which it does only
+    for the exact type. A worker stopped by SIGTERM must exit with its own code (130)."""
+
+
 @contextmanager
 def sigterm_as_interrupt():
     """Let ``kill`` (SIGTERM) unwind like Ctrl-C, so the run is marked interrupted on the way out."""
     def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise Terminated(f"signal {signum}")
 
     try:
         old = signal.signal(signal.SIGTERM, handler)
