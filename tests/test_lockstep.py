@@ -154,6 +154,7 @@ def test_cli_lockstep_records_each_run(tmp_path, monkeypatch):
 
     db = tmp_path / "results" / "capctl.db"
     monkeypatch.setenv("CAPCTL_DB", f"sqlite:///{db}")
+    monkeypatch.setenv("CAPCTL_RESULTS", str(db.parent))  # the artifacts too (default: next to the matrix)
     monkeypatch.chdir(tmp_path)
     r = CliRunner().invoke(app, ["train", "expert", "--exp", "1,2", "--seeds", "0,1", "--lockstep",
                                  "--profile", "smoke", "--timesteps", "300"])
@@ -186,6 +187,7 @@ def test_cli_lockstep_records_each_run(tmp_path, monkeypatch):
 def test_cli_lockstep_bad_input_exit_2_nothing_written(tmp_path, monkeypatch, args, msg):
     db = tmp_path / "results" / "capctl.db"
     monkeypatch.setenv("CAPCTL_DB", f"sqlite:///{db}")
+    monkeypatch.setenv("CAPCTL_RESULTS", str(db.parent))  # the artifacts too (default: next to the matrix)
     monkeypatch.chdir(tmp_path)
     r = CliRunner().invoke(app, ["train", "expert", *args])
     assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output

@@ -81,7 +81,7 @@ class State:
     """Options shared by every command (set by the root callback)."""
 
     experiments: Path | None = None
-    results: Path = Path("results")
+    results: Path | None = None  # --results (or CAPCTL_RESULTS) as given; None: results/ next to the matrix
     db: str | None = None
     opened: list = []  # the stores this invocation opened (to close out its orphaned runs on failure)
 
@@ -107,8 +107,10 @@ def _root(
     experiments: Annotated[Path | None, typer.Option(
         "--experiments", "-f", envvar="CAPCTL_EXPERIMENTS",
         help="experiments.toml to use (default ./experiments.toml)")] = None,
-    results: Annotated[Path, typer.Option("--results", envvar="CAPCTL_RESULTS",
-                                          help="directory for the database, artifacts and figures")] = Path("results"),
+    results: Annotated[Path | None, typer.Option(
+        "--results", envvar="CAPCTL_RESULTS",
+        help="directory for the database, artifacts and figures (default: results/ next to the "
+             "experiments.toml in use)")] = None,
     db: Annotated[str | None, typer.Option("--db", envvar="CAPCTL_DB",
                                            help="SQLAlchemy URL of the results database "
                                                 "(default sqlite:///<results>/capctl.db)")] = None,
@@ -126,12 +128,56 @@ def matrix():
     return load_matrix(state.experiments)
 
 
-def store():
-    """The results database for this invocation (created on first use)."""
-    from capctl.store.db import Store, default_db_url
+def results_dir() -> Path:
+    """This invocation's results directory: ``--results`` (or ``CAPCTL_RESULTS``), else ``results/``
+    next to the ``experiments.toml`` in use, so every command finds the same database wherever it is
+    typed (relative to the working directory when it lies below it: ``results`` from the repository root)."""
+    if state.results is not None:
+        return state.results
+    from capctl.config import default_matrix_path
 
-    st = Store(state.db or default_db_url(state.results), results_dir=state.results)
+    d = Path(state.experiments or default_matrix_path()).resolve().parent / "results"
+    try:
+        return d.relative_to(Path.cwd().resolve())
+    except ValueError:
+        return d
+
+
+def db_url() -> str:
+    """This invocation's database URL: ``--db`` (or ``CAPCTL_DB``), else SQLite in :func:`results_dir`."""
+    from capctl.store.db import default_db_url
+
+    return state.db or default_db_url(results_dir())
+
+
+def _looked_where() -> str:
+    """How this invocation chose its database, for a message that says where it looked."""
+    if state.db:
+        return "from CAPCTL_DB" if os.environ.get("CAPCTL_DB") == state.db else "from --db"
+    if state.results is not None:
+        return "from CAPCTL_RESULTS" if os.environ.get("CAPCTL_RESULTS") == str(state.results) else "from --results"
+    from capctl.config import default_matrix_path
+
+    return f"results/ next to {Path(state.experiments or default_matrix_path()).resolve()}"
+
+
+def store(create: bool = True, url: str | None = None):
+    """The results database for this invocation. ``create``: made on first use (its location is said on
+    stderr, once, when it is new); else (the read-only commands) one that does not exist is an error
+    that says where it looked and how to point at another, and nothing is created. ``url``: another
+    database than this invocation's (``import --db``)."""
+    from capctl.store.db import Store, sqlite_path
+
+    url = url or db_url()
+    path = sqlite_path(url)
+    if not create and path is not None and not path.exists():
+        raise UserError(f"no results database at {path} ({_looked_where()}); point at one with "
+                        "--results DIR, --db URL or CAPCTL_DB")
+    st = Store(url, results_dir=results_dir(), create=create)
     state.opened.append(st)
+    if st.created:
+        err_console.print(f"new results database: {path.resolve() if path is not None else st.url}",
+                          highlight=False, soft_wrap=True)
     return st
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, int_list, state
+from capctl.cli.app import app, console, fail, int_list, results_dir, store
 from capctl.errors import CapctlError, UserError
 
 
@@ -27,7 +27,6 @@ def export_cmd(
     run: Annotated[str | None, typer.Option("--run", "-r", help="only these runs (ids, e.g. 3,7)")] = None,
 ) -> None:
     """Write finished runs (with their evaluations and what they depend on) as a results bundle."""
-    from capctl.cli.app import store
     from capctl.store import bundle
 
     try:
@@ -39,7 +38,7 @@ def export_cmd(
         exps = [e.strip() for e in exp.split(",") if e.strip()] if exp is not None else None
         if exps is not None and not exps:
             raise UserError("--exp needs at least one experiment")
-        rep = bundle.export_bundle(store(), out, profile=profile, exps=exps, run_ids=ids)
+        rep = bundle.export_bundle(store(create=False), out, profile=profile, exps=exps, run_ids=ids)
     except CapctlError as exc:
         fail(exc)
     m = rep.merge
@@ -62,11 +61,10 @@ def import_cmd(
 ) -> None:
     """Merge a results bundle into a database; its files go to the results directory (--results)."""
     from capctl.store import bundle
-    from capctl.store.db import Store, default_db_url
 
     try:
         bundle.open_bundle(bundle_dir).dispose()  # not a bundle: one line, before the target is created
-        target = Store(db or state.db or default_db_url(state.results), results_dir=state.results)
+        target = store(url=db)
         try:
             rep = bundle.import_bundle(target, bundle_dir)
         finally:
@@ -74,7 +72,7 @@ def import_cmd(
     except CapctlError as exc:
         fail(exc)
     console.print(f"imported {bundle_dir} into {target.url}: {rep.n_added} run(s) added ({_kinds(rep.added)}), "
-                  f"{rep.matched} already there; {rep.files_written} file(s) copied to {state.results} "
+                  f"{rep.matched} already there; {rep.files_written} file(s) copied to {results_dir()} "
                   f"({_mb(rep.bytes_written)})", highlight=False, soft_wrap=True)
     if rep.n_added:
         new = sorted(rep.id_map.items())

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from capctl.cli.app import app, console, fail, matrix, progress_bar, state, store
+from capctl.cli.app import app, console, fail, matrix, progress_bar, results_dir, store
 from capctl.errors import CapctlError, UserError
 
 CONTROLLERS = ("pd",)
@@ -100,7 +99,7 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
     if plot and out.trace_path is not None:
         from capctl.report import plots
 
-        stem = plots.trace_stem(Path(state.results) / "figures", m.experiment(ev.experiment.key).label, out.label)
+        stem = plots.trace_stem(results_dir() / "figures", m.experiment(ev.experiment.key).label, out.label)
         png = stem.with_name(stem.name + ".png")
         if out.reused or not png.exists():  # a new evaluation's figure is the pipeline's; a stored one's, drawn here
             png = plots.evaluation_figure(st, out.run_id, stem.parent).paths[0]

@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from rich.table import Table
 
-from capctl.cli.app import app, console, fail, matrix, state
+from capctl.cli.app import app, console, fail, matrix, store
 from capctl.errors import CapctlError
 
 
 def _existing_runs() -> dict:
     """Run counts from the results database, if one exists (never creates one)."""
     from capctl.store import repo
-    from capctl.store.db import Store, default_db_url
 
-    url = state.db or default_db_url(state.results)
-    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).exists():
-        return {}
     try:
-        st = Store(url, results_dir=state.results, create=False)
+        st = store(create=False)
     except CapctlError:
         return {}
     try:

@@ -12,7 +12,7 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from capctl.cli.app import app, console, err_console, fail, finite, int_list, matrix, state, store
+from capctl.cli.app import app, console, db_url, err_console, fail, finite, int_list, matrix, results_dir, state, store
 from capctl.errors import CapctlError, UserError
 
 
@@ -60,9 +60,9 @@ def queue_cmd(
 
 
 def _refuse_memory_db() -> None:
-    from capctl.store.db import default_db_url, is_memory_url
+    from capctl.store.db import is_memory_url
 
-    if is_memory_url(state.db or default_db_url(state.results)):
+    if is_memory_url(db_url()):
         raise UserError("an in-memory database (sqlite://) is private to one process: workers cannot share it, "
                         "so nothing would run; use a SQLite file (the default) or PostgreSQL")
 
@@ -190,7 +190,7 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float =
     base = [sys.executable, "-m", "capctl"]
     if state.experiments is not None:
         base += ["--experiments", str(state.experiments)]
-    base += ["--results", str(state.results)]
+    base += ["--results", str(results_dir())]
     if state.db:
         base += ["--db", state.db]
     procs = [subprocess.Popen([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
@@ -278,7 +278,7 @@ def status_cmd(watch: Annotated[bool, typer.Option("--watch", help="live view un
     try:
         from capctl import queue
 
-        st = store()
+        st = store(create=False)
         if watch:
             with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=1) as live:
                 try:

@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, err_console, fail, int_list, matrix, state, store
+from capctl.cli.app import app, console, err_console, fail, int_list, matrix, results_dir, state, store
 from capctl.errors import CapctlError, UserError
 
 plot_app = typer.Typer(help="Figures: alpha(t) traces and learning curves.", no_args_is_help=True)
@@ -39,7 +39,7 @@ def global_options() -> str:
     opts = []
     if state.experiments and os.environ.get("CAPCTL_EXPERIMENTS") != str(state.experiments):
         opts.append(f"--experiments {state.experiments}")
-    if state.results != Path("results") and os.environ.get("CAPCTL_RESULTS") != str(state.results):
+    if state.results is not None and os.environ.get("CAPCTL_RESULTS") != str(state.results):
         opts.append(f"--results {state.results}")
     if state.db and os.environ.get("CAPCTL_DB") != state.db:
         url = state.db
@@ -239,9 +239,9 @@ def report_cmd(
         if table == 1:
             df = tables.table1(m)
         else:
-            st = store()
+            st = store(create=False)
             if all_:
-                outdir = out if out is not None else Path(state.results) / "report"
+                outdir = out if out is not None else results_dir() / "report"
                 index = write_all(st, m, outdir, profile)
                 console.print(f"wrote {index} (tables under {outdir / 'tables'}, figures under "
                               f"{outdir / 'figures'})", highlight=False, soft_wrap=True)
@@ -402,7 +402,7 @@ def _missing_md(mi) -> str:
 
 # ------------------------------------------------------------------------------------ capctl plot
 def _figure_out(out: Path | None) -> Path:
-    return out if out is not None else Path(state.results) / "figures"
+    return out if out is not None else results_dir() / "figures"
 
 
 def _draw(build) -> None:
@@ -453,7 +453,7 @@ def plot_trace_cmd(
         m = matrix()
         if profile is not None:
             m.profile(profile)
-        st = store()
+        st = store(create=False)
         if run is not None:
             return plots.trace_figure(st, m, run, _figure_out(out))
         else:
@@ -485,7 +485,7 @@ def plot_curves_cmd(
             m.experiment(k)
         if profile is not None:
             m.profile(profile)
-        st = store()
+        st = store(create=False)
         return plots.curves_figure(st, m, keys, profile, ablation, window, _figure_out(out), band=band)
 
     _draw(build)
@@ -507,7 +507,8 @@ def plot_runs_cmd(
     from capctl.report import plots
 
     def build():
-        return plots.runs_figure(store(), int_list(run, "--run"), tuple(metric) if metric else plots.RUN_METRICS,
-                                 window, _figure_out(out), name, band=band)
+        return plots.runs_figure(store(create=False), int_list(run, "--run"),
+                                 tuple(metric) if metric else plots.RUN_METRICS, window, _figure_out(out), name,
+                                 band=band)
 
     _draw(build)

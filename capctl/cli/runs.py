@@ -30,7 +30,7 @@ def runs_list(
     try:
         from capctl.store import repo
 
-        st = store()
+        st = store(create=False)
         repo.mark_stale_runs(st)
         runs = repo.list_runs(st, kind=kind, experiment_key=exp)
     except CapctlError as exc:
@@ -91,7 +91,7 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
     try:
         from capctl.store import repo
 
-        st = store()
+        st = store(create=False)
         repo.mark_stale_runs(st)
         r = repo.get_run(st, run_id)
         metrics = repo.metric_summary(st, run_id)

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from capctl.errors import CapctlError, UserError
 from capctl.store.models import SCHEMA_VERSION, Base, SchemaInfo
 
-__all__ = ["Store", "default_db_url", "utcnow"]
+__all__ = ["Store", "default_db_url", "sqlite_path", "utcnow"]
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 #: any fixed number: the PostgreSQL advisory lock that serializes creating the schema
@@ -37,6 +37,17 @@ def default_db_url(results_dir: str | os.PathLike[str] = "results") -> str:
     if env:
         return env
     return f"sqlite:///{Path(results_dir) / 'capctl.db'}"
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The file of a SQLite file URL (None for another database, an in-memory one or no URL at all)."""
+    try:
+        u = make_url(url)
+    except ArgumentError:
+        return None
+    if u.get_backend_name() != "sqlite" or is_memory_url(url):
+        return None
+    return Path(u.database)
 
 
 def is_memory_url(url: str) -> bool:
@@ -59,6 +70,7 @@ class Store:
     def __init__(self, url: str, results_dir: str | os.PathLike[str] = "results", create: bool = True) -> None:
         self.results_dir = Path(results_dir)
         self.read_only = False
+        self.created = False  # whether this Store made the database's schema (a new database)
         if self.results_dir.exists() and not self.results_dir.is_dir():
             raise UserError(f"the results directory {self.results_dir} is a file, not a directory")
         try:
@@ -163,6 +175,7 @@ class Store:
             elif self.engine.dialect.name == "postgresql":
                 conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_CREATE_LOCK})
             if not inspect(conn).has_table("schema_info"):
+                self.created = True
                 Base.metadata.create_all(conn)
                 conn.execute(SchemaInfo.__table__.insert().values(id=1, version=SCHEMA_VERSION, created_at=utcnow(),
                                                                   capctl_version=__version__))
