@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -29,8 +30,11 @@ def test_the_cards_sequence_makes_a_complete_table_row(tmp_path, matrix):
 
     out = cli("train", "expert", "--exp", "2", "--profile", "smoke")
     assert "evaluation run 2:" in out  # train expert evaluated what it hands on, as imitate does
-    cli("rollout", "--exp", "2")
-    cli("imitate", "--exp", "2", "--profile", "smoke")
+    hint = _next(cli("rollout", "--exp", "2"))
+    # the card's next command, with this command's --results and the expert's profile; run as printed
+    assert hint == f"capctl --results {results} imitate --exp 2 --profile smoke"
+    im = _run_hint(hint)
+    assert im.exit_code == 0, im.output
     table = cli("report", "--table", "4", "--profile", "smoke")
     assert "learner" in table and "expert" in table
 
@@ -42,12 +46,43 @@ def test_the_cards_sequence_makes_a_complete_table_row(tmp_path, matrix):
     st.dispose()
 
 
+def _next(output: str) -> str:
+    """The one ``next:`` hint of a command's output (its command, as printed)."""
+    hints = [ln.split("next:", 1)[1].strip() for ln in output.splitlines() if ln.startswith("next:")]
+    assert len(hints) == 1, output
+    return hints[0]
+
+
+def _run_hint(hint: str):
+    """A printed ``capctl ...`` hint, executed verbatim (split as a shell would)."""
+    argv = shlex.split(hint)
+    assert argv[0] == "capctl", hint
+    return CliRunner().invoke(app, argv[1:])
+
+
 def test_no_evaluate_skips_the_evaluation(tmp_path):
     results = tmp_path / "results"
     r = CliRunner().invoke(app, ["--results", str(results), "train", "expert", "--exp", "1", "--profile", "smoke",
                                  "--no-evaluate"])
     assert r.exit_code == 0, r.output
-    assert "evaluation run" not in r.output and "capctl evaluate --run 1" in r.output
+    assert "evaluation run" not in r.output
+    hint = r.output.split("Evaluate it with: ", 1)[1].strip()
+    assert hint == f"capctl --results {results} evaluate --run 1"  # the real run id, this command's --results
+    ev = _run_hint(hint)
+    assert ev.exit_code == 0 and "evaluation run 2:" in ev.output, ev.output
+
+
+def test_a_controller_rollouts_hint_runs_as_printed(tmp_path):
+    """``rollout --controller pd --profile smoke --results DIR`` prints ``next: capctl --results DIR imitate
+    --exp 1 --profile smoke --rollout ID``; typed as printed, it trains (and evaluates) a learner."""
+    results = tmp_path / "results"
+    r = CliRunner().invoke(app, ["--results", str(results), "rollout", "--exp", "1", "--controller", "pd",
+                                 "--profile", "smoke"])
+    assert r.exit_code == 0, r.output
+    hint = _next(r.output)
+    assert hint == f"capctl --results {results} imitate --exp 1 --profile smoke --rollout 1", hint
+    im = _run_hint(hint)
+    assert im.exit_code == 0 and "learner run 2 finished" in im.output and "evaluation run 3:" in im.output, im.output
 
 
 # ------------------------------------------------------------------ one results database wherever you stand
@@ -68,52 +103,75 @@ def _capctl(cwd: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
                           timeout=300, env={**base, "COLUMNS": "200", **env})
 
 
+def _typed(monkeypatch, cwd: Path, *args: str, **env: str):
+    """The same in this process (quicker): ``capctl ARGS`` typed in ``cwd`` with only ``env`` of capctl's set."""
+    monkeypatch.chdir(cwd)
+    unset = {k: None for k in ("CAPCTL_RESULTS", "CAPCTL_DB", "CAPCTL_EXPERIMENTS")}
+    return CliRunner(env={**unset, **env}).invoke(app, list(args))
+
+
 def _tree(d: Path) -> set[Path]:
     return {p.relative_to(d) for p in d.rglob("*")}
 
 
-@pytest.mark.parametrize("cmd", [["runs"], ["runs", "show", "1"], ["report", "--baseline"], ["status"],
-                                 ["plot", "trace", "--run", "1"], ["export", "--out", "bundle"]])
-def test_a_read_only_command_creates_no_database_and_says_where_it_looked(tmp_path, cmd):
+def _says_where_it_looked(err: str, proj: Path) -> None:
+    err = err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert f"no results database at {proj / 'results' / 'capctl.db'}" in err, err
+    assert f"next to {proj / 'experiments.toml'}" in err and "--results DIR, --db URL or CAPCTL_DB" in err, err
+
+
+def test_runs_from_elsewhere_creates_nothing_and_says_where_it_looked(tmp_path):
+    """``cd elsewhere && capctl runs``, a process of its own: exit 2, one line, nothing created anywhere."""
     proj = _project(tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     before = _tree(tmp_path)
-    r = _capctl(elsewhere, *cmd, CAPCTL_EXPERIMENTS=str(proj / "experiments.toml"))
-    assert r.returncode == 2, r
-    err = r.stderr.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert f"no results database at {proj / 'results' / 'capctl.db'}" in err, err
-    assert f"next to {proj / 'experiments.toml'}" in err and "--results DIR, --db URL or CAPCTL_DB" in err, err
+    r = _capctl(elsewhere, "runs", CAPCTL_EXPERIMENTS=str(proj / "experiments.toml"))
+    assert r.returncode == 2 and not r.stdout, r
+    _says_where_it_looked(r.stderr, proj)
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("cmd", [["runs", "show", "1"], ["report", "--baseline"], ["status"],
+                                 ["plot", "trace", "--run", "1"], ["export", "--out", "bundle"]])
+def test_a_read_only_command_creates_no_database_and_says_where_it_looked(tmp_path, monkeypatch, cmd):
+    proj = _project(tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    before = _tree(tmp_path)
+    r = _typed(monkeypatch, elsewhere, *cmd, CAPCTL_EXPERIMENTS=str(proj / "experiments.toml"))
+    assert r.exit_code == 2 and not r.stdout, r.output
+    _says_where_it_looked(r.stderr, proj)
     assert _tree(tmp_path) == before  # nothing created, here or there
 
 
-def test_every_command_uses_the_database_next_to_the_matrix_wherever_it_is_typed(tmp_path):
+def test_every_command_uses_the_database_next_to_the_matrix_wherever_it_is_typed(tmp_path, monkeypatch):
     proj = _project(tmp_path)
     a, b = tmp_path / "a", proj / "sub"
     a.mkdir()
     b.mkdir()
     toml = {"CAPCTL_EXPERIMENTS": str(proj / "experiments.toml")}
     db = proj / "results" / "capctl.db"
-    first = _capctl(a, "evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot", **toml)
-    assert first.returncode == 0, first
+    pd = ("evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot")
+    first = _typed(monkeypatch, a, *pd, **toml)
+    assert first.exit_code == 0, first.output
     assert db.exists() and not (a / "results").exists()
     assert [ln for ln in first.stderr.splitlines() if "results database" in ln] == [f"new results database: {db}"]
     # from another directory (the matrix found through CAPCTL_EXPERIMENTS) and from the project's own root
     # (found as ./experiments.toml), the same database, and no new one is announced
     for cwd, env, shown in ((b, toml, str(db)), (proj, {}, "sqlite:///results/capctl.db")):
-        r = _capctl(cwd, "runs", **env)
-        assert r.returncode == 0 and shown in r.stdout and "eval pd" in r.stdout, r
-    again = _capctl(b, "evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot", **toml)
-    assert again.returncode == 0 and "new results database" not in again.stderr, again
-    assert not (b / "results").exists()
+        r = _typed(monkeypatch, cwd, "runs", **env)
+        assert r.exit_code == 0 and shown in r.stdout and "eval pd" in r.stdout, r.output
+    again = _typed(monkeypatch, b, *pd, "--force", **toml)
+    assert again.exit_code == 0 and "evaluation run 2:" in again.stdout, again.output
+    assert "new results database" not in again.stderr and not (b / "results").exists()
     # --results and CAPCTL_RESULTS still choose another directory (a new database, announced)
     other = tmp_path / "other"
-    r = _capctl(a, "--results", str(other), "evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke",
-                "--no-plot", **toml)
-    assert r.returncode == 0 and f"new results database: {other / 'capctl.db'}" in r.stderr, r
-    r = _capctl(a, "runs", CAPCTL_RESULTS=str(other), **toml)
-    assert r.returncode == 0 and str(other / "capctl.db") in r.stdout, r
+    r = _typed(monkeypatch, a, "--results", str(other), *pd, **toml)
+    assert r.exit_code == 0 and f"new results database: {other / 'capctl.db'}" in r.stderr, r.output
+    r = _typed(monkeypatch, a, "runs", CAPCTL_RESULTS=str(other), **toml)
+    assert r.exit_code == 0 and str(other / "capctl.db") in r.stdout, r.output
 
 
 def test_from_the_repository_root_the_default_is_results_as_before(monkeypatch):
@@ -125,3 +183,11 @@ def test_from_the_repository_root_the_default_is_results_as_before(monkeypatch):
     assert results_dir() == Path("results")
     monkeypatch.chdir(ROOT / "capctl")  # below the root: the root's results/, absolute
     assert results_dir() == ROOT / "results"
+
+
+def test_an_errors_commands_carry_this_commands_results(tmp_path):
+    results = tmp_path / "results"
+    r = CliRunner().invoke(app, ["--results", str(results), "imitate", "--exp", "3", "--profile", "smoke"])
+    assert r.exit_code == 2, r.output
+    assert f"`capctl --results {results} train expert --exp 3 --profile smoke`" in r.output, r.output
+    assert f"`capctl --results {results} rollout --exp 3`" in r.output, r.output

@@ -230,9 +230,19 @@ def int_list(text: str, option: str) -> list[int]:
         raise UserError(f"{option} must be comma-separated integers, got {text!r}") from None
 
 
+def _localized(message: str) -> str:
+    """A message's quoted commands (`` `capctl ...` ``) with this command's --results, --db and
+    --experiments, so the command it suggests reaches the same database."""
+    import re
+
+    from capctl.cli.report import with_globals
+
+    return re.sub(r"`(capctl [^`]*)`", lambda mt: f"`{with_globals(mt.group(1))}`", message)
+
+
 def fail(exc: CapctlError) -> None:
     _end_own_runs("failed", f"{type(exc).__name__}: {exc}")
-    err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]Error:[/] {_localized(str(exc))}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=exc.exit_code)
 
 

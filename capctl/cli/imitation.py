@@ -7,6 +7,7 @@ from typing import Annotated
 import typer
 
 from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
+from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
 
 
@@ -38,18 +39,23 @@ def rollout_cmd(
         m.profile(profile)
         st = store()
         from capctl import pipeline
+        from capctl.store import repo
 
         with console.status(f"rolling out the {controller or 'expert'}"):
             rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
                                                   timesteps=timesteps, seed=seed, force=force,
                                                   controller=controller, profile=profile, checkpoint=checkpoint)
+        made = repo.get_run(st, rid).profile or profile  # an expert's rollouts are filed under its profile
     except CapctlError as exc:
         fail(exc)
     what = "stored rollout run" if reused else "rollout run"
     console.print(f"{what} {rid}: {stats['episodes']} episodes, {stats['transitions']:,} transitions, "
                   f"mean return {stats['mean_return']:.1f}, mean length {stats['mean_length']:.0f} steps, "
                   f"mean duty cycle {stats['mean_duty_cycle']:.3f}")
-    console.print(f"next: capctl imitate --exp {exp}" + (f" --rollout {rid}" if controller else ""))
+    # imitate finds an expert's rollouts by profile; a controller's only when named
+    console.print("next: " + with_globals(f"capctl imitate --exp {exp} --profile {made}"
+                                          + (f" --rollout {rid}" if controller else "")),
+                  highlight=False, soft_wrap=True)
 
 
 @app.command("imitate")

@@ -13,6 +13,7 @@ from rich.live import Live
 from rich.table import Table
 
 from capctl.cli.app import app, console, db_url, err_console, fail, finite, int_list, matrix, results_dir, state, store
+from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
 
 
@@ -56,7 +57,7 @@ def queue_cmd(
     except CapctlError as exc:
         fail(exc)
     console.print(f"{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
-                  "run them with: capctl run")
+                  f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
 
 
 def _refuse_memory_db() -> None:
@@ -178,7 +179,8 @@ def _unfinished(st) -> str | None:
                                                           ("running", "still running")) if counts.get(k)]
     if not parts:
         return None
-    return ", ".join(parts) + " (capctl status says which and why; capctl run again continues the queue)"
+    return ", ".join(parts) + (f" ({with_globals('capctl status')} says which and why; "
+                               f"{with_globals('capctl run')} again continues the queue)")
 
 
 def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float = 10.0) -> None:
@@ -239,7 +241,7 @@ def _print_status(st, stale_after: float = 120.0) -> None:
         age = (now - j.heartbeat_at).total_seconds() if j.heartbeat_at else float("inf")
         if j.id in dead:
             console.print(f"[red]dead[/] job {j.id} ({j.label}): {dead[j.id]}; handed back to the queue by the "
-                          "next worker that looks (capctl run)", highlight=False)
+                          f"next worker that looks ({with_globals('capctl run')})", highlight=False)
         else:
             console.print(f"[yellow]running[/] job {j.id} ({j.label}) in worker {j.worker}, attempt {j.attempts}: "
                           f"heartbeat {age:.0f} s ago; handed back if it stays silent for {stale_after - age:.0f} s "

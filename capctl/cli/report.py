@@ -7,6 +7,7 @@ the missing runs are listed with the commands that make them.
 
 from __future__ import annotations
 
+import shlex
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
@@ -38,9 +39,9 @@ def global_options() -> str:
 
     opts = []
     if state.experiments and os.environ.get("CAPCTL_EXPERIMENTS") != str(state.experiments):
-        opts.append(f"--experiments {state.experiments}")
+        opts.append(f"--experiments {shlex.quote(str(state.experiments))}")
     if state.results is not None and os.environ.get("CAPCTL_RESULTS") != str(state.results):
-        opts.append(f"--results {state.results}")
+        opts.append(f"--results {shlex.quote(str(state.results))}")
     if state.db and os.environ.get("CAPCTL_DB") != state.db:
         url = state.db
         try:
@@ -51,7 +52,7 @@ def global_options() -> str:
                 url = u.render_as_string(hide_password=True)
         except Exception:  # not a URL SQLAlchemy reads: shown as given
             pass
-        opts.append(f"--db {url}")
+        opts.append(f"--db {shlex.quote(url)}")
     return " ".join(opts)
 
 

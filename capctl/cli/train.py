@@ -8,6 +8,7 @@ import typer
 
 from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
 from capctl.cli.evaluate import evaluate_and_show
+from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
 
 train_app = typer.Typer(help="Train experts.", no_args_is_help=True)
@@ -76,7 +77,7 @@ def _say(out, who: str = "", per: str = "", evaluated: bool = False) -> None:
             which = (" Its model: the final one" if sel["selected_step"] == sel["final_step"] else
                      f" Its model: the weights at step {sel['selected_step']:,}") + (
                 f" (best from the validation states: duty {v['duty_cycle']:.3f}, RMS {v['rms_deg']:.1f} deg).")
-        then = "" if evaluated else f" Evaluate it with: capctl evaluate --run {out.run_id}"
+        then = "" if evaluated else " Evaluate it with: " + with_globals(f"capctl evaluate --run {out.run_id}")
         console.print(f"{who}run {out.run_id} finished: {out.timesteps:,} steps{rate}.{which}{then}",
                       soft_wrap=True)  # a command in a hint is never broken across lines
 
