@@ -523,3 +523,45 @@ def test_80_columns_no_cell_is_cut(results, ids, monkeypatch):
                                      (ids["expert_eval"],))]
     con.close()
     assert all(f"{v:.4f}" in r.stdout for v in rms)
+
+
+# ------------------------------------------------------------------------------------ PD at any profile's T
+def test_a_pd_evaluation_is_the_pd_row_of_every_profile_at_its_T(tmp_path):
+    """A controller has no training budget: the PD evaluation made under ``smoke`` (T = 20 s) is the
+    PD row of a profile with ten times the budget and other episodes at the same T, and of none at
+    another T, whose report says where it counts."""
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    shutil.copytree(ROOT / "models", proj / "models")
+    text = (ROOT / "experiments.toml").read_text()
+    extra = textwrap.dedent("""\
+        [profiles.bigger]
+        description = "smoke's T, ten times its budget, longer training episodes"
+        timesteps = 6000
+        max_episode_steps = 400
+        eval_horizon_s = 20.0
+
+        [profiles.longer]
+        description = "smoke with T = 30 s"
+        timesteps = 600
+        eval_horizon_s = 30.0
+
+        """)
+    (proj / "experiments.toml").write_text(text.replace("[profiles.smoke]\n", extra + "[profiles.smoke]\n", 1))
+    res = tmp_path / "results"
+    cli = lambda *a: CliRunner().invoke(app, ["--experiments", str(proj / "experiments.toml"), "--results", str(res),
+                                              *a])
+    ev = _ok(cli("evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot"))
+    assert "PD row at T = 20 s in the reports of profiles bigger, smoke" in ev.stdout, ev.stdout
+    for prof in ("smoke", "bigger"):
+        df = pd.read_csv(io.StringIO(_ok(cli("report", "--baseline", "--exp", "1", "--profile", prof,
+                                             "--format", "csv")).stdout), dtype={"exp": str, "evals": str})
+        pd_row = df[df["row"] == "PD"]
+        assert len(pd_row) == 1 and list(pd_row["evals"]) == ["1"], df.to_string()
+        assert float(pd_row["T (s)"].iloc[0]) == 20.0
+        listed = _ok(cli("report", "--baseline", "--exp", "1", "--profile", prof, "--missing")).stdout
+        assert "PD evaluation" not in listed and "--controller pd" not in listed, listed
+    r = cli("report", "--baseline", "--exp", "1", "--profile", "longer", "--missing")
+    assert r.exit_code == 1 and "no row yet" in r.output, r.output  # nothing to print: exit 1, as before
+    assert "no finished PD evaluation at T = 30 s (run 1 is at T = 20 s: in the reports of profiles bigger, smoke)" \
+        in " ".join(r.output.split()), r.output

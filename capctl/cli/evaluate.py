@@ -84,6 +84,12 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
              f"{'run ' + str(run) if run else controller}"
              f"{'' if step is None else f' at step {step:,}'}, T = {ev.config['horizon_s']:g} s")
     print_rows(out.per_state, title)
+    if controller is not None:  # no training budget: it counts wherever its T is the profile's
+        from capctl.report.tables import reports_at
+
+        h = float(ev.config["horizon_s"])
+        console.print(f"{controller.upper()} row at T = {h:g} s {reports_at(m, ev.experiment.key, h)}",
+                      highlight=False, soft_wrap=True)
     if out.reused:
         console.print(f"[dim]stored evaluation run {out.run_id} (identical config); --force to evaluate again[/]")
     else:

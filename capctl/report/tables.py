@@ -123,6 +123,16 @@ def _close(a: Any, b: Any) -> bool:
         return False
 
 
+def reports_at(matrix: Matrix, exp: str, horizon_s: Any) -> str:
+    """Whose reports a controller's evaluation at ``horizon_s`` is a row of (every profile under which
+    the experiment's T is that; a controller has no training budget): ``in the reports of profiles
+    paper, quick``."""
+    at = [p for p in matrix.profiles if _close(matrix.env_spec(exp, profile=p).eval_horizon_s, horizon_s)]
+    if not at:
+        return "in no profile's reports"
+    return "in the reports of " + ("profile " if len(at) == 1 else "profiles ") + ", ".join(at)
+
+
 class Catalog:
     """The database's runs and evaluation means, read once, and the row selection rules."""
 
@@ -203,13 +213,16 @@ class Catalog:
                 return ev
         return None
 
+    def pd_evaluations(self, exp: str) -> list[RunRow]:
+        """The finished PD evaluations of an experiment, newest first, whatever their profile and T."""
+        return [ev for ev in self.evaluations(None) if ev.exp_key == exp and ev.config.get("controller") == "pd"]
+
     def pd_evaluation(self, exp: str, profile: str) -> RunRow | None:
+        """The newest PD evaluation at this profile's T: a controller has no training budget, so one
+        evaluated under any profile (or none) counts for every profile whose T it was evaluated at."""
         t = self.horizon(exp, profile)
-        for ev in self.evaluations(None):
-            if (ev.exp_key == exp and ev.config.get("controller") == "pd"
-                    and _close(ev.config.get("horizon_s"), t)):
-                return ev
-        return None
+        return next((ev for ev in self.pd_evaluations(exp) if _close(ev.config.get("horizon_s"), t)), None)
+
 
     def newest_finished(self, kind: str, exp: str, pred=lambda r: True) -> RunRow | None:
         rows = [r for r in self.runs if r.kind == kind and r.exp_key == exp and r.status == "finished" and pred(r)]
@@ -223,7 +236,12 @@ class Catalog:
             if ev is not None:
                 return [(ev, ev)], []
             t = self.horizon(exp, profile)
-            return [], [Missing(exp, role.label, f"no finished PD evaluation at T = {t:g} s",
+            why = f"no finished PD evaluation at T = {t:g} s"
+            other = next(iter(self.pd_evaluations(exp)), None)
+            if other is not None:  # say where the one there is counts, so it is not taken for lost
+                h = other.config.get("horizon_s")
+                why += f" (run {other.id} is at T = {float(h):g} s: {reports_at(self.matrix, exp, h)})"
+            return [], [Missing(exp, role.label, why,
                                 (f"capctl evaluate --exp {exp} --controller pd --profile {profile}",), role)]
         cands = self.candidates(role, exp, profile)
         used, missing = [], []
