@@ -35,7 +35,7 @@ from capctl.store.models import Job, JobDep
 
 __all__ = ["STAGES", "ABLATIONS", "expand", "add_job", "claim", "run_job", "work", "status_counts", "blocked",
            "parse_experiments", "JOB_STALE_AFTER_S", "HEARTBEAT_S", "execute", "drained", "check_timing",
-           "dead_jobs", "adopt"]
+           "dead_jobs", "adopt", "queue_missing"]
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 TRAINERS = ("lean", "lockstep", "sb3")
@@ -114,8 +114,6 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     train together under ``capctl run --lockstep N``, and one of them alone is a lockstep group of one.
     DDPG experts and GAIL-PPO learners have one trainer each and ignore it.
     """
-    from capctl import pipeline
-
     if trainer is not None and trainer not in TRAINERS:
         raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
 
@@ -138,13 +136,12 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
 
     def evaluate(target: int, key: str, label: str) -> None:
         if "evaluate" in stages:
-            add("evaluate", key, f"evaluate {label}", {"exp": key, "profile": profile, "of": "dependency"},
-                deps=[target])
+            _evaluate_job(add, key, label, profile, target)
 
     for key in experiments:
         e = matrix.experiment(key)
         if baseline and "evaluate" in stages:
-            add("evaluate", e.key, f"evaluate pd exp {e.key}", {"exp": e.key, "profile": profile, "controller": "pd"})
+            _pd_job(add, e.key, profile)
         for seed in seeds:
             variants = [("sac", None)]  # the paper's rules (capctl.paper) say which experiment gets which run
             if "algo" in ablations and e.key in PAPER_ABLATIONS["algo"].experiments:
@@ -154,21 +151,13 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
             for algo, reward in variants:
                 if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
                     continue
-                spec = {"exp": e.key, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
-                kind = matrix.algorithm(algo).kind
-                t = _job_trainer(trainer, pipeline.default_trainer(kind) if kind == "sac" else None)
-                if t is not None:
-                    spec["trainer"] = t
-                cfg = pipeline.expert_config(matrix, e.key, algo, reward, seed, profile, None, t)
-                done = repo.find_run(store, repo.config_hash(cfg), "expert", ["finished"])
-                label = f"expert {algo}{'/' + reward if reward else ''} exp {e.key} seed {seed}{f' ({t})' if t else ''}"
-                ex = add("expert", e.key, label, spec, done_run=done.id if done else None)
+                ex, label = _expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer)
                 evaluate(ex, e.key, label)
                 if algo != "sac" or reward is not None or e.key not in LEARNER_EXPERIMENTS:
                     continue
                 if not ({"rollout", "imitate"} & set(stages)):
                     continue
-                ro = add("rollout", e.key, f"rollout exp {e.key} seed {seed}", {"exp": e.key, "seed": seed}, deps=[ex])
+                ro = _rollout_job(add, e.key, seed, ex)
                 if "imitate" not in stages:
                     continue
                 learners = [("sac", None)]
@@ -177,16 +166,100 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
                     learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
                 for learner, buf in learners:
-                    lspec = {"exp": e.key, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
-                             "profile": profile}
-                    lt = _job_trainer(trainer, pipeline.default_learner_trainer("gail", learner)
-                                      if learner == "sac" else None)
-                    if lt is not None:
-                        lspec["trainer"] = lt
-                    llabel = (f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {e.key} seed {seed}"
-                              f"{f' ({lt})' if lt else ''}")
-                    lj = add("imitate", e.key, llabel, lspec, deps=[ro])
+                    lj, llabel = _learner_job(add, e.key, learner, buf, seed, profile, trainer, ro)
                     evaluate(lj, e.key, llabel)
+    return Expansion(ids, created)
+
+
+# the jobs of one run each, as expand and queue_missing queue them (``add``: add_job less its store)
+def _pd_job(add, exp: str, profile: str) -> int:
+    return add("evaluate", exp, f"evaluate pd exp {exp}", {"exp": exp, "profile": profile, "controller": "pd"})
+
+
+def _evaluate_job(add, exp: str, label: str, profile: str, target: int) -> int:
+    return add("evaluate", exp, f"evaluate {label}", {"exp": exp, "profile": profile, "of": "dependency"},
+               deps=[target])
+
+
+def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
+                trainer: str | None) -> tuple[int, str]:
+    """The expert job of this config (added as done when a finished run of it exists); (id, label)."""
+    from capctl import pipeline
+
+    spec = {"exp": exp, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
+    kind = matrix.algorithm(algo).kind
+    t = _job_trainer(trainer, pipeline.default_trainer(kind) if kind == "sac" else None)
+    if t is not None:
+        spec["trainer"] = t
+    cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, None, t)
+    done = repo.find_run(store, repo.config_hash(cfg), "expert", ["finished"])
+    label = f"expert {algo}{'/' + reward if reward else ''} exp {exp} seed {seed}{f' ({t})' if t else ''}"
+    return add("expert", exp, label, spec, done_run=done.id if done else None), label
+
+
+def _rollout_job(add, exp: str, seed: int, expert_job: int) -> int:
+    return add("rollout", exp, f"rollout exp {exp} seed {seed}", {"exp": exp, "seed": seed}, deps=[expert_job])
+
+
+def _learner_job(add, exp: str, learner: str, buf: int | None, seed: int, profile: str, trainer: str | None,
+                 rollout_job: int) -> tuple[int, str]:
+    from capctl import pipeline
+
+    lspec = {"exp": exp, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
+             "profile": profile}
+    lt = _job_trainer(trainer, pipeline.default_learner_trainer("gail", learner) if learner == "sac" else None)
+    if lt is not None:
+        lspec["trainer"] = lt
+    label = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {exp} seed {seed}{f' ({lt})' if lt else ''}"
+    return add("imitate", exp, label, lspec, deps=[rollout_job]), label
+
+
+def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),
+                  max_attempts: int = 3, trainer: str | None = None) -> Expansion:
+    """Queue exactly the runs a report lacks (its ``Missing`` entries, :mod:`capctl.report.tables`).
+
+    A finished run that lacks only its evaluation at T gets an evaluation job of that run; a row with
+    no finished run, the jobs that make one (for each of ``seeds``: a learner's expert and rollouts
+    are reused where they exist); an interrupted, failed or stale run, the job that resumes it (its
+    seed). A row whose run is still running, or that is no run of a role, queues nothing. Idempotent."""
+    if trainer is not None and trainer not in TRAINERS:
+        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
+    matrix.profile(profile)
+    ids: list[int] = []
+    created = 0
+
+    def add(*a, **k) -> int:
+        nonlocal created
+        jid, new = add_job(store, *a, max_attempts=max_attempts, **k)
+        ids.append(jid)
+        created += new
+        return jid
+
+    for m in missing:
+        role = m.role
+        if role is None or not m.commands:  # not a run of a role, or one still running
+            continue
+        run = repo.get_run(store, m.run_id) if getattr(m, "run_id", None) is not None else None
+        if run is not None and run.status == "finished":  # made; only its evaluation at T is missing
+            add("evaluate", m.exp, f"evaluate {run.kind} run {run.id}",
+                {"exp": m.exp, "profile": run.profile, "run": run.id})
+            continue
+        if role.kind == "pd":
+            _pd_job(add, m.exp, profile)
+            continue
+        # a broken run is resumed by the job of its own config (its seed and trainer)
+        t = run.config.get("trainer") if run is not None else trainer
+        for seed in ([run.seed or 0] if run is not None else seeds):
+            if role.kind == "expert":
+                algo = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
+                reward = None if role.reward == matrix.env.reward_name else role.reward
+                ex, label = _expert_job(add, store, matrix, m.exp, algo, reward, seed, profile, t)
+                _evaluate_job(add, m.exp, label, profile, ex)
+            else:
+                ex, _ = _expert_job(add, store, matrix, m.exp, "sac", None, seed, profile, trainer)
+                lj, label = _learner_job(add, m.exp, role.learner, role.expert_buffer, seed, profile, t,
+                                         _rollout_job(add, m.exp, seed, ex))
+                _evaluate_job(add, m.exp, label, profile, lj)
     return Expansion(ids, created)
 
 
@@ -360,7 +433,8 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
         if sp.get("controller"):
             return pipeline.evaluate(store, matrix, exp=sp["exp"], controller=sp["controller"],
                                      profile=sp["profile"], horizon_s=sp.get("horizon_s")).run_id
-        return pipeline.evaluate(store, matrix, run_id=_dep_run(store, job), profile=sp["profile"]).run_id
+        run = sp["run"] if "run" in sp else _dep_run(store, job)  # a named run (queue --missing) or the dependency's
+        return pipeline.evaluate(store, matrix, run_id=run, profile=sp["profile"]).run_id
     raise RuntimeError(f"unknown stage {job.stage!r}")
 
 
@@ -568,3 +642,4 @@ def blocked(store: Store) -> dict[int, str]:
 def jobs(store: Store) -> list[Job]:
     with store.session() as s:
         return list(s.scalars(select(Job).order_by(Job.id)))
+

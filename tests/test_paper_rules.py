@@ -8,6 +8,7 @@ from typer.testing import CliRunner
 from capctl import paper, queue
 from capctl.cli import app
 from capctl.report import tables
+from capctl.store import repo
 from capctl.store.db import Store
 
 pytestmark = pytest.mark.usefixtures("repo_cwd")
@@ -78,3 +79,54 @@ def test_paper_tables_and_groups_name_matrix_experiments(matrix):
     assert named <= keys
     # every learner experiment is in a table of the paper, and every table row's experiment gets a learner
     assert {k for v in paper.PAPER_TABLES.values() for k in v} == set(paper.LEARNER_EXPERIMENTS)
+
+
+# ------------------------------------------------------------------------------------ queue --missing
+def test_queue_missing_queues_exactly_what_the_report_lacks(tmp_path):
+    """After a PD evaluation and an unevaluated smoke expert, the baseline of experiment 1 lacks the
+    expert's evaluation and a learner: the report's own ``queue --missing`` command, run as printed,
+    queues an evaluation of that run and the learner's rollout, training and evaluation (its expert
+    the finished run), nothing for the PD row; run again, nothing new."""
+    import shlex
+
+    results = tmp_path / "results"
+    cli = lambda *a: CliRunner().invoke(app, ["--results", str(results), *a])
+    for args in (["evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--no-plot"],
+                 ["train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate"]):
+        r = cli(*args)
+        assert r.exit_code == 0, r.output
+    st = Store(f"sqlite:///{results / 'capctl.db'}", results)
+    expert = next(r for r in repo.list_runs(st) if r.kind == "expert")
+    report = cli("report", "--baseline", "--exp", "1", "--profile", "smoke")
+    assert report.exit_code == 0 and "2 runs missing" in report.output, report.output
+    hint = report.output.split("`")[3]  # the summary's second command: the one that queues them
+    assert hint == f"capctl --results {results} queue --missing --baseline --exp 1 --profile smoke", report.output
+    for created in (5, 0):  # 5: four to run and the finished expert (added as done)
+        r = CliRunner().invoke(app, shlex.split(hint)[1:])
+        assert r.exit_code == 0, r.output
+        assert f"2 run(s) missing (profile smoke): {created} new job(s) queued" in r.output, r.output
+        jobs = queue.jobs(st)
+        todo = sorted((j.stage, j.label) for j in jobs if j.status == "queued")
+        assert todo == [("evaluate", f"evaluate expert run {expert.id}"),
+                        ("evaluate", "evaluate gail-sac exp 1 seed 0"),
+                        ("imitate", "gail-sac exp 1 seed 0"), ("rollout", "rollout exp 1 seed 0")], todo
+        done = [(j.stage, j.run_id) for j in jobs if j.status == "done"]
+        assert done == [("expert", expert.id)]  # the learner's expert: the finished run, not trained again
+        assert all(j.spec.get("profile") in ("smoke", None) for j in jobs)
+        named = next(j for j in jobs if j.label.startswith("evaluate expert run"))
+        assert named.spec["run"] == expert.id and not named.spec.get("controller")
+    st.dispose()
+
+
+@pytest.mark.parametrize(("args", "msg"), [
+    (["queue", "--table", "2"], "go with --missing"),
+    (["queue", "--missing", "--table", "2", "--stages", "expert"], "leave --stages and --ablations out"),
+    (["queue", "--missing", "--table", "2", "--baseline"], "at most one of"),
+    (["queue", "--missing", "--table", "1"], "needs no run"),
+    (["queue", "--missing", "--ablation", "nope"], "unknown ablation"),
+])
+def test_queue_missing_bad_input_exit_2_nothing_queued(tmp_path, args, msg):
+    results = tmp_path / "results"
+    r = CliRunner().invoke(app, ["--results", str(results), *args])
+    assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output, r.output
+    assert not (results / "capctl.db").exists()

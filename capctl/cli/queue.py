@@ -37,27 +37,79 @@ _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean (the default
 
 @app.command("queue")
 def queue_cmd(
-    exp: Annotated[str, typer.Option("--exp", "-e", help="experiments: all, 1-14, or 1,3,11:1e-2")] = "all",
+    exp: Annotated[str | None, typer.Option("--exp", "-e", help="experiments: all (the default), 1-14, or "
+                                                                "1,3,11:1e-2; with --missing: the report's --exp")
+                   ] = None,
     stages: Annotated[str | None, typer.Option("--stages", help="expert,rollout,imitate,evaluate (default all)")
                       ] = None,
     ablations: Annotated[str | None, typer.Option("--ablations", help="algo,reward,learner,expert-buffer")] = None,
-    seeds: Annotated[str, typer.Option("--seeds", help="seeds, e.g. 0,1,2")] = "0",
-    profile: Annotated[str, typer.Option("--profile", "-p")] = "quick",
+    seeds: Annotated[str, typer.Option("--seeds", help="seeds, e.g. 0,1,2 (with --missing: of rows with no run)")
+                     ] = "0",
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="default quick; with --missing, the "
+                                                                        "report's default")] = None,
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="tries per job before it fails")] = 3,
     trainer: Annotated[str | None, typer.Option("--trainer", help=_TRAINER_HELP)] = None,
+    missing: Annotated[bool, typer.Option("--missing", help="queue exactly the runs a report lacks (capctl report "
+                                                            "... --missing lists them): the report of --table N, "
+                                                            "--baseline or --ablation K, else of all of them")
+                       ] = False,
+    table: Annotated[int | None, typer.Option("--table", "-t", help="with --missing: the paper's table 2-6")] = None,
+    baseline: Annotated[bool, typer.Option("--baseline", help="with --missing: the baseline report")] = False,
+    ablation: Annotated[str | None, typer.Option("--ablation", help="with --missing: this ablation's report")
+                        ] = None,
 ) -> None:
-    """Expand the matrix into jobs with their dependencies (queuing twice adds nothing)."""
+    """Expand the matrix into jobs with their dependencies (queuing twice adds nothing); with --missing,
+    the jobs of the runs a report lacks."""
     try:
         m = matrix()
-        m.profile(profile)
+        if profile is not None:
+            m.profile(profile)
         if max_attempts < 1:
             raise UserError("--max-attempts must be >= 1")
-        st = store()
-        out = _queue(m, st, exp, stages, ablations, seeds, profile, max_attempts, trainer)
+        if missing:
+            out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
+                                       baseline, ablation)
+        else:
+            if table is not None or baseline or ablation is not None:
+                raise UserError("--table, --baseline and --ablation go with --missing (the report whose runs to "
+                                "queue); --ablations adds ablations to the matrix's jobs")
+            st = store()
+            out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer)
+            what = ""
     except CapctlError as exc:
         fail(exc)
-    console.print(f"{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
+    if missing and not out.jobs:
+        console.print(f"{what}nothing to queue", highlight=False)
+        return
+    console.print(f"{what}{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
                   f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
+
+
+def _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table, baseline, ablation):
+    """``queue --missing``: the jobs of the runs the selected report lacks; (expansion, what it says first)."""
+    from capctl import queue
+    from capctl.report import tables
+
+    if stages is not None or ablations is not None:
+        raise UserError("--missing queues what the report lacks: leave --stages and --ablations out")
+    if sum((table is not None, baseline, ablation is not None)) > 1:
+        raise UserError("give at most one of --table N, --baseline, --ablation KIND with --missing")
+    if exp is not None and table is not None:
+        raise UserError("--exp goes with --baseline or --ablation; the paper's tables have their experiments")
+    if table is not None:
+        tables.check_table(table)
+        if table == 1:
+            raise UserError("Table 1 is the perturbation matrix: it needs no run (--table 2 to 6)")
+    if ablation is not None and ablation not in tables.ABLATIONS:
+        raise UserError(f"unknown ablation {ablation!r}; known: {', '.join(tables.ABLATIONS)}")
+    exps = [m.experiment(k).key for k in queue.parse_experiments(m, exp)] if exp is not None else None
+    seed_list = int_list(seeds, "--seeds")
+    st = store()
+    prof, lacking = tables.report_missing(st, m, table=table, baseline=baseline, ablation=ablation, exps=exps,
+                                          profile=profile)
+    out = queue.queue_missing(st, m, lacking, profile=prof, seeds=seed_list, max_attempts=max_attempts,
+                              trainer=trainer)
+    return out, f"{len(lacking)} run(s) missing (profile {prof}): "
 
 
 def _refuse_memory_db() -> None:

@@ -69,6 +69,8 @@ class Missing:
     reason: str
     commands: tuple[str, ...] = ()
     role: Role | None = field(default=None, compare=False)  # what the row is (None: not a run of a role)
+    #: the run the row has but cannot use yet: finished without an evaluation at T, or to resume
+    run_id: int | None = field(default=None, compare=False)
 
     def __str__(self) -> str:
         text = f"experiment {self.exp}, {self.row}: {self.reason}"
@@ -260,7 +262,7 @@ class Catalog:
             if others:
                 why += " (only at T = " + ", ".join(sorted({f"{float(o.config.get('horizon_s')):g} s"
                                                            for o in others})) + ")"
-            missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role))
+            missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role, r.id))
         if not finished:
             missing.append(replace(self.missing_run(role, exp, profile, cands), role=role))
         return used, missing
@@ -298,7 +300,8 @@ class Catalog:
                 r = broken[-1]
                 seed = f" --seed {r.seed}" if r.seed else ""
                 return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",))
+                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",),
+                               run_id=r.id)
             return Missing(exp, role.label, f"no finished {desc}",
                            (f"capctl train expert --exp {exp}{flags} --profile {profile}",))
         flags = _imitate_flags(self, role, exp, profile)
@@ -308,7 +311,7 @@ class Catalog:
             r = broken[-1]
             seed = f" --seed {r.seed}" if r.seed else ""
             return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                           (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",))
+                           (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
         imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
         sac_refined = lambda r: ((r.config.get("algo") or {}).get("kind") == "sac"
                                  and r.config.get("reward") == "refined")
@@ -546,6 +549,36 @@ def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: s
     return _frame(rows, title=f"Ablation {kind}: {what} ({where}), {how}", name=f"ablation-{kind}", profile=prof,
                   missing=missing + extra_missing,
                   notes=["mean over the six initial states; RMS, max, min in deg"] + _invalid_notes(cat, plan))
+
+
+def report_missing(store: Store | Catalog, matrix: Matrix, *, table: int | None = None, baseline: bool = False,
+                   ablation: str | None = None, exps: Sequence[str] | None = None,
+                   profile: str | None = None) -> tuple[str, list[Missing]]:
+    """(profile, the runs missing) of one report, as ``capctl report`` selects it (``--table``,
+    ``--baseline``, ``--ablation``, ``--exp``, ``--profile``; none: Tables 2-6, the baseline and every
+    ablation), each once: what ``capctl queue --missing`` queues."""
+    cat = _catalog(store, matrix)
+    prof, _how = resolve_profile(cat, profile)
+    if table is not None:
+        frames = [paper_table(cat, matrix, table, profile=prof)]
+    elif baseline:
+        frames = [baseline_table(cat, matrix, profile=prof, exps=exps)]
+    elif ablation is not None:
+        frames = [ablation_table(cat, matrix, ablation, profile=prof, exps=exps)]
+    else:
+        frames = ([paper_table(cat, matrix, n, profile=prof) for n in sorted(PAPER_TABLES)]
+                  + [baseline_table(cat, matrix, profile=prof, exps=exps)]
+                  + [ablation_table(cat, matrix, k, profile=prof, exps=exps) for k in ABLATIONS])
+    seen, out = set(), []
+    for df in frames:
+        for m in df.attrs["missing"]:
+            r = m.role
+            key = (m.exp, m.run_id, None if r is None else (r.kind, r.algo, r.reward, r.method, r.learner,
+                                                            r.expert_buffer))
+            if key not in seen:
+                seen.add(key)
+                out.append(m)
+    return prof, out
 
 
 def suggested_buffer(cat: Catalog, exp: str, profile: str) -> int:
