@@ -643,3 +643,73 @@ def jobs(store: Store) -> list[Job]:
     with store.session() as s:
         return list(s.scalars(select(Job).order_by(Job.id)))
 
+
+# ------------------------------------------------------------------------------------ progress (capctl run)
+#: the kind of run each stage's job makes
+RUN_KIND = {"expert": "expert", "rollout": "rollout", "imitate": "learner", "evaluate": "evaluation"}
+
+
+@dataclass(frozen=True)
+class JobProgress:
+    """A running job and its run's progress, from the database (steps: the run's last heartbeat)."""
+
+    job_id: int
+    label: str
+    worker: str | None
+    run_id: int | None = None
+    steps: int | None = None
+    total: int | None = None
+    steps_per_s: float | None = None
+    eta_s: float | None = None
+
+
+@dataclass(frozen=True)
+class QueueProgress:
+    counts: dict[str, int]  # by status, every stage together
+    running: list[JobProgress]
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class ProgressMeter:
+    """What ``capctl run``'s live display shows, read from the database: the jobs per status and, for
+    each running job, the run its worker has open (same worker ``host:pid``, kind, experiment and seed),
+    its steps and total, its rate and ETA. The rate is measured between the first heartbeat this
+    meter saw of the run and its newest (so a resumed run's earlier steps do not count); until a
+    second heartbeat, it is the run's average since it started."""
+
+    def __init__(self) -> None:
+        self._first: dict[int, tuple[Any, int]] = {}
+
+    def sample(self, store: Store) -> QueueProgress:
+        from capctl.store.models import Experiment, Run
+
+        counts: dict[str, int] = {}
+        for c in status_counts(store).values():
+            for k, v in c.items():
+                counts[k] = counts.get(k, 0) + v
+        with store.session() as s:
+            running = list(s.scalars(select(Job).where(Job.status == "running").order_by(Job.id)))
+            runs = list(s.execute(select(Run, Experiment.key).join(Experiment, Run.experiment_id == Experiment.id)
+                                  .where(Run.status == "running").order_by(Run.id.desc())))
+        out = []
+        for j in running:
+            run = next((r for r, key in runs if f"{r.host}:{r.pid}" == j.worker and r.kind == RUN_KIND.get(j.stage)
+                        and key == j.experiment and j.spec.get("seed", r.seed) == r.seed), None)
+            out.append(self._progress(j, run))
+        return QueueProgress(counts, out)
+
+    def _progress(self, job: Job, run) -> JobProgress:
+        if run is None:
+            return JobProgress(job.id, job.label, job.worker)
+        steps, total, beat = run.timesteps_done or 0, run.total_timesteps, run.heartbeat_at
+        first = self._first.setdefault(run.id, (beat, steps))
+        rate = None
+        if beat is not None and first[0] is not None and beat > first[0] and steps > first[1]:
+            rate = (steps - first[1]) / (beat - first[0]).total_seconds()
+        elif beat is not None and beat > run.started_at and steps:
+            rate = steps / (beat - run.started_at).total_seconds()
+        eta = (total - steps) / rate if rate and total and total >= steps else None
+        return JobProgress(job.id, job.label, job.worker, run.id, steps, total, rate, eta)

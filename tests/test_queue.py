@@ -202,3 +202,76 @@ def test_queue_trainer_is_checked_and_named_in_the_job(store, results):
     assert r.exit_code == 2 and "--trainer goes with --exp" in r.output
 
 
+
+
+# ------------------------------------------------------------------------------------ capctl run's display
+def test_run_piped_prints_the_workers_lines_and_the_status_as_before(results, store):
+    """``capctl run`` with stdout not a terminal: no live display, the workers' start/done lines (stderr)
+    and the final queue table (stdout), as before the live display."""
+    jid, _ = queue.add_job(store, "evaluate", "1", "evaluate pd exp 1", {"exp": "1", "profile": "smoke",
+                                                                         "controller": "pd"})
+    env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
+    env.pop("CAPCTL_DB", None)
+    r = subprocess.run([sys.executable, "-m", "capctl", "run", "--workers", "1"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"start job {jid} evaluate pd exp 1" in r.stderr and f"done job {jid} evaluate pd exp 1 run 1" in r.stderr
+    assert "idle, 1 job(s) done" in r.stderr
+    assert "queue" in r.stdout and "evaluate" in r.stdout and "jobs 1/1 done" not in r.stdout + r.stderr
+    assert "\x1b[" not in r.stdout + r.stderr  # no cursor movement: plain lines
+
+
+def test_the_live_display_shows_each_running_job_from_the_database(store):
+    """The display's content, from a real database: jobs done / total, and each running job's worker,
+    label, its run's steps of its total, the steps/s between two heartbeats and the ETA, at 80 columns."""
+    from datetime import timedelta
+
+    from rich.console import Console
+    from sqlalchemy import update
+
+    from capctl.cli.queue import run_display
+    from capctl.store.models import Job, Run
+
+    exp = repo.ensure_experiment(store, "1", 1, "", "baseline", [])
+    worker = repo.process_name()
+    ids = {}
+    for label, seed in (("expert sac exp 1 seed 0", 0), ("expert sac exp 1 seed 1", 1), ("queued one", 2)):
+        ids[label], _ = queue.add_job(store, "expert", "1", label, {"exp": "1", "seed": seed})
+    done_run = repo.create_run(store, name="done", kind="expert", experiment_id=exp, config={"n": 0}, versions={},
+                               git_commit=None, seed=0)
+    repo.finish_run(store, done_run, 600)
+    runs = {seed: repo.create_run(store, name=f"r{seed}", kind="expert", experiment_id=exp, config={"seed": seed},
+                                  versions={}, git_commit=None, seed=seed, total_timesteps=6000) for seed in (0, 1)}
+    with store.session() as s:  # seed 0's and seed 1's jobs run in this process's worker; the first is done
+        s.execute(update(Job).where(Job.id.in_([ids["expert sac exp 1 seed 0"], ids["expert sac exp 1 seed 1"]]))
+                  .values(status="running", worker=worker))
+    t0 = repo.get_run(store, runs[0]).started_at
+
+    def beat(run_id: int, steps: int, at_s: float) -> None:
+        with store.session() as s:
+            s.execute(update(Run).where(Run.id == run_id).values(timesteps_done=steps,
+                                                                 heartbeat_at=t0 + timedelta(seconds=at_s)))
+
+    beat(runs[0], 1000, 10.0)  # 100 steps/s since it started
+    meter = queue.ProgressMeter()
+    first = meter.sample(store)
+    assert first.counts == {"running": 2, "queued": 1} and first.total == 3
+    p0 = next(p for p in first.running if p.run_id == runs[0])
+    assert p0.steps == 1000 and p0.total == 6000 and p0.steps_per_s == pytest.approx(100.0)
+    assert p0.eta_s == pytest.approx(50.0)
+    beat(runs[0], 1600, 12.0)  # 300 steps/s between the two heartbeats seen
+    beat(runs[1], 0, 1.0)
+    second = meter.sample(store)
+    p0 = next(p for p in second.running if p.run_id == runs[0])
+    assert p0.steps_per_s == pytest.approx(300.0) and p0.eta_s == pytest.approx(4400 / 300)
+    p1 = next(p for p in second.running if p.job_id == ids["expert sac exp 1 seed 1"])
+    assert p1.run_id == runs[1] and p1.steps == 0 and p1.steps_per_s is None and p1.eta_s is None
+    con = Console(width=80, record=True, color_system=None)
+    con.print(run_display(second, 83.0))
+    text = con.export_text()
+    assert all(len(line) <= 80 for line in text.splitlines()), text
+    assert text.splitlines()[0] == "jobs 0/3 done, 2 running, 1 queued, 0 failed  (0:01:23 elapsed)", text
+    row0 = next(line for line in text.splitlines() if "seed 0" in line)
+    assert row0.split() == [worker, "expert", "sac", "exp", "1", "seed", "0", "1,600/6,000", "300", "0:00:15"], text
+    row1 = next(line for line in text.splitlines() if "seed 1" in line)
+    assert row1.split()[-3:] == ["0/6,000", "-", "-"], text

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import threading
 import time
 from typing import Annotated
 
@@ -247,14 +248,23 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float =
     base += ["--results", str(results_dir())]
     if state.db:
         base += ["--db", state.db]
+    live = console.is_terminal  # a terminal: one live display; else the workers' lines only, as today
     procs = [subprocess.Popen([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
-                               "--lockstep", str(lockstep)])
+                               "--lockstep", str(lockstep)], stderr=subprocess.PIPE if live else None, text=True)
              for _ in range(n)]
+    # under the live display the workers' lines go through its console, so they scroll above it
+    pumps = [threading.Thread(target=_pump, args=(p.stderr,), daemon=True) for p in procs if p.stderr is not None]
+    for t in pumps:
+        t.start()
     try:
-        with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=2,
-                  transient=True) as live:
-            while [p for p in procs if p.poll() is None]:  # poll() every one: it reaps those that ended
-                live.update(_status_table(queue.status_counts(st)))
+        if live:
+            meter, started = queue.ProgressMeter(), time.monotonic()
+            with Live(run_display(meter.sample(st)), console=console, refresh_per_second=2, transient=True) as lv:
+                while [p for p in procs if p.poll() is None]:  # poll() every one: it reaps those that ended
+                    lv.update(run_display(meter.sample(st), time.monotonic() - started))
+                    time.sleep(0.5)
+        else:
+            while [p for p in procs if p.poll() is None]:
                 time.sleep(0.5)
     except KeyboardInterrupt:
         for p in procs:
@@ -262,12 +272,51 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float =
         for p in procs:
             p.wait()
         raise
+    finally:
+        for t in pumps:  # every line a worker wrote is printed
+            t.join(timeout=5)
     for p in procs:
         if p.returncode != 0:
             how = f"signal {-p.returncode}" if p.returncode < 0 else f"exit code {p.returncode}"
             err_console.print(f"worker {repo.process_name(p.pid)} died ({how})", highlight=False)
     for jid in queue.requeue_stale(st, stale_after):
         err_console.print(f"job {jid} of a dead worker handed back to the queue", highlight=False)
+
+
+def _pump(stream) -> None:
+    for line in stream:
+        console.print(line.rstrip("\n"), markup=False, highlight=False, soft_wrap=True)
+
+
+def _clock(s: float | None) -> str:
+    if s is None:
+        return "-"
+    s = int(round(s))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def run_display(progress, elapsed_s: float | None = None):
+    """``capctl run``'s live display of a :class:`capctl.queue.QueueProgress`: one line of jobs done /
+    total, then each running job's worker, label, steps, steps/s and ETA (80 columns: the label wraps,
+    the numbers stay whole)."""
+    from rich import box
+    from rich.console import Group
+    from rich.text import Text
+
+    c = progress.counts
+    head = f"jobs {c.get('done', 0)}/{progress.total} done, {c.get('running', 0)} running, " \
+           f"{c.get('queued', 0)} queued, {c.get('failed', 0)} failed"
+    if elapsed_s is not None:
+        head += f"  ({_clock(elapsed_s)} elapsed)"
+    t = Table(box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    for col in ("worker", "job", "steps", "steps/s", "ETA"):
+        t.add_column(col, no_wrap=col != "job", overflow="fold",
+                     justify="left" if col in ("worker", "job") else "right")
+    for j in progress.running:
+        steps = "-" if j.steps is None else f"{j.steps:,}" + (f"/{j.total:,}" if j.total else "")
+        t.add_row(j.worker or "-", j.label, steps, "-" if j.steps_per_s is None else f"{j.steps_per_s:,.0f}",
+                  _clock(j.eta_s))
+    return Group(Text(head, style="bold"), t) if progress.running else Text(head, style="bold")
 
 
 def _status_table(counts) -> Table:
