@@ -191,3 +191,49 @@ def test_an_errors_commands_carry_this_commands_results(tmp_path):
     assert r.exit_code == 2, r.output
     assert f"`capctl --results {results} train expert --exp 3 --profile smoke`" in r.output, r.output
     assert f"`capctl --results {results} rollout --exp 3`" in r.output, r.output
+
+
+# ------------------------------------------------------------------------------------ --tensorboard
+def _scalars(d: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(d))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_tensorboard_mirrors_the_recorded_curves_of_an_expert_and_a_learner(tmp_path):
+    """``--tensorboard DIR`` on train expert and imitate: one event directory per run (SB3's logger),
+    holding every point of the run's curve as the database records it; a file as DIR: exit 2, nothing run."""
+    import numpy as np
+
+    from capctl.store import repo
+
+    results, tb = tmp_path / "results", tmp_path / "tb"
+    cli = lambda *a: CliRunner().invoke(app, ["--results", str(results), *a])
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "400", "--no-evaluate",
+            "--tensorboard", str(tb))
+    assert r.exit_code == 0, r.output
+    assert f"watch them with: tensorboard --logdir {tb}" in r.output
+    r = cli("rollout", "--exp", "1", "--controller", "pd", "--profile", "smoke")
+    assert r.exit_code == 0, r.output
+    r = cli("imitate", "--exp", "1", "--profile", "smoke", "--rollout", "2", "--no-evaluate", "--tensorboard", str(tb))
+    assert r.exit_code == 0, r.output
+    st = Store(f"sqlite:///{results / 'capctl.db'}", results)
+    dirs = sorted(p.name for p in tb.iterdir())
+    runs = {r.id: r for r in repo.list_runs(st)}
+    assert dirs == [f"run1_{runs[1].name}", f"run3_{runs[3].name}"], dirs
+    for rid in (1, 3):
+        stored: dict[str, list[tuple[int, float]]] = {}
+        for step, name, value in repo.metrics_of(st, rid):
+            stored.setdefault(name, []).append((step, value))
+        seen = _scalars(tb / f"run{rid}_{runs[rid].name}")
+        assert stored and set(seen) == set(stored), (sorted(seen), sorted(stored))
+        for name, points in stored.items():
+            got = seen[name]
+            assert [s for s, _ in got] == [s for s, _ in points], name
+            np.testing.assert_allclose([v for _, v in got], [v for _, v in points], rtol=1e-6, err_msg=name)
+    st.dispose()
+    (tmp_path / "file").write_text("")
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--tensorboard", str(tmp_path / "file"))
+    assert r.exit_code == 2 and "is a file, not a directory" in r.output and "Traceback" not in r.output

@@ -5,8 +5,10 @@ from __future__ import annotations
 import errno
 import math
 import os
+import shlex
 import sys
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -84,6 +86,8 @@ class State:
     results: Path | None = None  # --results (or CAPCTL_RESULTS) as given; None: results/ next to the matrix
     db: str | None = None
     opened: list = []  # the stores this invocation opened (to close out its orphaned runs on failure)
+    tensorboard: Path | None = None  # --tensorboard DIR of a training command: every store it opens mirrors to it
+    mirrors: list = []
 
 
 state = State()
@@ -119,6 +123,7 @@ def _root(
     state.results = results
     state.db = db
     state.opened = []
+    state.tensorboard, state.mirrors = None, []
 
 
 def matrix():
@@ -175,10 +180,44 @@ def store(create: bool = True, url: str | None = None):
                         "--results DIR, --db URL or CAPCTL_DB")
     st = Store(url, results_dir=results_dir(), create=create)
     state.opened.append(st)
+    if state.tensorboard is not None:
+        from capctl.tensorboard import TensorBoardMirror
+
+        state.mirrors.append(TensorBoardMirror(st, state.tensorboard))
+        st.metric_sinks.append(state.mirrors[-1])
     if st.created:
         err_console.print(f"new results database: {path.resolve() if path is not None else st.url}",
                           highlight=False, soft_wrap=True)
     return st
+
+
+TENSORBOARD_HELP = ("also write the learning curves as TensorBoard scalars (SB3's logger) under DIR, one "
+                    "directory per run, as they are recorded: tensorboard --logdir DIR")
+
+
+@contextmanager
+def tensorboard(directory: Path | None):
+    """A training command's ``--tensorboard DIR``: checked (one line, exit 2) before anything runs; the
+    curves of every run the command records mirrored to it; the writers closed, and where to look said."""
+    if directory is None:
+        yield
+        return
+    from capctl.tensorboard import check_directory
+
+    state.tensorboard = check_directory(directory)
+    try:
+        yield
+    finally:
+        wrote = [d for mi in state.mirrors for d in mi.dirs.values()]
+        for mi in state.mirrors:
+            mi.close()
+            if mi.error:
+                err_console.print(f"tensorboard: stopped writing ({mi.error}); the database has every point",
+                                  highlight=False, soft_wrap=True)
+        if wrote:
+            err_console.print(f"tensorboard: {len(wrote)} run(s) under {directory}; watch them with: "
+                              f"tensorboard --logdir {shlex.quote(str(directory))}", highlight=False, soft_wrap=True)
+        state.tensorboard, state.mirrors = None, []
 
 
 def progress_bar(label: str):

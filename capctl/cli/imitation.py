@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
+from capctl.cli.app import TENSORBOARD_HELP, app, console, fail, int_list, matrix, store, tensorboard, with_progress
 from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
 
@@ -83,27 +84,14 @@ def imitate_cmd(
                         ] = False,
     seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "
                                                               "(default: --seed)")] = None,
+    tensorboard_dir: Annotated[Path | None, typer.Option("--tensorboard", metavar="DIR", help=TENSORBOARD_HELP)
+                               ] = None,
 ) -> None:
     """Train a learner that imitates the experiment's expert rollouts, then evaluate it (several, with --lockstep)."""
     try:
-        m = matrix()
-        if lockstep or "," in exp or seeds is not None:
-            outs = _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
-                             resume, force, trainer, lockstep)
-        else:
-            m.experiment(exp)
-            m.profile(profile)
-            st = store()
-            from capctl import pipeline
-
-            pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
-                                    seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
-                                    trainer=trainer)  # validate
-            label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
-            outs = [("", with_progress(label, lambda update: pipeline.imitate(
-                st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
-                profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
-                progress=update, trainer=trainer)))]
+        with tensorboard(tensorboard_dir):
+            outs = _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume,
+                            force, trainer, lockstep)
     except CapctlError as exc:
         fail(exc)
     for who, out in outs:
@@ -118,6 +106,28 @@ def imitate_cmd(
         for _, out in outs:
             evaluate_cmd(exp=None, controller=None, run=out.run_id, horizon=None, profile=profile, force=False,
                          plot=True)
+
+
+def _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force, trainer,
+             lockstep) -> list:
+    """``imitate``'s training: [(who, outcome)] (errors end at the command: one line)."""
+    m = matrix()
+    if lockstep or "," in exp or seeds is not None:
+        return _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
+                         resume, force, trainer, lockstep)
+    m.experiment(exp)
+    m.profile(profile)
+    st = store()
+    from capctl import pipeline
+
+    pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                            seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
+                            trainer=trainer)  # validate
+    label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
+    return [("", with_progress(label, lambda update: pipeline.imitate(
+        st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
+        profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
+        progress=update, trainer=trainer)))]
 
 
 def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force,

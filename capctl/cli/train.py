@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
+from capctl.cli.app import TENSORBOARD_HELP, app, console, fail, int_list, matrix, store, tensorboard, with_progress
 from capctl.cli.evaluate import evaluate_and_show
 from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
@@ -36,31 +37,39 @@ def expert_cmd(
     evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the model it hands on over "
                                                                           "T afterwards, as capctl evaluate --run "
                                                                           "does")] = True,
+    tensorboard_dir: Annotated[Path | None, typer.Option("--tensorboard", metavar="DIR", help=TENSORBOARD_HELP)
+                               ] = None,
 ) -> None:
     """Train one expert on an experiment of experiments.toml (several, with --lockstep), then evaluate it."""
     try:
-        m = matrix()
-        from capctl import pipeline
-
-        if lockstep or "," in exp or seeds is not None:
-            st, outs = _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer,
-                                 lockstep, evaluate)
-            if evaluate:
-                for out in outs:
-                    evaluate_and_show(st, m, run=out.run_id, profile=profile)
-            return
-
-        pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps, trainer)  # validate before writing
-        st = store()
-
-        out = with_progress(f"training exp {exp} / {algo}", lambda update: pipeline.train_expert(
-            st, m, exp=exp, algo=algo, reward=reward, seed=seed, profile=profile, timesteps=timesteps,
-            resume=resume, force=force, progress=update, trainer=trainer))
-        _say(out, evaluated=evaluate)
-        if evaluate:
-            evaluate_and_show(st, m, run=out.run_id, profile=profile)
+        with tensorboard(tensorboard_dir):
+            _expert(exp, algo, reward, seed, profile, timesteps, resume, force, trainer, lockstep, seeds, evaluate)
     except CapctlError as exc:
         fail(exc)
+
+
+def _expert(exp, algo, reward, seed, profile, timesteps, resume, force, trainer, lockstep, seeds, evaluate) -> None:
+    """``train expert``'s work (errors end at the command: one line)."""
+    m = matrix()
+    from capctl import pipeline
+
+    if lockstep or "," in exp or seeds is not None:
+        st, outs = _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer,
+                             lockstep, evaluate)
+        if evaluate:
+            for out in outs:
+                evaluate_and_show(st, m, run=out.run_id, profile=profile)
+        return
+
+    pipeline.expert_config(m, exp, algo, reward, seed, profile, timesteps, trainer)  # validate before writing
+    st = store()
+
+    out = with_progress(f"training exp {exp} / {algo}", lambda update: pipeline.train_expert(
+        st, m, exp=exp, algo=algo, reward=reward, seed=seed, profile=profile, timesteps=timesteps,
+        resume=resume, force=force, progress=update, trainer=trainer))
+    _say(out, evaluated=evaluate)
+    if evaluate:
+        evaluate_and_show(st, m, run=out.run_id, profile=profile)
 
 
 def _say(out, who: str = "", per: str = "", evaluated: bool = False) -> None:

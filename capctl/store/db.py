@@ -71,6 +71,8 @@ class Store:
         self.results_dir = Path(results_dir)
         self.read_only = False
         self.created = False  # whether this Store made the database's schema (a new database)
+        #: ``sink(run_id, rows)`` for every batch of metrics recorded through this Store (``--tensorboard``)
+        self.metric_sinks: list = []
         if self.results_dir.exists() and not self.results_dir.is_dir():
             raise UserError(f"the results directory {self.results_dir} is a file, not a directory")
         try:

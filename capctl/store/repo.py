@@ -208,6 +208,8 @@ def add_metrics(store: Store, run_id: int, rows: Iterable[tuple[int, str, float]
     with store.session() as s:
         s.execute(Metric.__table__.insert(), [{"run_id": run_id, "step": int(st), "name": n, "value": float(v)}
                                               for st, n, v in rows])
+    for sink in store.metric_sinks:  # views of the curve (--tensorboard), once it is recorded
+        sink(run_id, rows)
 
 
 def metrics_of(store: Store, run_id: int, name: str | None = None) -> list[tuple[int, str, float]]:
