@@ -114,8 +114,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     train together under ``capctl run --lockstep N``, and one of them alone is a lockstep group of one.
     DDPG experts and GAIL-PPO learners have one trainer each and ignore it.
     """
-    if trainer is not None and trainer not in TRAINERS:
-        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
+    _check_trainer(trainer)
 
     bad = [s for s in stages if s not in STAGES]
     if bad:
@@ -124,15 +123,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     if bad:
         raise UserError(f"unknown ablation(s) {', '.join(bad)}; known: {', '.join(ABLATIONS)}")
     matrix.profile(profile)
-    ids: list[int] = []
-    created = 0
-
-    def add(*a, **k) -> int:
-        nonlocal created
-        jid, new = add_job(store, *a, max_attempts=max_attempts, **k)
-        ids.append(jid)
-        created += new
-        return jid
+    add = _Adder(store, max_attempts)
 
     def evaluate(target: int, key: str, label: str) -> None:
         if "evaluate" in stages:
@@ -168,7 +159,30 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 for learner, buf in learners:
                     lj, llabel = _learner_job(add, e.key, learner, buf, seed, profile, trainer, ro)
                     evaluate(lj, e.key, llabel)
-    return Expansion(ids, created)
+    return add.expansion()
+
+
+def _check_trainer(trainer: str | None) -> None:
+    if trainer is not None and trainer not in TRAINERS:
+        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
+
+
+class _Adder:
+    """:func:`add_job` for one expansion: the jobs it queued or found, and how many were new."""
+
+    def __init__(self, store: Store, max_attempts: int) -> None:
+        self.store, self.max_attempts = store, max_attempts
+        self.ids: list[int] = []
+        self.created = 0
+
+    def __call__(self, *a, **k) -> int:
+        jid, new = add_job(self.store, *a, max_attempts=self.max_attempts, **k)
+        self.ids.append(jid)
+        self.created += new
+        return jid
+
+    def expansion(self) -> Expansion:
+        return Expansion(self.ids, self.created)
 
 
 # the jobs of one run each, as expand and queue_missing queue them (``add``: add_job less its store)
@@ -222,18 +236,9 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
     no finished run, the jobs that make one (for each of ``seeds``: a learner's expert and rollouts
     are reused where they exist); an interrupted, failed or stale run, the job that resumes it (its
     seed). A row whose run is still running, or that is no run of a role, queues nothing. Idempotent."""
-    if trainer is not None and trainer not in TRAINERS:
-        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
+    _check_trainer(trainer)
     matrix.profile(profile)
-    ids: list[int] = []
-    created = 0
-
-    def add(*a, **k) -> int:
-        nonlocal created
-        jid, new = add_job(store, *a, max_attempts=max_attempts, **k)
-        ids.append(jid)
-        created += new
-        return jid
+    add = _Adder(store, max_attempts)
 
     for m in missing:
         role = m.role
@@ -260,7 +265,7 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                 lj, label = _learner_job(add, m.exp, role.learner, role.expert_buffer, seed, profile, t,
                                          _rollout_job(add, m.exp, seed, ex))
                 _evaluate_job(add, m.exp, label, profile, lj)
-    return Expansion(ids, created)
+    return add.expansion()
 
 
 def _job_trainer(asked: str | None, default: str | None) -> str | None:
