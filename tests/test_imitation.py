@@ -99,7 +99,7 @@ def test_learner_model_is_an_ordinary_sb3_zip(results):
 def test_imitate_without_rollouts_says_which_command(tmp_path):
     r = _cli(tmp_path / "r", "imitate", "--exp", "2", "--profile", "smoke")
     assert r.exit_code == 2
-    assert "capctl rollout --exp 2" in r.output
+    assert f"capctl --results {tmp_path / 'r'} rollout --exp 2" in r.output  # the command, this one's --results
 
 
 def test_relabeling_changes_the_rewards_sac_trains_on(results):

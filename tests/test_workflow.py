@@ -66,7 +66,7 @@ def test_no_evaluate_skips_the_evaluation(tmp_path):
                                  "--no-evaluate"])
     assert r.exit_code == 0, r.output
     assert "evaluation run" not in r.output
-    hint = r.output.split("Evaluate it with: ", 1)[1].strip()
+    hint = r.output.split("Evaluate it with: ", 1)[1].splitlines()[0].strip()
     assert hint == f"capctl --results {results} evaluate --run 1"  # the real run id, this command's --results
     ev = _run_hint(hint)
     assert ev.exit_code == 0 and "evaluation run 2:" in ev.output, ev.output
@@ -174,7 +174,7 @@ def test_every_command_uses_the_database_next_to_the_matrix_wherever_it_is_typed
     assert r.exit_code == 0 and str(other / "capctl.db") in r.stdout, r.output
 
 
-def test_from_the_repository_root_the_default_is_results_as_before(monkeypatch):
+def test_from_the_repository_root_the_default_is_results_as_before(monkeypatch, tmp_path):
     from capctl.cli.app import results_dir, state
 
     monkeypatch.chdir(ROOT)
@@ -183,6 +183,8 @@ def test_from_the_repository_root_the_default_is_results_as_before(monkeypatch):
     assert results_dir() == Path("results")
     monkeypatch.chdir(ROOT / "capctl")  # below the root: the root's results/, absolute
     assert results_dir() == ROOT / "results"
+    monkeypatch.setattr(state, "experiments", tmp_path / "none.toml")  # no matrix to stand beside: ./results
+    assert results_dir() == Path("results")
 
 
 def test_an_errors_commands_carry_this_commands_results(tmp_path):

@@ -48,7 +48,9 @@ class _Edge(TyperGroup):
 
     def invoke(self, ctx):
         try:
-            return super().invoke(ctx)
+            out = super().invoke(ctx)
+            _announce()
+            return out
         except CapctlError as exc:
             fail(exc)
         except OSError as exc:
@@ -61,8 +63,11 @@ class _Edge(TyperGroup):
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
             _end_own_runs("interrupted", "interrupted (Ctrl-C or SIGTERM)")
+            _announce()
             raise
         except typer.Exit:
+            if not state.failed:  # a command's own exit (1: nothing to print, 130: interrupted), no error
+                _announce()
             raise
         except Exception as exc:
             _end_own_runs("failed", "".join(traceback.format_exception_only(exc)).strip())
@@ -88,6 +93,8 @@ class State:
     opened: list = []  # the stores this invocation opened (to close out its orphaned runs on failure)
     tensorboard: Path | None = None  # --tensorboard DIR of a training command: every store it opens mirrors to it
     mirrors: list = []
+    created: list[str] = []  # the databases this invocation created (said once, when it ends without an error)
+    failed = False
 
 
 state = State()
@@ -104,6 +111,15 @@ def _end_own_runs(status: str, error: str) -> None:
             repo.end_own_runs(st, status, error)
         except Exception:  # the database may be what failed; nothing more can be done here
             pass
+        finally:
+            st.dispose()  # its connections closed (SQLite's -wal and -shm files with them)
+
+
+def _announce() -> None:
+    """Say where the databases this invocation created are (stderr, one line each), once."""
+    for where in state.created:
+        err_console.print(f"new results database: {where}", highlight=False, soft_wrap=True)
+    state.created = []
 
 
 @app.callback()
@@ -124,6 +140,7 @@ def _root(
     state.db = db
     state.opened = []
     state.tensorboard, state.mirrors = None, []
+    state.created, state.failed = [], False
 
 
 def matrix():
@@ -139,13 +156,20 @@ def results_dir() -> Path:
     typed (relative to the working directory when it lies below it: ``results`` from the repository root)."""
     if state.results is not None:
         return state.results
-    from capctl.config import default_matrix_path
-
-    d = Path(state.experiments or default_matrix_path()).resolve().parent / "results"
+    toml = _matrix_file()
+    if not toml.is_file():  # no matrix to stand beside (an install without one): the working directory's
+        return Path("results")
+    d = toml.resolve().parent / "results"
     try:
         return d.relative_to(Path.cwd().resolve())
     except ValueError:
         return d
+
+
+def _matrix_file() -> Path:
+    from capctl.config import default_matrix_path
+
+    return Path(state.experiments or default_matrix_path())
 
 
 def db_url() -> str:
@@ -161,33 +185,36 @@ def _looked_where() -> str:
         return "from CAPCTL_DB" if os.environ.get("CAPCTL_DB") == state.db else "from --db"
     if state.results is not None:
         return "from CAPCTL_RESULTS" if os.environ.get("CAPCTL_RESULTS") == str(state.results) else "from --results"
-    from capctl.config import default_matrix_path
+    toml = _matrix_file()
+    if not toml.is_file():
+        return f"./results: no {toml} to stand beside"
+    return f"results/ next to {toml.resolve()}"
 
-    return f"results/ next to {Path(state.experiments or default_matrix_path()).resolve()}"
 
-
-def store(create: bool = True, url: str | None = None):
-    """The results database for this invocation. ``create``: made on first use (its location is said on
-    stderr, once, when it is new); else (the read-only commands) one that does not exist is an error
+def store(create: bool = True, url: str | None = None, announce: bool = True):
+    """The results database for this invocation. ``create``: made on first use (when it is new, its
+    location is said on stderr as the command ends, unless it ends with an error: an error is one
+    line); else (the read-only commands) one that does not exist is an error
     that says where it looked and how to point at another, and nothing is created. ``url``: another
-    database than this invocation's (``import --db``)."""
+    database than this invocation's (``import --db``); ``announce=False``: the command names the
+    database itself (``import``: its one line of success)."""
     from capctl.store.db import Store, sqlite_path
 
     url = url or db_url()
     path = sqlite_path(url)
-    if not create and path is not None and not path.exists():
+    rd = results_dir()
+    if not create and path is not None and not path.exists() and not (rd.exists() and not rd.is_dir()):
         raise UserError(f"no results database at {path} ({_looked_where()}); point at one with "
                         "--results DIR, --db URL or CAPCTL_DB")
-    st = Store(url, results_dir=results_dir(), create=create)
+    st = Store(url, results_dir=rd, create=create)
     state.opened.append(st)
     if state.tensorboard is not None:
         from capctl.tensorboard import TensorBoardMirror
 
         state.mirrors.append(TensorBoardMirror(st, state.tensorboard))
         st.metric_sinks.append(state.mirrors[-1])
-    if st.created:
-        err_console.print(f"new results database: {path.resolve() if path is not None else st.url}",
-                          highlight=False, soft_wrap=True)
+    if st.created and announce:
+        state.created.append(str(path.resolve()) if path is not None else st.url)
     return st
 
 
@@ -280,6 +307,7 @@ def _localized(message: str) -> str:
 
 
 def fail(exc: CapctlError) -> None:
+    state.failed = True
     _end_own_runs("failed", f"{type(exc).__name__}: {exc}")
     err_console.print(f"[bold red]Error:[/] {_localized(str(exc))}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=exc.exit_code)

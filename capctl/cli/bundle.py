@@ -64,7 +64,7 @@ def import_cmd(
 
     try:
         bundle.open_bundle(bundle_dir).dispose()  # not a bundle: one line, before the target is created
-        target = store(url=db)
+        target = store(url=db, announce=False)  # its line of success names the database
         try:
             rep = bundle.import_bundle(target, bundle_dir)
         finally:
