@@ -5,8 +5,10 @@ from __future__ import annotations
 import errno
 import math
 import os
+import shlex
 import sys
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -46,7 +48,9 @@ class _Edge(TyperGroup):
 
     def invoke(self, ctx):
         try:
-            return super().invoke(ctx)
+            out = super().invoke(ctx)
+            _announce()
+            return out
         except CapctlError as exc:
             fail(exc)
         except OSError as exc:
@@ -59,8 +63,11 @@ class _Edge(TyperGroup):
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
             _end_own_runs("interrupted", "interrupted (Ctrl-C or SIGTERM)")
+            _announce()
             raise
         except typer.Exit:
+            if not state.failed:  # a command's own exit (1: nothing to print, 130: interrupted), no error
+                _announce()
             raise
         except Exception as exc:
             _end_own_runs("failed", "".join(traceback.format_exception_only(exc)).strip())
@@ -81,9 +88,13 @@ class State:
     """Options shared by every command (set by the root callback)."""
 
     experiments: Path | None = None
-    results: Path = Path("results")
+    results: Path | None = None  # --results (or CAPCTL_RESULTS) as given; None: results/ next to the matrix
     db: str | None = None
     opened: list = []  # the stores this invocation opened (to close out its orphaned runs on failure)
+    tensorboard: Path | None = None  # --tensorboard DIR of a training command: every store it opens mirrors to it
+    mirrors: list = []
+    created: list[str] = []  # the databases this invocation created (said once, when it ends without an error)
+    failed = False
 
 
 state = State()
@@ -100,6 +111,15 @@ def _end_own_runs(status: str, error: str) -> None:
             repo.end_own_runs(st, status, error)
         except Exception:  # the database may be what failed; nothing more can be done here
             pass
+        finally:
+            st.dispose()  # its connections closed (SQLite's -wal and -shm files with them)
+
+
+def _announce() -> None:
+    """Say where the databases this invocation created are (stderr, one line each), once."""
+    for where in state.created:
+        err_console.print(f"new results database: {where}", highlight=False, soft_wrap=True)
+    state.created = []
 
 
 @app.callback()
@@ -107,8 +127,10 @@ def _root(
     experiments: Annotated[Path | None, typer.Option(
         "--experiments", "-f", envvar="CAPCTL_EXPERIMENTS",
         help="experiments.toml to use (default ./experiments.toml)")] = None,
-    results: Annotated[Path, typer.Option("--results", envvar="CAPCTL_RESULTS",
-                                          help="directory for the database, artifacts and figures")] = Path("results"),
+    results: Annotated[Path | None, typer.Option(
+        "--results", envvar="CAPCTL_RESULTS",
+        help="directory for the database, artifacts and figures (default: results/ next to the "
+             "experiments.toml in use)")] = None,
     db: Annotated[str | None, typer.Option("--db", envvar="CAPCTL_DB",
                                            help="SQLAlchemy URL of the results database "
                                                 "(default sqlite:///<results>/capctl.db)")] = None,
@@ -117,6 +139,8 @@ def _root(
     state.results = results
     state.db = db
     state.opened = []
+    state.tensorboard, state.mirrors = None, []
+    state.created, state.failed = [], False
 
 
 def matrix():
@@ -126,13 +150,101 @@ def matrix():
     return load_matrix(state.experiments)
 
 
-def store():
-    """The results database for this invocation (created on first use)."""
-    from capctl.store.db import Store, default_db_url
+def results_dir() -> Path:
+    """This invocation's results directory: ``--results`` (or ``CAPCTL_RESULTS``), else ``results/``
+    next to the ``experiments.toml`` in use, so every command finds the same database wherever it is
+    typed (relative to the working directory when it lies below it: ``results`` from the repository root)."""
+    if state.results is not None:
+        return state.results
+    toml = _matrix_file()
+    if not toml.is_file():  # no matrix to stand beside (an install without one): the working directory's
+        return Path("results")
+    d = toml.resolve().parent / "results"
+    try:
+        return d.relative_to(Path.cwd().resolve())
+    except ValueError:
+        return d
 
-    st = Store(state.db or default_db_url(state.results), results_dir=state.results)
+
+def _matrix_file() -> Path:
+    from capctl.config import default_matrix_path
+
+    return Path(state.experiments or default_matrix_path())
+
+
+def db_url() -> str:
+    """This invocation's database URL: ``--db`` (or ``CAPCTL_DB``), else SQLite in :func:`results_dir`."""
+    from capctl.store.db import default_db_url
+
+    return state.db or default_db_url(results_dir())
+
+
+def _looked_where() -> str:
+    """How this invocation chose its database, for a message that says where it looked."""
+    if state.db:
+        return "from CAPCTL_DB" if os.environ.get("CAPCTL_DB") == state.db else "from --db"
+    if state.results is not None:
+        return "from CAPCTL_RESULTS" if os.environ.get("CAPCTL_RESULTS") == str(state.results) else "from --results"
+    toml = _matrix_file()
+    if not toml.is_file():
+        return f"./results: no {toml} to stand beside"
+    return f"results/ next to {toml.resolve()}"
+
+
+def store(create: bool = True, url: str | None = None, announce: bool = True):
+    """The results database for this invocation. ``create``: made on first use (when it is new, its
+    location is said on stderr as the command ends, unless it ends with an error: an error is one
+    line); else (the read-only commands) one that does not exist is an error
+    that says where it looked and how to point at another, and nothing is created. ``url``: another
+    database than this invocation's (``import --db``); ``announce=False``: the command names the
+    database itself (``import``: its one line of success)."""
+    from capctl.store.db import Store, sqlite_path
+
+    url = url or db_url()
+    path = sqlite_path(url)
+    rd = results_dir()
+    if not create and path is not None and not path.exists() and not (rd.exists() and not rd.is_dir()):
+        raise UserError(f"no results database at {path} ({_looked_where()}); point at one with "
+                        "--results DIR, --db URL or CAPCTL_DB")
+    st = Store(url, results_dir=rd, create=create)
     state.opened.append(st)
+    if state.tensorboard is not None:
+        from capctl.tensorboard import TensorBoardMirror
+
+        state.mirrors.append(TensorBoardMirror(st, state.tensorboard))
+        st.metric_sinks.append(state.mirrors[-1])
+    if st.created and announce:
+        state.created.append(str(path.resolve()) if path is not None else st.url)
     return st
+
+
+TENSORBOARD_HELP = ("also write the learning curves as TensorBoard scalars (SB3's logger) under DIR, one "
+                    "directory per run, as they are recorded: tensorboard --logdir DIR")
+
+
+@contextmanager
+def tensorboard(directory: Path | None):
+    """A training command's ``--tensorboard DIR``: checked (one line, exit 2) before anything runs; the
+    curves of every run the command records mirrored to it; the writers closed, and where to look said."""
+    if directory is None:
+        yield
+        return
+    from capctl.tensorboard import check_directory
+
+    state.tensorboard = check_directory(directory)
+    try:
+        yield
+    finally:
+        wrote = [d for mi in state.mirrors for d in mi.dirs.values()]
+        for mi in state.mirrors:
+            mi.close()
+            if mi.error:
+                err_console.print(f"tensorboard: stopped writing ({mi.error}); the database has every point",
+                                  highlight=False, soft_wrap=True)
+        if wrote:
+            err_console.print(f"tensorboard: {len(wrote)} run(s) under {directory}; watch them with: "
+                              f"tensorboard --logdir {shlex.quote(str(directory))}", highlight=False, soft_wrap=True)
+        state.tensorboard, state.mirrors = None, []
 
 
 def progress_bar(label: str):
@@ -184,9 +296,20 @@ def int_list(text: str, option: str) -> list[int]:
         raise UserError(f"{option} must be comma-separated integers, got {text!r}") from None
 
 
+def _localized(message: str) -> str:
+    """A message's quoted commands (`` `capctl ...` ``) with this command's --results, --db and
+    --experiments, so the command it suggests reaches the same database."""
+    import re
+
+    from capctl.cli.report import with_globals
+
+    return re.sub(r"`(capctl [^`]*)`", lambda mt: f"`{with_globals(mt.group(1))}`", message)
+
+
 def fail(exc: CapctlError) -> None:
+    state.failed = True
     _end_own_runs("failed", f"{type(exc).__name__}: {exc}")
-    err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]Error:[/] {_localized(str(exc))}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=exc.exit_code)
 
 

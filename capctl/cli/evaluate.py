@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from capctl.cli.app import app, console, fail, matrix, progress_bar, state, store
+from capctl.cli.app import app, console, fail, matrix, progress_bar, results_dir, store
 from capctl.errors import CapctlError, UserError
 
 CONTROLLERS = ("pd",)
@@ -85,6 +84,12 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
              f"{'run ' + str(run) if run else controller}"
              f"{'' if step is None else f' at step {step:,}'}, T = {ev.config['horizon_s']:g} s")
     print_rows(out.per_state, title)
+    if controller is not None:  # no training budget: it counts wherever its T is the profile's
+        from capctl.report.tables import reports_at
+
+        h = float(ev.config["horizon_s"])
+        console.print(f"{controller.upper()} row at T = {h:g} s {reports_at(m, ev.experiment.key, h)}",
+                      highlight=False, soft_wrap=True)
     if out.reused:
         console.print(f"[dim]stored evaluation run {out.run_id} (identical config); --force to evaluate again[/]")
     else:
@@ -100,7 +105,7 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
     if plot and out.trace_path is not None:
         from capctl.report import plots
 
-        stem = plots.trace_stem(Path(state.results) / "figures", m.experiment(ev.experiment.key).label, out.label)
+        stem = plots.trace_stem(results_dir() / "figures", m.experiment(ev.experiment.key).label, out.label)
         png = stem.with_name(stem.name + ".png")
         if out.reused or not png.exists():  # a new evaluation's figure is the pipeline's; a stored one's, drawn here
             png = plots.evaluation_figure(st, out.run_id, stem.parent).paths[0]

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, int_list, matrix, store, with_progress
+from capctl.cli.app import TENSORBOARD_HELP, app, console, fail, int_list, matrix, store, tensorboard, with_progress
+from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
 
 
@@ -38,18 +40,23 @@ def rollout_cmd(
         m.profile(profile)
         st = store()
         from capctl import pipeline
+        from capctl.store import repo
 
         with console.status(f"rolling out the {controller or 'expert'}"):
             rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
                                                   timesteps=timesteps, seed=seed, force=force,
                                                   controller=controller, profile=profile, checkpoint=checkpoint)
+        made = repo.get_run(st, rid).profile or profile  # an expert's rollouts are filed under its profile
     except CapctlError as exc:
         fail(exc)
     what = "stored rollout run" if reused else "rollout run"
     console.print(f"{what} {rid}: {stats['episodes']} episodes, {stats['transitions']:,} transitions, "
                   f"mean return {stats['mean_return']:.1f}, mean length {stats['mean_length']:.0f} steps, "
                   f"mean duty cycle {stats['mean_duty_cycle']:.3f}")
-    console.print(f"next: capctl imitate --exp {exp}" + (f" --rollout {rid}" if controller else ""))
+    # imitate finds an expert's rollouts by profile; a controller's only when named
+    console.print("next: " + with_globals(f"capctl imitate --exp {exp} --profile {made}"
+                                          + (f" --rollout {rid}" if controller else "")),
+                  highlight=False, soft_wrap=True)
 
 
 @app.command("imitate")
@@ -77,27 +84,14 @@ def imitate_cmd(
                         ] = False,
     seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "
                                                               "(default: --seed)")] = None,
+    tensorboard_dir: Annotated[Path | None, typer.Option("--tensorboard", metavar="DIR", help=TENSORBOARD_HELP)
+                               ] = None,
 ) -> None:
     """Train a learner that imitates the experiment's expert rollouts, then evaluate it (several, with --lockstep)."""
     try:
-        m = matrix()
-        if lockstep or "," in exp or seeds is not None:
-            outs = _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
-                             resume, force, trainer, lockstep)
-        else:
-            m.experiment(exp)
-            m.profile(profile)
-            st = store()
-            from capctl import pipeline
-
-            pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
-                                    seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
-                                    trainer=trainer)  # validate
-            label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
-            outs = [("", with_progress(label, lambda update: pipeline.imitate(
-                st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
-                profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
-                progress=update, trainer=trainer)))]
+        with tensorboard(tensorboard_dir):
+            outs = _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume,
+                            force, trainer, lockstep)
     except CapctlError as exc:
         fail(exc)
     for who, out in outs:
@@ -112,6 +106,28 @@ def imitate_cmd(
         for _, out in outs:
             evaluate_cmd(exp=None, controller=None, run=out.run_id, horizon=None, profile=profile, force=False,
                          plot=True)
+
+
+def _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force, trainer,
+             lockstep) -> list:
+    """``imitate``'s training: [(who, outcome)] (errors end at the command: one line)."""
+    m = matrix()
+    if lockstep or "," in exp or seeds is not None:
+        return _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
+                         resume, force, trainer, lockstep)
+    m.experiment(exp)
+    m.profile(profile)
+    st = store()
+    from capctl import pipeline
+
+    pipeline.learner_config(st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
+                            seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
+                            trainer=trainer)  # validate
+    label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
+    return [("", with_progress(label, lambda update: pipeline.imitate(
+        st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
+        profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
+        progress=update, trainer=trainer)))]
 
 
 def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force,

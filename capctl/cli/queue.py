@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from typing import Annotated
 
@@ -11,7 +12,8 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from capctl.cli.app import app, console, err_console, fail, finite, int_list, matrix, state, store
+from capctl.cli.app import app, console, db_url, err_console, fail, finite, int_list, matrix, results_dir, state, store
+from capctl.cli.report import with_globals
 from capctl.errors import CapctlError, UserError
 
 
@@ -35,33 +37,85 @@ _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean (the default
 
 @app.command("queue")
 def queue_cmd(
-    exp: Annotated[str, typer.Option("--exp", "-e", help="experiments: all, 1-14, or 1,3,11:1e-2")] = "all",
+    exp: Annotated[str | None, typer.Option("--exp", "-e", help="experiments: all (the default), 1-14, or "
+                                                                "1,3,11:1e-2; with --missing: the report's --exp")
+                   ] = None,
     stages: Annotated[str | None, typer.Option("--stages", help="expert,rollout,imitate,evaluate (default all)")
                       ] = None,
     ablations: Annotated[str | None, typer.Option("--ablations", help="algo,reward,learner,expert-buffer")] = None,
-    seeds: Annotated[str, typer.Option("--seeds", help="seeds, e.g. 0,1,2")] = "0",
-    profile: Annotated[str, typer.Option("--profile", "-p")] = "quick",
+    seeds: Annotated[str, typer.Option("--seeds", help="seeds, e.g. 0,1,2 (with --missing: of rows with no run)")
+                     ] = "0",
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="default quick; with --missing, the "
+                                                                        "report's default")] = None,
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="tries per job before it fails")] = 3,
     trainer: Annotated[str | None, typer.Option("--trainer", help=_TRAINER_HELP)] = None,
+    missing: Annotated[bool, typer.Option("--missing", help="queue exactly the runs a report lacks (capctl report "
+                                                            "... --missing lists them): the report of --table N, "
+                                                            "--baseline or --ablation K, else of all of them")
+                       ] = False,
+    table: Annotated[int | None, typer.Option("--table", "-t", help="with --missing: the paper's table 2-6")] = None,
+    baseline: Annotated[bool, typer.Option("--baseline", help="with --missing: the baseline report")] = False,
+    ablation: Annotated[str | None, typer.Option("--ablation", help="with --missing: this ablation's report")
+                        ] = None,
 ) -> None:
-    """Expand the matrix into jobs with their dependencies (queuing twice adds nothing)."""
+    """Expand the matrix into jobs with their dependencies (queuing twice adds nothing); with --missing,
+    the jobs of the runs a report lacks."""
     try:
         m = matrix()
-        m.profile(profile)
+        if profile is not None:
+            m.profile(profile)
         if max_attempts < 1:
             raise UserError("--max-attempts must be >= 1")
-        st = store()
-        out = _queue(m, st, exp, stages, ablations, seeds, profile, max_attempts, trainer)
+        if missing:
+            out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
+                                       baseline, ablation)
+        else:
+            if table is not None or baseline or ablation is not None:
+                raise UserError("--table, --baseline and --ablation go with --missing (the report whose runs to "
+                                "queue); --ablations adds ablations to the matrix's jobs")
+            st = store()
+            out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer)
+            what = ""
     except CapctlError as exc:
         fail(exc)
-    console.print(f"{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
-                  "run them with: capctl run")
+    if missing and not out.jobs:
+        console.print(f"{what}nothing to queue", highlight=False)
+        return
+    console.print(f"{what}{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
+                  f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
+
+
+def _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table, baseline, ablation):
+    """``queue --missing``: the jobs of the runs the selected report lacks; (expansion, what it says first)."""
+    from capctl import queue
+    from capctl.report import tables
+
+    if stages is not None or ablations is not None:
+        raise UserError("--missing queues what the report lacks: leave --stages and --ablations out")
+    if sum((table is not None, baseline, ablation is not None)) > 1:
+        raise UserError("give at most one of --table N, --baseline, --ablation KIND with --missing")
+    if exp is not None and table is not None:
+        raise UserError("--exp goes with --baseline or --ablation; the paper's tables have their experiments")
+    if table is not None:
+        tables.check_table(table)
+        if table == 1:
+            raise UserError("Table 1 is the perturbation matrix: it needs no run (--table 2 to 6)")
+    if ablation is not None and ablation not in tables.ABLATIONS:
+        raise UserError(f"unknown ablation {ablation!r}; known: {', '.join(tables.ABLATIONS)}")
+    exps = [m.experiment(k).key for k in queue.parse_experiments(m, exp)] if exp is not None else None
+    seed_list = int_list(seeds, "--seeds")
+    st = store()
+    prof, lacking = tables.report_missing(st, m, table=table, baseline=baseline, ablation=ablation, exps=exps,
+                                          profile=profile)
+    out = queue.queue_missing(st, m, lacking, profile=prof, seeds=seed_list, max_attempts=max_attempts,
+                              trainer=trainer)
+    return out, f"{len(lacking)} run(s) missing (profile {prof}): "
 
 
 def _refuse_memory_db() -> None:
-    from capctl.store.db import default_db_url, is_memory_url
+    from capctl.store.db import is_memory_url
 
-    if is_memory_url(state.db or default_db_url(state.results)):
+    if is_memory_url(db_url()):
         raise UserError("an in-memory database (sqlite://) is private to one process: workers cannot share it, "
                         "so nothing would run; use a SQLite file (the default) or PostgreSQL")
 
@@ -177,7 +231,8 @@ def _unfinished(st) -> str | None:
                                                           ("running", "still running")) if counts.get(k)]
     if not parts:
         return None
-    return ", ".join(parts) + " (capctl status says which and why; capctl run again continues the queue)"
+    return ", ".join(parts) + (f" ({with_globals('capctl status')} says which and why; "
+                               f"{with_globals('capctl run')} again continues the queue)")
 
 
 def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float = 10.0) -> None:
@@ -188,18 +243,68 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float =
     base = [sys.executable, "-m", "capctl"]
     if state.experiments is not None:
         base += ["--experiments", str(state.experiments)]
-    base += ["--results", str(state.results)]
+    base += ["--results", str(results_dir())]
     if state.db:
         base += ["--db", state.db]
+    live = console.is_terminal  # a terminal: one live display; else the workers' lines only, as today
     procs = queue.start_workers([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
-                                 "--lockstep", str(lockstep)], n)
-    with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=2, transient=True) as live:
-        queue.wait_workers(procs, on_tick=lambda: live.update(_status_table(queue.status_counts(st))))
+                                 "--lockstep", str(lockstep)], n, capture_stderr=live)
+    # under the live display the workers' lines go through its console, so they scroll above it
+    pumps = [threading.Thread(target=_pump, args=(p.stderr,), daemon=True) for p in procs if p.stderr is not None]
+    for t in pumps:
+        t.start()
+    try:
+        if live:
+            meter, started = queue.ProgressMeter(), time.monotonic()
+            with Live(run_display(meter.sample(st)), console=console, refresh_per_second=2, transient=True) as lv:
+                queue.wait_workers(procs, on_tick=lambda: lv.update(run_display(meter.sample(st),
+                                                                                time.monotonic() - started)))
+        else:
+            queue.wait_workers(procs)
+    finally:
+        for t in pumps:  # every line a worker wrote is printed
+            t.join(timeout=5)
     died, handed = queue.reap_workers(st, procs, stale_after)
     for why in died:
         err_console.print(why, highlight=False)
     for jid in handed:
         err_console.print(f"job {jid} of a dead worker handed back to the queue", highlight=False)
+
+
+def _pump(stream) -> None:
+    for line in stream:
+        console.print(line.rstrip("\n"), markup=False, highlight=False, soft_wrap=True)
+
+
+def _clock(s: float | None) -> str:
+    if s is None:
+        return "-"
+    s = int(round(s))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def run_display(progress, elapsed_s: float | None = None):
+    """``capctl run``'s live display of a :class:`capctl.queue.QueueProgress`: one line of jobs done /
+    total, then each running job's worker, label, steps, steps/s and ETA (80 columns: the label wraps,
+    the numbers stay whole)."""
+    from rich import box
+    from rich.console import Group
+    from rich.text import Text
+
+    c = progress.counts
+    head = f"jobs {c.get('done', 0)}/{progress.total} done, {c.get('running', 0)} running, " \
+           f"{c.get('queued', 0)} queued, {c.get('failed', 0)} failed"
+    if elapsed_s is not None:
+        head += f"  ({_clock(elapsed_s)} elapsed)"
+    t = Table(box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
+    for col in ("worker", "job", "steps", "steps/s", "ETA"):
+        t.add_column(col, no_wrap=col != "job", overflow="fold",
+                     justify="left" if col in ("worker", "job") else "right")
+    for j in progress.running:
+        steps = "-" if j.steps is None else f"{j.steps:,}" + (f"/{j.total:,}" if j.total else "")
+        t.add_row(j.worker or "-", j.label, steps, "-" if j.steps_per_s is None else f"{j.steps_per_s:,.0f}",
+                  _clock(j.eta_s))
+    return Group(Text(head, style="bold"), t) if progress.running else Text(head, style="bold")
 
 
 def _status_table(counts) -> Table:
@@ -225,7 +330,7 @@ def _print_status(st, stale_after: float = 120.0) -> None:
         age = (now - j.heartbeat_at).total_seconds() if j.heartbeat_at else float("inf")
         if j.id in dead:
             console.print(f"[red]dead[/] job {j.id} ({j.label}): {dead[j.id]}; handed back to the queue by the "
-                          "next worker that looks (capctl run)", highlight=False)
+                          f"next worker that looks ({with_globals('capctl run')})", highlight=False)
         else:
             console.print(f"[yellow]running[/] job {j.id} ({j.label}) in worker {j.worker}, attempt {j.attempts}: "
                           f"heartbeat {age:.0f} s ago; handed back if it stays silent for {stale_after - age:.0f} s "
@@ -264,7 +369,7 @@ def status_cmd(watch: Annotated[bool, typer.Option("--watch", help="live view un
     try:
         from capctl import queue
 
-        st = store()
+        st = store(create=False)
         if watch:
             with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=1) as live:
                 try:

@@ -12,9 +12,11 @@ from capctl.store import repo
 from capctl.store.db import Store
 
 
-def start_workers(argv: Sequence[str], n: int) -> list[subprocess.Popen]:
-    """``n`` processes of the worker command line ``argv``."""
-    return [subprocess.Popen(list(argv)) for _ in range(n)]
+def start_workers(argv: Sequence[str], n: int, capture_stderr: bool = False) -> list[subprocess.Popen]:
+    """``n`` processes of the worker command line ``argv``; ``capture_stderr``: their stderr as text
+    pipes (``p.stderr``), for a caller that prints their lines itself."""
+    return [subprocess.Popen(list(argv), stderr=subprocess.PIPE if capture_stderr else None,
+                             text=capture_stderr or None) for _ in range(n)]
 
 
 def wait_workers(procs: Sequence[subprocess.Popen], on_tick: Callable[[], None] | None = None,

@@ -60,7 +60,8 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
         if sp.get("controller"):
             return pipeline.evaluate(store, matrix, exp=sp["exp"], controller=sp["controller"],
                                      profile=sp["profile"], horizon_s=sp.get("horizon_s")).run_id
-        return pipeline.evaluate(store, matrix, run_id=_dep_run(store, job), profile=sp["profile"]).run_id
+        run = sp["run"] if "run" in sp else _dep_run(store, job)  # a named run (queue --missing) or the dependency's
+        return pipeline.evaluate(store, matrix, run_id=run, profile=sp["profile"]).run_id
     raise RuntimeError(f"unknown stage {job.stage!r}")
 
 

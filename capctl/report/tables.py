@@ -69,6 +69,8 @@ class Missing:
     reason: str
     commands: tuple[str, ...] = ()
     role: Role | None = field(default=None, compare=False)  # what the row is (None: not a run of a role)
+    #: the run the row has but cannot use yet: finished without an evaluation at T, or to resume
+    run_id: int | None = field(default=None, compare=False)
 
     def __str__(self) -> str:
         text = f"experiment {self.exp}, {self.row}: {self.reason}"
@@ -121,6 +123,16 @@ def _close(a: Any, b: Any) -> bool:
         return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-9)
     except (TypeError, ValueError):
         return False
+
+
+def reports_at(matrix: Matrix, exp: str, horizon_s: Any) -> str:
+    """Whose reports a controller's evaluation at ``horizon_s`` is a row of (every profile under which
+    the experiment's T is that; a controller has no training budget): ``in the reports of profiles
+    paper, quick``."""
+    at = [p for p in matrix.profiles if _close(matrix.env_spec(exp, profile=p).eval_horizon_s, horizon_s)]
+    if not at:
+        return "in no profile's reports"
+    return "in the reports of " + ("profile " if len(at) == 1 else "profiles ") + ", ".join(at)
 
 
 class Catalog:
@@ -203,13 +215,16 @@ class Catalog:
                 return ev
         return None
 
+    def pd_evaluations(self, exp: str) -> list[RunRow]:
+        """The finished PD evaluations of an experiment, newest first, whatever their profile and T."""
+        return [ev for ev in self.evaluations(None) if ev.exp_key == exp and ev.config.get("controller") == "pd"]
+
     def pd_evaluation(self, exp: str, profile: str) -> RunRow | None:
+        """The newest PD evaluation at this profile's T: a controller has no training budget, so one
+        evaluated under any profile (or none) counts for every profile whose T it was evaluated at."""
         t = self.horizon(exp, profile)
-        for ev in self.evaluations(None):
-            if (ev.exp_key == exp and ev.config.get("controller") == "pd"
-                    and _close(ev.config.get("horizon_s"), t)):
-                return ev
-        return None
+        return next((ev for ev in self.pd_evaluations(exp) if _close(ev.config.get("horizon_s"), t)), None)
+
 
     def newest_finished(self, kind: str, exp: str, pred=lambda r: True) -> RunRow | None:
         rows = [r for r in self.runs if r.kind == kind and r.exp_key == exp and r.status == "finished" and pred(r)]
@@ -223,7 +238,12 @@ class Catalog:
             if ev is not None:
                 return [(ev, ev)], []
             t = self.horizon(exp, profile)
-            return [], [Missing(exp, role.label, f"no finished PD evaluation at T = {t:g} s",
+            why = f"no finished PD evaluation at T = {t:g} s"
+            other = next(iter(self.pd_evaluations(exp)), None)
+            if other is not None:  # say where the one there is counts, so it is not taken for lost
+                h = other.config.get("horizon_s")
+                why += f" (run {other.id} is at T = {float(h):g} s: {reports_at(self.matrix, exp, h)})"
+            return [], [Missing(exp, role.label, why,
                                 (f"capctl evaluate --exp {exp} --controller pd --profile {profile}",), role)]
         cands = self.candidates(role, exp, profile)
         used, missing = [], []
@@ -242,7 +262,7 @@ class Catalog:
             if others:
                 why += " (only at T = " + ", ".join(sorted({f"{float(o.config.get('horizon_s')):g} s"
                                                            for o in others})) + ")"
-            missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role))
+            missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role, r.id))
         if not finished:
             missing.append(replace(self.missing_run(role, exp, profile, cands), role=role))
         return used, missing
@@ -280,7 +300,8 @@ class Catalog:
                 r = broken[-1]
                 seed = f" --seed {r.seed}" if r.seed else ""
                 return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",))
+                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",),
+                               run_id=r.id)
             return Missing(exp, role.label, f"no finished {desc}",
                            (f"capctl train expert --exp {exp}{flags} --profile {profile}",))
         flags = _imitate_flags(self, role, exp, profile)
@@ -290,7 +311,7 @@ class Catalog:
             r = broken[-1]
             seed = f" --seed {r.seed}" if r.seed else ""
             return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                           (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",))
+                           (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
         imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
         sac_refined = lambda r: ((r.config.get("algo") or {}).get("kind") == "sac"
                                  and r.config.get("reward") == "refined")
@@ -528,6 +549,36 @@ def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: s
     return _frame(rows, title=f"Ablation {kind}: {what} ({where}), {how}", name=f"ablation-{kind}", profile=prof,
                   missing=missing + extra_missing,
                   notes=["mean over the six initial states; RMS, max, min in deg"] + _invalid_notes(cat, plan))
+
+
+def report_missing(store: Store | Catalog, matrix: Matrix, *, table: int | None = None, baseline: bool = False,
+                   ablation: str | None = None, exps: Sequence[str] | None = None,
+                   profile: str | None = None) -> tuple[str, list[Missing]]:
+    """(profile, the runs missing) of one report, as ``capctl report`` selects it (``--table``,
+    ``--baseline``, ``--ablation``, ``--exp``, ``--profile``; none: Tables 2-6, the baseline and every
+    ablation), each once: what ``capctl queue --missing`` queues."""
+    cat = _catalog(store, matrix)
+    prof, _how = resolve_profile(cat, profile)
+    if table is not None:
+        frames = [paper_table(cat, matrix, table, profile=prof)]
+    elif baseline:
+        frames = [baseline_table(cat, matrix, profile=prof, exps=exps)]
+    elif ablation is not None:
+        frames = [ablation_table(cat, matrix, ablation, profile=prof, exps=exps)]
+    else:
+        frames = ([paper_table(cat, matrix, n, profile=prof) for n in sorted(PAPER_TABLES)]
+                  + [baseline_table(cat, matrix, profile=prof, exps=exps)]
+                  + [ablation_table(cat, matrix, k, profile=prof, exps=exps) for k in ABLATIONS])
+    seen, out = set(), []
+    for df in frames:
+        for m in df.attrs["missing"]:
+            r = m.role
+            key = (m.exp, m.run_id, None if r is None else (r.kind, r.algo, r.reward, r.method, r.learner,
+                                                            r.expert_buffer))
+            if key not in seen:
+                seen.add(key)
+                out.append(m)
+    return prof, out
 
 
 def suggested_buffer(cat: Catalog, exp: str, profile: str) -> int:
