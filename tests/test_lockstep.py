@@ -177,6 +177,31 @@ def test_cli_lockstep_records_each_run(tmp_path, monkeypatch):
     assert ev.exit_code == 0, ev.output
 
 
+
+def test_a_run_named_lockstep_trains_as_a_lockstep_group_of_one(matrix, tmp_path):
+    """``train_expert(trainer="lockstep")`` (a queued lockstep job alone, ``--trainer lockstep``) makes
+    exactly the run ``train_experts_lockstep`` of one makes: the same identity must mean the same
+    weights. It used to train LeanSAC's single loop under the lockstep identity (weights 5.9e-4 apart)."""
+    from capctl import pipeline
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    made = []
+    for how in ("train_expert", "group"):
+        d = tmp_path / how
+        st = Store(f"sqlite:///{d / 'capctl.db'}", results_dir=d)
+        if how == "train_expert":
+            out = pipeline.train_expert(st, matrix, exp="1", seed=3, profile="smoke", timesteps=300, trainer="lockstep")
+        else:
+            out = pipeline.train_experts_lockstep(st, matrix, pairs=[("1", 3)], profile="smoke", timesteps=300)[0]
+        run = repo.get_run(st, out.run_id)
+        model = SAC.load(d / repo.latest_artifact(st, run.id, "model").path, device="cpu")
+        made.append((run.config_hash, [p.detach().clone() for p in model.policy.parameters()]))
+        st.dispose()
+    assert made[0][0] == made[1][0]
+    assert all(torch.equal(a, b) for a, b in zip(made[0][1], made[1][1]))
+
+
 @pytest.mark.parametrize(("args", "msg"), [
     (["--exp", "1,2", "--profile", "smoke"], "only with --lockstep"),
     (["--exp", "1", "--seeds", "0,x", "--lockstep", "--profile", "smoke"], "comma-separated integers"),

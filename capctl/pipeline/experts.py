@@ -266,11 +266,15 @@ def train_expert(store: Store, matrix: Matrix, *, exp: str, algo: str = "sac", r
     """Train (or resume) one expert; record the run, checkpoints, curve and final model.
 
     ``resume=True`` continues the newest interrupted run of this config (an error if there is none);
-    ``resume="auto"`` does so when there is one and starts afresh otherwise.
+    ``resume="auto"`` does so when there is one and starts afresh otherwise. ``trainer="lockstep"``
+    trains it as a lockstep group of one (:func:`train_experts_lockstep`): the run its identity names.
     """
     from capctl.agents import experts
 
     cfg = expert_config(matrix, exp, algo, reward, seed, profile, timesteps, trainer)
+    if cfg.get("trainer") == "lockstep":
+        return train_experts_lockstep(store, matrix, pairs=[(exp, seed)], algo=algo, reward=reward, profile=profile,
+                                      timesteps=timesteps, resume=resume, force=force, progress=progress)[0]
     run = _prepare_expert(store, matrix, cfg, resume=resume, force=force, progress=progress)
     if isinstance(run, TrainOutcome):
         return run

@@ -43,10 +43,6 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
 
     sp = job.spec
     if job.stage == "expert":
-        if sp.get("trainer") == "lockstep":  # a lockstep job alone: a lockstep group of one
-            return pipeline.train_experts_lockstep(store, matrix, pairs=[(sp["exp"], sp["seed"])], algo=sp["algo"],
-                                                   reward=sp["reward"], profile=sp["profile"],
-                                                   timesteps=sp.get("timesteps"), resume="auto")[0].run_id
         return pipeline.train_expert(store, matrix, exp=sp["exp"], algo=sp["algo"], reward=sp["reward"],
                                      seed=sp["seed"], profile=sp["profile"], timesteps=sp.get("timesteps"),
                                      resume="auto", trainer=sp.get("trainer")).run_id
