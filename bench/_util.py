@@ -19,6 +19,7 @@ import statistics  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Mapping  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -86,23 +87,26 @@ def interleaved(fns: Mapping[str, Callable[[], object]], repeats: int = 5,
     return out
 
 
-def abba(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
-    """Time two candidates in ABBA order (A B, B A, A B, ...) so that drift of the machine cancels."""
+def abba(fns: Mapping[str, Callable[[], object]], repeats: int,
+         timer: Callable[[Callable[[], object]], Any] = time_once) -> dict[str, list]:
+    """Time two candidates in ABBA order (A B, B A, A B, ...) so that drift of the machine cancels.
+    ``timer(fn)`` measures one call (default: wall-clock seconds)."""
     (a, fa), (b, fb) = fns.items()
-    out: dict[str, list[float]] = {a: [], b: []}
+    out: dict[str, list] = {a: [], b: []}
     for i in range(repeats):
         for name, fn in ([(a, fa), (b, fb)] if i % 2 == 0 else [(b, fb), (a, fa)]):
-            out[name].append(time_once(fn))
+            out[name].append(timer(fn))
     return out
 
 
-def rotated(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
+def rotated(fns: Mapping[str, Callable[[], object]], repeats: int,
+            timer: Callable[[Callable[[], object]], Any] = time_once) -> dict[str, list]:
     """Time several candidates, each repeat in the order rotated by one (A B C, B C A, C A B, ...)."""
     items = list(fns.items())
-    out: dict[str, list[float]] = {name: [] for name, _ in items}
+    out: dict[str, list] = {name: [] for name, _ in items}
     for i in range(repeats):
         for name, fn in items[i % len(items):] + items[:i % len(items)]:
-            out[name].append(time_once(fn))
+            out[name].append(timer(fn))
     return out
 
 

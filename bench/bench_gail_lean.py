@@ -120,12 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             sb3()
 
     fns = {"sb3": sb3, "lean": lean, **({"sb3_ftz": sb3_ftz} if args.ftz_baseline else {})}
-    items = list(fns.items())
-    times: dict[str, list[tuple[float, float]]] = {name: [] for name in fns}
-    for i in range(args.repeats):  # ABBA for two, rotated for three
-        order = (items if i % 2 == 0 else items[::-1]) if len(items) == 2 else items[i % 3:] + items[:i % 3]
-        for name, fn in order:
-            times[name].append(timed(fn))
+    times = (_util.abba if len(fns) == 2 else _util.rotated)(fns, args.repeats, timer=timed)
     report("GAIL-SAC learner on LeanSAC vs SB3 learner", times, "sb3", "lean", steps, 1, TARGET)
     if args.ftz_baseline:
         report("lean learner vs SB3 learner with denormals flushed", times, "sb3_ftz", "lean", steps, 1, None)
