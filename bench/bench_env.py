@@ -28,7 +28,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import capctl  # noqa: E402
-from capctl.sim.env import make_env_spec  # noqa: E402
+from capctl.config import make_env_spec  # noqa: E402
 from capctl.sim.task import evaluation_initial_states, load_model  # noqa: E402
 
 TARGET = 0.5

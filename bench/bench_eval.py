@@ -24,9 +24,9 @@ import _util  # noqa: F401  (thread limits before numpy; repo root on sys.path)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from capctl.config import make_env_spec  # noqa: E402
 from capctl.control.pd import RateCommandController  # noqa: E402
 from capctl.evaluation.batch import evaluate_policy  # noqa: E402
-from capctl.sim.env import make_env_spec  # noqa: E402
 from capctl.sim.task import evaluation_initial_states, load_model  # noqa: E402
 
 TARGET = 0.5  # throughput ratio; the same as eval time <= 2 x raw time

@@ -17,6 +17,6 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 ENV_ID = "capctl/CapstoneAttitude-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="capctl.sim.env:CapstoneAttitudeEnv")
+    gymnasium.register(id=ENV_ID, entry_point="capctl.config.env:experiment_env")
 
 __all__ = ["ENV_ID", "__version__"]

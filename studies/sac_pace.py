@@ -21,8 +21,9 @@ import time
 from pathlib import Path
 
 from capctl.agents.experts import TrainHooks, build_model, make_env, policy_function, train
-from capctl.config import EnvSpec, load_matrix
+from capctl.config import load_matrix
 from capctl.evaluation.batch import evaluate_policy
+from capctl.sim.spec import SimSpec
 
 
 def _parse(value: str, like, sep: str = ","):
@@ -45,9 +46,9 @@ def record(out: Path, res, lengths: list[float], **fields) -> None:
     print(json.dumps(row), flush=True)
 
 
-def apply_overrides(items, spec: EnvSpec, algo, sep: str = ","):
+def apply_overrides(items, spec: SimSpec, algo, sep: str = ","):
     """``key=value`` items onto an env spec (``[env]`` fields) and an algorithm preset (its fields)."""
-    env_fields = {f.name for f in dataclasses.fields(EnvSpec)}
+    env_fields = {f.name for f in dataclasses.fields(SimSpec)}
     algo_fields = {f.name for f in dataclasses.fields(algo)}
     env_kw, algo_kw = {}, {}
     for item in items:

@@ -21,9 +21,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from capctl.config import EnvSpec, Matrix, load_matrix
+from capctl.config import Matrix, load_matrix
+from capctl.config.env import experiment_env
 from capctl.control.pd import RateCommandController
 from capctl.sim.env import CapstoneAttitudeEnv
+from capctl.sim.spec import SimSpec
 from capctl.sim.task import load_model
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +59,7 @@ def matrix() -> Matrix:
 
 
 @pytest.fixture(scope="session")
-def spec1(matrix: Matrix) -> EnvSpec:
+def spec1(matrix: Matrix) -> SimSpec:
     """Experiment 1: the clean simulator (no perturbation at all)."""
     spec = matrix.env_spec(1)
     assert spec.perturbations == ()
@@ -65,7 +67,7 @@ def spec1(matrix: Matrix) -> EnvSpec:
 
 
 @pytest.fixture(scope="session")
-def model(spec1: EnvSpec):
+def model(spec1: SimSpec):
     return load_model(spec1)
 
 
@@ -81,7 +83,7 @@ def make_env() -> Iterator[Callable[..., CapstoneAttitudeEnv]]:
     made: list[CapstoneAttitudeEnv] = []
 
     def _make(experiment: int | str | None = None, **kwargs) -> CapstoneAttitudeEnv:
-        env = CapstoneAttitudeEnv(experiment, **kwargs)
+        env = experiment_env(experiment, **kwargs)
         made.append(env)
         return env
 
@@ -91,10 +93,10 @@ def make_env() -> Iterator[Callable[..., CapstoneAttitudeEnv]]:
 
 
 @pytest.fixture
-def pd_for(inertia: np.ndarray) -> Callable[[EnvSpec], RateCommandController]:
+def pd_for(inertia: np.ndarray) -> Callable[[SimSpec], RateCommandController]:
     """The PD (rate-command) baseline for a spec, with the model's inertia."""
 
-    def _pd(spec: EnvSpec) -> RateCommandController:
+    def _pd(spec: SimSpec) -> RateCommandController:
         return RateCommandController(
             inertia=tuple(float(j) for j in inertia),
             antenna_axis=spec.antenna_axis,

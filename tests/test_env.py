@@ -14,12 +14,14 @@ from gymnasium.utils.env_checker import check_env
 from scipy.spatial.transform import Rotation
 
 import capctl
-from capctl.config import EnvSpec, load_matrix
+from capctl.config import load_matrix, make_env_spec
+from capctl.config.env import experiment_env
 from capctl.errors import ConfigError
 from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
-from capctl.sim.env import CapstoneAttitudeEnv, make_env_spec
+from capctl.sim.env import CapstoneAttitudeEnv
 from capctl.sim.observation import obs_dim
 from capctl.sim.rewards import TERMS
+from capctl.sim.spec import SimSpec
 from capctl.sim.task import evaluation_initial_states, evaluation_seeds
 
 pytestmark = pytest.mark.usefixtures("repo_cwd")
@@ -47,9 +49,9 @@ def test_make_without_arguments_is_experiment_1(matrix, spec1):
     env = gymnasium.make(ENV_ID)
     try:
         assert isinstance(env.unwrapped, CapstoneAttitudeEnv)
-        assert env.unwrapped.spec_ == spec1
-        assert env.unwrapped.spec_.perturbations == ()
-        assert env.unwrapped.spec_.reward_name == "refined"
+        assert env.unwrapped.sim_spec == spec1
+        assert env.unwrapped.sim_spec.perturbations == ()
+        assert env.unwrapped.sim_spec.reward_name == "refined"
         assert env.action_space == gymnasium.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         dim = obs_dim(spec1.observation)
         assert env.observation_space.shape == (dim,) and env.observation_space.dtype == np.float32
@@ -65,7 +67,7 @@ def test_make_without_arguments_is_experiment_1(matrix, spec1):
 def test_make_with_experiment_and_overrides(matrix):
     env = gymnasium.make(ENV_ID, experiment=5, reward="previous", max_torque_nm=0.05)
     try:
-        s = env.unwrapped.spec_
+        s = env.unwrapped.sim_spec
         assert [p.name for p in s.perturbations] == ["x_fail", "misalignment"]
         assert s.reward == matrix.rewards["previous"] and s.max_torque_nm == 0.05
         np.testing.assert_allclose(env.unwrapped.model.actuator_ctrlrange, [[-0.05, 0.05]] * 3)
@@ -77,7 +79,7 @@ def test_make_with_experiment_and_overrides(matrix):
 
 
 def test_check_env_passes():
-    env = CapstoneAttitudeEnv()
+    env = experiment_env()
     try:
         check_env(env, skip_render_check=True)
     finally:
@@ -85,7 +87,7 @@ def test_check_env_passes():
 
 
 def test_check_env_passes_with_perturbations():
-    env = CapstoneAttitudeEnv(8)
+    env = experiment_env(8)
     try:
         check_env(env, skip_render_check=True)
     finally:
@@ -255,7 +257,7 @@ def test_termination_is_on_the_true_rate_not_the_measured_one(make_env):
 
 def test_truncation_at_max_episode_steps(make_env):
     env = make_env(1, max_episode_steps=5)
-    assert env.spec_.max_episode_steps == 5
+    assert env.sim_spec.max_episode_steps == 5
     for _ in range(2):  # and again after a reset
         env.reset(seed=0)
         flags = [env.step(np.zeros(3))[3] for _ in range(5)]
@@ -443,9 +445,9 @@ def test_zero_length_axis(kwargs):
     with pytest.raises(ConfigError, match=f"{name} must not be the zero vector"):
         make_env_spec(1, **kwargs)
     with pytest.raises(ConfigError, match=f"{name} must not be the zero vector"):
-        CapstoneAttitudeEnv(1, **kwargs)
+        experiment_env(1, **kwargs)
     with pytest.raises(ConfigError, match=f"{name} must not be the zero vector"):
-        EnvSpec(**{name: (0.0, 0.0, 0.0)})
+        SimSpec(**{name: (0.0, 0.0, 0.0)})
 
 
 def test_zero_vector_in_toml(toml_copy):
@@ -501,14 +503,14 @@ def test_experiment_keys_resolve(matrix):
 @pytest.mark.parametrize("kwargs", [{"perturbations": ["x_fail"]}, {"reward": "previous"}])
 def test_spec_with_named_options_is_not_silently_ignored(matrix, spec1, kwargs):
     try:
-        env = CapstoneAttitudeEnv(spec=spec1, **kwargs)
+        env = experiment_env(spec=spec1, **kwargs)
     except ConfigError:
         return  # refusing the combination is fine too
     try:
         if "perturbations" in kwargs:
-            assert env.spec_.perturbations == (matrix.perturbations["x_fail"],)
+            assert env.sim_spec.perturbations == (matrix.perturbations["x_fail"],)
         else:
-            assert env.spec_.reward == matrix.rewards["previous"]
+            assert env.sim_spec.reward == matrix.rewards["previous"]
     finally:
         env.close()
 

@@ -16,15 +16,12 @@ MAX_LINES = 550
 # several jobs should be far shorter.
 LONG_MODULES = {
     # issue 21: still to split
-    "config.py": "issue 21: still to split (the TOML reader, specs and the perturbation factory)",
     "report/tables.py": "issue 21: still to split (catalog, tables, render)",
     "store/bundle.py": "issue 21: still to split (export, import, comparison)",
 }
 
 # Package-level import cycles that are known and still to be broken.
-KNOWN_CYCLES = {
-    frozenset({"config", "sim"}),  # issue 21: still to untangle (item 4: the simulator's spec into sim/)
-}
+KNOWN_CYCLES: set[frozenset[str]] = set()
 
 
 def _modules() -> list[Path]:
@@ -84,6 +81,20 @@ def test_agents_and_sim_never_import_the_store():
     bad = [_rel(p) for d in ("agents", "sim") for p in sorted((CAPCTL / d).rglob("*.py"))
            if _imports_module(p, "capctl.store")]
     assert not bad, f"agents and sim must not import capctl.store: {bad}"
+
+
+def test_the_simulator_never_imports_the_matrix_reader():
+    """One direction between ``sim`` and ``config``: the simulator's spec and the perturbation
+    registry live in ``sim/`` and know nothing of TOML; the reader depends on them."""
+    bad = [_rel(p) for p in sorted((CAPCTL / "sim").rglob("*.py")) if _imports_module(p, "capctl.config")]
+    assert not bad, f"capctl/sim must not import capctl.config: {bad}"
+
+
+def test_the_matrix_reader_is_modules_of_a_page_or_two():
+    parts = sorted((CAPCTL / "config").glob("*.py"))
+    assert len(parts) >= 4
+    assert all(len(p.read_text().splitlines()) <= 350 for p in parts), \
+        {_rel(p): len(p.read_text().splitlines()) for p in parts}
 
 
 def test_reports_never_import_torch():

@@ -15,9 +15,9 @@ from conftest import DEG, rot
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from capctl.config import PerturbationSpec
 from capctl.sim.perturbations import Misalignment, TorqueFailure
 from capctl.sim.quaternion import quat_from_euler321
+from capctl.sim.registry import PerturbationSpec
 
 pytestmark = pytest.mark.usefixtures("repo_cwd")
 
@@ -142,7 +142,7 @@ def test_gyro_drift_in_env(make_env, rollout):
     np.testing.assert_allclose(b[-1], drift.bias[0], rtol=0, atol=1e-15)
     # the default variant of experiment 11 is the 1e-4 level
     env4 = make_env(11)
-    assert dict(env4.spec_.perturbations[0].params)["sigma_deg_s_sqrt_s"] == 1e-4
+    assert dict(env4.sim_spec.perturbations[0].params)["sigma_deg_s_sqrt_s"] == 1e-4
 
 
 # --------------------------------------------------------------------------- torque failure
@@ -309,7 +309,7 @@ def test_experiment1_is_the_clean_simulator(make_env, rollout, spec1, model):
         assert rew == rew0 and term == term0
         for a, b in zip(inf0, inf):
             np.testing.assert_array_equal(a["attitude_true"], b["attitude_true"])
-    assert envs[0].spec_.perturbations == () and len(envs[0].task.perturbations) == 0
+    assert envs[0].sim_spec.perturbations == () and len(envs[0].task.perturbations) == 0
     # the observation is the true state
     max_rate = math.radians(10.0)
     target = np.array([1.0, 0.0, 0.0])

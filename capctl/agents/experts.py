@@ -23,8 +23,9 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from capctl.config import AlgoSpec, EnvSpec
+from capctl.config import AlgoSpec
 from capctl.sim.env import CapstoneAttitudeEnv
+from capctl.sim.spec import SimSpec
 
 __all__ = ["ALGORITHMS", "linear_schedule", "make_env", "build_model", "load_model", "TrainHooks", "HookDispatcher",
            "train"]
@@ -43,7 +44,7 @@ def linear_schedule(start: float, end: float) -> Callable[[float], float]:
     return schedule
 
 
-def make_env(spec: EnvSpec) -> Monitor:
+def make_env(spec: SimSpec) -> Monitor:
     """The training env: the task plus SB3's Monitor (episode reward and length in ``info``)."""
     return Monitor(CapstoneAttitudeEnv(spec=spec))
 

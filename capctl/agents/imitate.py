@@ -52,8 +52,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from capctl.agents.experts import FreshInfoVecEnv, linear_schedule, policy_function
 from capctl.agents.lean_sac import LeanSAC
-from capctl.config import AlgoSpec, EnvSpec, ImitationSpec
+from capctl.config import AlgoSpec, ImitationSpec
 from capctl.sim.env import CapstoneAttitudeEnv
+from capctl.sim.spec import SimSpec
 
 try:  # the datasets library prints a progress bar for every save; capctl has its own
     import datasets
@@ -67,7 +68,7 @@ __all__ = ["RolloutStats", "make_venv", "generate_rollouts", "save_rollouts", "l
            "LearnerPPO", "GAIL_TRAINERS"]
 
 
-def make_venv(spec: EnvSpec, seed: int, fresh_infos: bool = False) -> DummyVecEnv:
+def make_venv(spec: SimSpec, seed: int, fresh_infos: bool = False) -> DummyVecEnv:
     """One env: task -> Monitor (true env reward per episode) -> RolloutInfoWrapper, vectorized;
     ``fresh_infos``: in the lean trainers' ``FreshInfoVecEnv`` (no deepcopy of the step infos, which
     the env builds afresh every step)."""
@@ -87,7 +88,7 @@ class RolloutStats:
     mean_duty_cycle: float  # fraction of steps with the true pointing error <= 10 deg
 
 
-def generate_rollouts(policy: Callable[[np.ndarray], np.ndarray], spec: EnvSpec, *, seed: int,
+def generate_rollouts(policy: Callable[[np.ndarray], np.ndarray], spec: SimSpec, *, seed: int,
                       episodes: int | None = None, timesteps: int | None = None
                       ) -> tuple[list[TrajectoryWithRew], RolloutStats]:
     """Roll out a (deterministic) policy with imitation's ``rollout``; stats from the true state."""
@@ -305,7 +306,7 @@ class GailLearner:
 GAIL_TRAINERS = {"sac": ("lean", "sb3"), "ppo": ("sb3",)}
 
 
-def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, cfg: ImitationSpec, *,
+def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, cfg: ImitationSpec, *,
                seed: int, total_timesteps: int, log_dir: Path, buffer_size: int | None = None,
                learning_starts: int | None = None, trainer: str = "lean") -> GailLearner:
     """imitation's GAIL around an SB3 generator with the expert's hyperparameters.
@@ -358,7 +359,7 @@ def build_gail(algo: AlgoSpec, learner: str, spec: EnvSpec, demos: Transitions, 
 
 
 # ------------------------------------------------------------------------------------ BC
-def bc_policy(spec: EnvSpec, cfg: ImitationSpec) -> ActorCriticPolicy:
+def bc_policy(spec: SimSpec, cfg: ImitationSpec) -> ActorCriticPolicy:
     """The BC policy network (an SB3 ActorCriticPolicy), untrained."""
     env = CapstoneAttitudeEnv(spec=spec)
     try:
@@ -373,7 +374,7 @@ def save_bc_policy(policy: ActorCriticPolicy, path: Path) -> None:
     torch.save(policy.state_dict(), path)
 
 
-def load_bc_policy(spec: EnvSpec, cfg: ImitationSpec, path: Path) -> ActorCriticPolicy:
+def load_bc_policy(spec: SimSpec, cfg: ImitationSpec, path: Path) -> ActorCriticPolicy:
     policy = bc_policy(spec, cfg)
     policy.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
     return policy
@@ -385,7 +386,7 @@ def bc_policy_function(policy: ActorCriticPolicy) -> Callable[[np.ndarray], np.n
     return policy_function(SimpleNamespace(policy=policy))  # type: ignore[arg-type]
 
 
-def train_bc(spec: EnvSpec, demos: Transitions, cfg: ImitationSpec, *, seed: int, log_dir: Path,
+def train_bc(spec: SimSpec, demos: Transitions, cfg: ImitationSpec, *, seed: int, log_dir: Path,
              on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> ActorCriticPolicy:
     """imitation's behaviour cloning from the same demonstrations (the paper's foil, measured)."""
     torch.set_num_threads(1)

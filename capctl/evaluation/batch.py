@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from capctl.config import EnvSpec
 from capctl.evaluation.metrics import average, trace_metrics
+from capctl.sim.spec import SimSpec
 from capctl.sim.task import AttitudeTask, evaluation_initial_states, evaluation_seeds, load_model
 
 __all__ = ["EvaluationResult", "evaluate_policy", "Policy"]
@@ -48,7 +48,7 @@ class EvaluationResult:
         return (self.alpha_deg.shape[1] - 1) * self.alpha_deg.shape[0]
 
 
-def evaluate_policy(spec: EnvSpec, policy: Policy, horizon_s: float | None = None,
+def evaluate_policy(spec: SimSpec, policy: Policy, horizon_s: float | None = None,
                     progress: Callable[[int, int], None] | None = None) -> EvaluationResult:
     """Run ``policy`` from the spec's evaluation initial states for ``horizon_s`` (default T)."""
     import time
@@ -92,7 +92,7 @@ def evaluate_policy(spec: EnvSpec, policy: Policy, horizon_s: float | None = Non
     )
 
 
-def initial_errors_deg(spec: EnvSpec) -> np.ndarray:
+def initial_errors_deg(spec: SimSpec) -> np.ndarray:
     """The true pointing error of each evaluation initial state (deg)."""
     model = load_model(spec)
     task = AttitudeTask(spec, model, [mujoco.MjData(model)])

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from capctl.config import EnvSpec
 from capctl.control.pd import RateCommandController
 from capctl.errors import UserError
 from capctl.evaluation.batch import EvaluationResult, evaluate_policy
+from capctl.sim.spec import SimSpec
 from capctl.sim.task import load_model
 
 __all__ = ["make_controller", "evaluate_controller"]
 
 
-def make_controller(spec: EnvSpec, name: str) -> RateCommandController:
+def make_controller(spec: SimSpec, name: str) -> RateCommandController:
     """A baseline controller for the spec: it knows the nominal inertia and the antenna axis."""
     if name != "pd":
         raise UserError(f"unknown controller {name!r}; known: pd")
@@ -27,7 +27,7 @@ def make_controller(spec: EnvSpec, name: str) -> RateCommandController:
     )
 
 
-def evaluate_controller(spec: EnvSpec, name: str, progress: Callable[[int, int], None] | None = None
+def evaluate_controller(spec: SimSpec, name: str, progress: Callable[[int, int], None] | None = None
                         ) -> EvaluationResult:
     """Evaluate a baseline controller from the six initial states over the spec's T."""
     return evaluate_policy(spec, make_controller(spec, name).act, progress=progress)

@@ -22,32 +22,13 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
-from capctl.config import EnvSpec, load_matrix
-from capctl.errors import ConfigError
 from capctl.sim.observation import obs_dim
+from capctl.sim.spec import SimSpec
 from capctl.sim.task import AttitudeTask, StepResult, sample_training_state
 
-__all__ = ["CapstoneAttitudeEnv", "make_env_spec"]
+__all__ = ["CapstoneAttitudeEnv"]
 
 DEFAULT_CAMERA = {"distance": 3.0, "elevation": -25.0, "azimuth": 135.0, "lookat": np.zeros(3)}
-
-
-def make_env_spec(experiment: int | str = 1, *, experiments_file: str | None = None,
-                  reward: str | None = None, perturbations: list[str] | None = None,
-                  **overrides: Any) -> EnvSpec:
-    """An :class:`EnvSpec` for an experiment of ``experiments.toml``, with keyword overrides.
-
-    ``perturbations`` replaces the experiment's presets by other preset names.
-    """
-    matrix = load_matrix(experiments_file)
-    spec = matrix.env_spec(experiment, reward=reward)
-    if perturbations is not None:
-        unknown = [p for p in perturbations if p not in matrix.perturbations]
-        if unknown:
-            raise ConfigError(f"unknown perturbation preset(s) {', '.join(map(repr, unknown))}; "
-                              f"known: {', '.join(matrix.perturbations)}")
-        overrides["perturbations"] = tuple(matrix.perturbations[p] for p in perturbations)
-    return spec.with_overrides(**overrides) if overrides else spec
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -61,22 +42,15 @@ class CapstoneAttitudeEnv(MujocoEnv):
 
     metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 10}
 
-    def __init__(self, experiment: int | str | None = None, *, spec: EnvSpec | None = None,
-                 experiments_file: str | None = None, reward: str | None = None,
-                 perturbations: list[str] | None = None, render_mode: str | None = None,
-                 width: int = 480, height: int = 480, **overrides: Any) -> None:
-        if spec is None:
-            spec = make_env_spec(1 if experiment is None else experiment, experiments_file=experiments_file,
-                                 reward=reward, perturbations=perturbations, **overrides)
-        else:
-            named = {k: v for k, v in {"experiment": experiment, "experiments_file": experiments_file,
-                                       "reward": reward, "perturbations": perturbations}.items() if v is not None}
-            if named:
-                raise ConfigError(f"spec= is already resolved: pass {', '.join(named)} to make_env_spec instead, "
-                                  "or leave spec out")
-            if overrides:
-                spec = spec.with_overrides(**overrides)
-        self.spec_ = spec
+    def __init__(self, spec: SimSpec, *, render_mode: str | None = None, width: int = 480, height: int = 480,
+                 **overrides: Any) -> None:
+        """The env of a resolved ``spec`` (with keyword overrides of its fields). An experiment of
+        ``experiments.toml`` by name is :func:`capctl.config.env.experiment_env`'s job (the
+        registered entry point of ``capctl/CapstoneAttitude-v0``)."""
+        if overrides:
+            spec = spec.with_overrides(**overrides)
+        #: the simulator's spec (gymnasium's own ``self.spec`` stays its registration record)
+        self.sim_spec = spec
         timestep = mujoco.MjModel.from_xml_path(str(spec.model_path)).opt.timestep
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / (timestep * spec.frame_skip)))}
         obs_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim(spec.observation),), dtype=np.float32)
@@ -106,7 +80,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
         if "initial_state" in options:
             q, w = (np.asarray(x, dtype=float) for x in options["initial_state"])
         else:
-            q, w = sample_training_state(self.np_random, self.spec_)
+            q, w = sample_training_state(self.np_random, self.sim_spec)
         obs = self.task.reset(q[None], w[None], self._rngs)
         self._steps = 0
         self._perturbation_info = {k: _readonly(v[0]) for k, v in self.task.drawn.items()}
@@ -117,7 +91,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
         return obs[0], info
 
     def reset_model(self) -> np.ndarray:  # required by MujocoEnv; reset() above does the work
-        q, w = sample_training_state(self.np_random, self.spec_)
+        q, w = sample_training_state(self.np_random, self.sim_spec)
         return self.task.reset(q[None], w[None], self._rngs)[0]
 
     def step(self, action):
@@ -128,7 +102,7 @@ class CapstoneAttitudeEnv(MujocoEnv):
             info[f"reward_{name}"] = float(v[0])
         if self.render_mode == "human":
             self.render()
-        truncated = self._steps >= self.spec_.max_episode_steps
+        truncated = self._steps >= self.sim_spec.max_episode_steps
         return r.obs[0], float(r.reward[0]), bool(r.terminated[0]), truncated, info
 
     def _info(self, q, w, m_cmd, m_app, alpha) -> dict[str, Any]:

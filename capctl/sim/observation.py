@@ -1,7 +1,7 @@
 """The observation components an experiment can choose (``[env] observation`` of the matrix).
 
 Every component comes from the perceived / measured state, never the truth. The matrix uses
-``target_body, rate_measured`` (6 floats); an :class:`~capctl.config.EnvSpec` built without the
+``target_body, rate_measured`` (6 floats); a :class:`~capctl.sim.spec.SimSpec` built without the
 field (and runs recorded before it existed) uses the 10-vector ``q_perceived, rate_measured,
 target_body``. ``docs/learning.md`` measures what the choice does to SAC's learning pace.
 """

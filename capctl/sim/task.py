@@ -15,17 +15,17 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from capctl.config import EnvSpec
 from capctl.sim.observation import OBS_COMPONENTS, obs_dim
 from capctl.sim.perturbations import PerturbationStack
 from capctl.sim.quaternion import FixedVectorRotation, canonical, quat_mul, random_quaternion
 from capctl.sim.rewards import PointingReward
+from capctl.sim.spec import SimSpec
 
 __all__ = ["AttitudeTask", "StepResult", "OBS_COMPONENTS", "obs_dim", "load_model", "sample_initial_state",
            "sample_training_state", "evaluation_initial_states", "evaluation_seeds"]
 
 
-def load_model(spec: EnvSpec) -> mujoco.MjModel:
+def load_model(spec: SimSpec) -> mujoco.MjModel:
     """The MJCF model, with the actuator limit set from the spec."""
     model = mujoco.MjModel.from_xml_path(str(spec.model_path))
     model.actuator_ctrlrange[:] = [-spec.max_torque_nm, spec.max_torque_nm]
@@ -80,7 +80,7 @@ def sample_near_target(rng: np.random.Generator, antenna: np.ndarray, target: np
     return quat_mul(q_tilt, quat_mul(q_roll, q_align))
 
 
-def sample_training_state(rng: np.random.Generator, spec: EnvSpec) -> tuple[np.ndarray, np.ndarray]:
+def sample_training_state(rng: np.random.Generator, spec: SimSpec) -> tuple[np.ndarray, np.ndarray]:
     """A training episode's initial state: :func:`sample_initial_state`, except that a fraction
     ``init_near_target_fraction`` of episodes start within ``init_near_target_max_deg``.
 
@@ -97,7 +97,7 @@ def sample_training_state(rng: np.random.Generator, spec: EnvSpec) -> tuple[np.n
     return sample_initial_state(rng, rate_max)
 
 
-def evaluation_initial_states(spec: EnvSpec) -> tuple[np.ndarray, np.ndarray]:
+def evaluation_initial_states(spec: SimSpec) -> tuple[np.ndarray, np.ndarray]:
     """The fixed evaluation initial states (``eval_states`` of them, from ``eval_seed``).
 
     They depend only on the seed, the count and the initial-rate range, so every experiment and
@@ -109,7 +109,7 @@ def evaluation_initial_states(spec: EnvSpec) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(qs), np.stack(ws)
 
 
-def evaluation_seeds(spec: EnvSpec) -> list[int]:
+def evaluation_seeds(spec: SimSpec) -> list[int]:
     """The seed of each evaluation episode's perturbation RNG (state i: ``eval_seed + 1 + i``)."""
     return [spec.eval_seed + 1 + i for i in range(spec.eval_states)]
 
@@ -132,7 +132,7 @@ class StepResult:
 class AttitudeTask:
     """Perturbed sensing, actuation, reward and termination around N MuJoCo states."""
 
-    def __init__(self, spec: EnvSpec, model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) -> None:
+    def __init__(self, spec: SimSpec, model: mujoco.MjModel, datas: Sequence[mujoco.MjData]) -> None:
         self.spec = spec
         self.model = model
         self.datas = list(datas)
