@@ -1,10 +1,13 @@
-"""Errors that are the user's to fix; the CLI turns them into one message and exit code 2."""
+"""Errors shown as one line, without a traceback: the CLI's edge (``capctl.cli.app``) turns each into
+its message and its ``exit_code``: 2 for bad input (:class:`UserError`), 1 for a run or a report that
+failed (:class:`CapctlError` itself)."""
 
 from __future__ import annotations
 
 
 class CapctlError(Exception):
-    """Base class of errors shown to the user as one line, without a traceback."""
+    """Base class of errors shown to the user as one line, without a traceback; as itself, a failure
+    (a run, a check, a missing artifact): exit code 1."""
 
     exit_code = 1
 

@@ -121,3 +121,92 @@ def test_the_checks_see_function_level_imports(tmp_path):
     f.write_text("def f():\n    from capctl.store import repo\n    import torch.nn\n")
     assert _imports_module(f, "capctl.store") and _imports_module(f, "torch")
     assert not _imports_module(f, "capctl.sim")
+
+
+# ------------------------------------------------------------------------------------ the CLI is thin
+CLI = CAPCTL / "cli"
+#: what a command module may import of the CLI: the root app (state, store, progress) and the helpers
+#: several commands share; ``app.py`` mounts the command modules, ``__init__`` re-exports the app
+CLI_SHARED = {"capctl.cli", "capctl.cli.app", "capctl.cli._common"}
+
+
+def _cli_imports_of_commands(path: Path) -> set[str]:
+    """The CLI modules ``path`` imports beyond :data:`CLI_SHARED` (another command module's functions)."""
+    return {m for m in _imports(path) if (m == "capctl.cli" or m.startswith("capctl.cli."))
+            and m not in CLI_SHARED and not m.startswith(("capctl.cli.app.", "capctl.cli._common."))}
+
+
+def _commands(path: Path) -> set[str]:
+    """The functions of ``path`` that are typer commands or callbacks (``@x.command(...)``, ``@x.callback()``)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.FunctionDef):
+            for d in node.decorator_list:
+                f = d.func if isinstance(d, ast.Call) else d
+                if isinstance(f, ast.Attribute) and f.attr in ("command", "callback"):
+                    out.add(node.name)
+    return out
+
+
+def _called(path: Path) -> set[str]:
+    """Every name ``path`` calls (``f(...)`` and ``x.f(...)`` count as ``f``)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Call):
+            f = node.func
+            out.add(f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else "")
+    return out
+
+
+def _command_calls(paths: list[Path]) -> dict[str, set[str]]:
+    commands = set().union(*(_commands(p) for p in paths))
+    return {p.name: hits for p in paths if (hits := _called(p) & commands)}
+
+
+def test_cli_modules_import_no_other_command_module():
+    """A command reuses another's work through the library (or a helper of ``cli/_common.py``), never
+    by importing that command's module."""
+    bad = {_rel(p): sorted(hits) for p in sorted(CLI.glob("*.py")) if p.name not in ("app.py", "__init__.py")
+           and (hits := _cli_imports_of_commands(p))}
+    assert not bad, f"CLI modules importing other command modules: {bad}"
+    assert not _cli_imports_of_commands(CLI / "app.py") - {f"capctl.cli.{p.stem}" for p in CLI.glob("*.py")}
+
+
+def test_no_command_calls_a_command():
+    assert _commands(CLI / "report.py") >= {"report_cmd", "plot_trace_cmd"}  # the check sees the commands
+    assert not _command_calls(sorted(CLI.glob("*.py"))), "a command function is called: call the library instead"
+
+
+def _error_handlers(path: Path) -> list[str]:
+    """``path:line`` of every ``except`` of a capctl error (CapctlError, UserError, ConfigError) that does
+    more than fall back (a body of one ``return``)."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ExceptHandler) and node.type is not None:
+            names = {n.id if isinstance(n, ast.Name) else getattr(n, "attr", "") for n in ast.walk(node.type)}
+            fallback = len(node.body) == 1 and isinstance(node.body[0], ast.Return)
+            if names & {"CapctlError", "UserError", "ConfigError"} and not fallback:
+                out.append(f"{_rel(path) if path.is_relative_to(CAPCTL) else path.name}:{node.lineno}")
+    return out
+
+
+def test_no_command_body_catches_capctl_error():
+    """A CapctlError becomes its line and exit code at the app's edge only (``app._Edge``)."""
+    bad = [h for p in sorted(CLI.glob("*.py")) for h in _error_handlers(p)]
+    edge = [b for b in bad if b.startswith("cli/app.py:")]
+    assert len(edge) == 2, bad  # the edge (_Edge.invoke) and main()'s backstop, one function between them
+    assert bad == edge, f"command bodies catching CapctlError (the edge reports it): {bad}"
+
+
+def test_the_cli_checks_see_a_command_calling_a_command(tmp_path):
+    a = tmp_path / "a.py"
+    a.write_text("@app.command('a')\ndef a_cmd():\n    pass\n")
+    b = tmp_path / "b.py"
+    b.write_text("from capctl.cli.a import a_cmd\nfrom capctl.cli._common import with_globals\n\n"
+                 "@app.command('b')\ndef b_cmd():\n    a_cmd()\n")
+    assert _command_calls([a, b]) == {"b.py": {"a_cmd"}}
+    assert _cli_imports_of_commands(b) == {"capctl.cli.a", "capctl.cli.a.a_cmd"}
+    c = tmp_path / "c.py"
+    c.write_text("def c():\n    try:\n        x()\n    except UserError as exc:\n        fail(exc)\n"
+                 "    try:\n        y()\n    except CapctlError:\n        return {}\n")
+    assert _error_handlers(c) == ["c.py:4"]

@@ -348,7 +348,7 @@ def test_reports_import_neither_torch_nor_mujoco(results, ids, tmp_path):
         from capctl.config import load_matrix
         from capctl.store.db import Store
         from capctl.report import plots, tables
-        from capctl.cli.report import write_all
+        from capctl.report.site import write_all
         res = Path({str(results)!r})
         st = Store(f"sqlite:///{{res / 'capctl.db'}}", results_dir=res, create=False)
         m = load_matrix(Path({str(ROOT / 'experiments.toml')!r}))
@@ -361,8 +361,9 @@ def test_reports_import_neither_torch_nor_mujoco(results, ids, tmp_path):
         plots.curves_figure(st, m, ["1"], out_dir=out)
         plots.group_figure(st, m, "single-failure", "pd", out_dir=out)
         write_all(st, m, out / "all", None)
-        bad = [k for k in ("torch", "mujoco", "stable_baselines3", "imitation", "capctl.pipeline",
-                           "capctl.agents", "capctl.sim.env", "capctl.sim.task", "capctl.evaluation.batch")
+        bad = [k for k in ("torch", "mujoco", "stable_baselines3", "imitation", "capctl.pipeline", "typer",
+                           "capctl.cli", "capctl.agents", "capctl.sim.env", "capctl.sim.task",
+                           "capctl.evaluation.batch")
                if k in sys.modules]
         print(json.dumps({{"bad": bad, "n": len(texts)}}))
     """)
@@ -472,7 +473,7 @@ def test_hints_carry_db_and_profile(results, tmp_path):
     r = CliRunner().invoke(app, ["--db", url, "report", "--table", "3"])
     assert f"`capctl --db {url} report --table 3 --profile smoke --missing`" in r.stdout
     # a password is never printed
-    from capctl.cli import report as rep
+    from capctl.cli import _common as rep
 
     monkey = rep.state.db
     try:

@@ -51,8 +51,8 @@ class _Edge(TyperGroup):
             out = super().invoke(ctx)
             _announce()
             return out
-        except CapctlError as exc:
-            fail(exc)
+        except CapctlError as exc:  # the one place a CapctlError becomes its line and exit code
+            raise typer.Exit(code=_report_error(exc)) from None
         except OSError as exc:
             _end_own_runs("failed", "".join(traceback.format_exception_only(exc)).strip())
             if exc.errno not in _PATH_ERRNOS:
@@ -301,16 +301,19 @@ def _localized(message: str) -> str:
     --experiments, so the command it suggests reaches the same database."""
     import re
 
-    from capctl.cli.report import with_globals
+    from capctl.cli._common import with_globals
 
     return re.sub(r"`(capctl [^`]*)`", lambda mt: f"`{with_globals(mt.group(1))}`", message)
 
 
-def fail(exc: CapctlError) -> None:
+def _report_error(exc: CapctlError) -> int:
+    """A :class:`CapctlError` at the edge: the runs this process left running failed with it, its one
+    line on stderr (suggested commands with this invocation's global options); its exit code (2: bad
+    input, 1: a failed run)."""
     state.failed = True
     _end_own_runs("failed", f"{type(exc).__name__}: {exc}")
     err_console.print(f"[bold red]Error:[/] {_localized(str(exc))}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code=exc.exit_code)
+    return exc.exit_code
 
 
 from capctl.cli import evaluate as _evaluate  # noqa: E402,F401  (registers commands)
@@ -327,6 +330,5 @@ def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         app()
-    except CapctlError as exc:  # raised outside a command body
-        err_console.print(f"[bold red]Error:[/] {exc}", highlight=False, soft_wrap=True)
-        sys.exit(exc.exit_code)
+    except CapctlError as exc:  # raised outside a command (while the root's options are read): the same line
+        sys.exit(_report_error(exc))

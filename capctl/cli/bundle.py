@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, fail, int_list, results_dir, store
-from capctl.errors import CapctlError, UserError
+from capctl.cli.app import app, console, int_list, results_dir, store
+from capctl.errors import UserError
 
 
 def _mb(n: int) -> str:
@@ -29,18 +29,15 @@ def export_cmd(
     """Write finished runs (with their evaluations and what they depend on) as a results bundle."""
     from capctl.store import bundle
 
-    try:
-        if run is not None and (profile is not None or exp is not None):
-            raise UserError("give either --run IDS or --profile/--exp filters, not both")
-        ids = int_list(run, "--run") if run is not None else None
-        if ids is not None and not ids:
-            raise UserError("--run needs at least one run id")
-        exps = [e.strip() for e in exp.split(",") if e.strip()] if exp is not None else None
-        if exps is not None and not exps:
-            raise UserError("--exp needs at least one experiment")
-        rep = bundle.export_bundle(store(create=False), out, profile=profile, exps=exps, run_ids=ids)
-    except CapctlError as exc:
-        fail(exc)
+    if run is not None and (profile is not None or exp is not None):
+        raise UserError("give either --run IDS or --profile/--exp filters, not both")
+    ids = int_list(run, "--run") if run is not None else None
+    if ids is not None and not ids:
+        raise UserError("--run needs at least one run id")
+    exps = [e.strip() for e in exp.split(",") if e.strip()] if exp is not None else None
+    if exps is not None and not exps:
+        raise UserError("--exp needs at least one experiment")
+    rep = bundle.export_bundle(store(create=False), out, profile=profile, exps=exps, run_ids=ids)
     m = rep.merge
     console.print(f"bundle {rep.out}: {m.n_added} run(s) added ({_kinds(m.added)}), {m.matched} already there; "
                   f"{m.files_written} file(s) written ({_mb(m.bytes_written)})", highlight=False, soft_wrap=True)
@@ -62,15 +59,12 @@ def import_cmd(
     """Merge a results bundle into a database; its files go to the results directory (--results)."""
     from capctl.store import bundle
 
+    bundle.open_bundle(bundle_dir).dispose()  # not a bundle: one line, before the target is created
+    target = store(url=db, announce=False)  # its line of success names the database
     try:
-        bundle.open_bundle(bundle_dir).dispose()  # not a bundle: one line, before the target is created
-        target = store(url=db, announce=False)  # its line of success names the database
-        try:
-            rep = bundle.import_bundle(target, bundle_dir)
-        finally:
-            target.dispose()
-    except CapctlError as exc:
-        fail(exc)
+        rep = bundle.import_bundle(target, bundle_dir)
+    finally:
+        target.dispose()
     console.print(f"imported {bundle_dir} into {target.url}: {rep.n_added} run(s) added ({_kinds(rep.added)}), "
                   f"{rep.matched} already there; {rep.files_written} file(s) copied to {results_dir()} "
                   f"({_mb(rep.bytes_written)})", highlight=False, soft_wrap=True)

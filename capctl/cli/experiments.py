@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from rich.table import Table
 
-from capctl.cli.app import app, console, fail, matrix, store
+from capctl.cli.app import app, console, matrix, store
 from capctl.errors import CapctlError
 
 
@@ -58,10 +58,7 @@ def _profile_sets(p) -> str:
 @app.command("experiments")
 def experiments_cmd() -> None:
     """List the experiments of experiments.toml (the paper's Table 1) and the profiles' budgets."""
-    try:
-        m = matrix()
-    except CapctlError as exc:
-        fail(exc)
+    m = matrix()
     t = Table(title=f"Experiments ({m.path})", title_justify="left")
     t.add_column("exp", justify="right", no_wrap=True)
     t.add_column("perturbations")

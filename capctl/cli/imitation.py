@@ -7,9 +7,9 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import TENSORBOARD_HELP, app, console, fail, int_list, matrix, store, tensorboard, with_progress
-from capctl.cli.report import with_globals
-from capctl.errors import CapctlError, UserError
+from capctl.cli._common import check_positive, evaluate_and_show, split_items, with_globals
+from capctl.cli.app import TENSORBOARD_HELP, app, console, int_list, matrix, store, tensorboard, with_progress
+from capctl.errors import UserError
 
 
 @app.command("rollout")
@@ -28,27 +28,26 @@ def rollout_cmd(
         "--checkpoint", help="roll out the expert's checkpoint at this step instead of its model")] = None,
 ) -> None:
     """Roll out a trained expert (deterministic) into imitation's trajectory format."""
-    try:
-        if episodes is not None and timesteps is not None:
-            raise UserError("give --episodes or --timesteps, not both")
-        if controller is not None and run is not None:
-            raise UserError("give --run or --controller, not both")
-        if checkpoint is not None and run is None:
-            raise UserError("--checkpoint needs --run (the expert whose checkpoint to roll out)")
-        m = matrix()
-        m.experiment(exp)
-        m.profile(profile)
-        st = store()
-        from capctl import pipeline
-        from capctl.store import repo
+    if episodes is not None and timesteps is not None:
+        raise UserError("give --episodes or --timesteps, not both")
+    check_positive("--episodes", episodes)
+    check_positive("--timesteps", timesteps)
+    if controller is not None and run is not None:
+        raise UserError("give --run or --controller, not both")
+    if checkpoint is not None and run is None:
+        raise UserError("--checkpoint needs --run (the expert whose checkpoint to roll out)")
+    m = matrix()
+    m.experiment(exp)
+    m.profile(profile)
+    st = store()
+    from capctl import pipeline
+    from capctl.store import repo
 
-        with console.status(f"rolling out the {controller or 'expert'}"):
-            rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
-                                                  timesteps=timesteps, seed=seed, force=force,
-                                                  controller=controller, profile=profile, checkpoint=checkpoint)
-        made = repo.get_run(st, rid).profile or profile  # an expert's rollouts are filed under its profile
-    except CapctlError as exc:
-        fail(exc)
+    with console.status(f"rolling out the {controller or 'expert'}"):
+        rid, stats, reused = pipeline.rollout(st, m, exp=exp, run_id=run, episodes=episodes,
+                                              timesteps=timesteps, seed=seed, force=force,
+                                              controller=controller, profile=profile, checkpoint=checkpoint)
+    made = repo.get_run(st, rid).profile or profile  # an expert's rollouts are filed under its profile
     what = "stored rollout run" if reused else "rollout run"
     console.print(f"{what} {rid}: {stats['episodes']} episodes, {stats['transitions']:,} transitions, "
                   f"mean return {stats['mean_return']:.1f}, mean length {stats['mean_length']:.0f} steps, "
@@ -88,12 +87,13 @@ def imitate_cmd(
                                ] = None,
 ) -> None:
     """Train a learner that imitates the experiment's expert rollouts, then evaluate it (several, with --lockstep)."""
-    try:
-        with tensorboard(tensorboard_dir):
-            outs = _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume,
+    check_positive("--timesteps", timesteps)
+    check_positive("--expert-buffer", expert_buffer)
+    if method == "bc" and trainer is not None:
+        raise UserError("--trainer is for GAIL learners' generators; BC trains with imitation's BC")
+    with tensorboard(tensorboard_dir):
+        st, outs = _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume,
                             force, trainer, lockstep)
-    except CapctlError as exc:
-        fail(exc)
     for who, out in outs:
         if out.status == "already-finished":
             console.print(f"{who}learner run {out.run_id} already trained this exact config; nothing to do (--force)")
@@ -101,16 +101,14 @@ def imitate_cmd(
             rate = f" at {out.steps_per_s:,.0f} steps/s" + (" per run" if who else "") if out.steps_per_s else ""
             console.print(f"{who}learner run {out.run_id} finished{rate}")
     if evaluate:
-        from capctl.cli.evaluate import evaluate_cmd
-
+        m = matrix()
         for _, out in outs:
-            evaluate_cmd(exp=None, controller=None, run=out.run_id, horizon=None, profile=profile, force=False,
-                         plot=True)
+            evaluate_and_show(st, m, run=out.run_id, profile=profile)
 
 
 def _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force, trainer,
              lockstep) -> list:
-    """``imitate``'s training: [(who, outcome)] (errors end at the command: one line)."""
+    """``imitate``'s training: (its store, [(who, outcome)])."""
     m = matrix()
     if lockstep or "," in exp or seeds is not None:
         return _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
@@ -124,7 +122,7 @@ def _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timestep
                             seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
                             trainer=trainer)  # validate
     label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
-    return [("", with_progress(label, lambda update: pipeline.imitate(
+    return st, [("", with_progress(label, lambda update: pipeline.imitate(
         st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
         profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
         progress=update, trainer=trainer)))]
@@ -134,7 +132,6 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
               trainer, lockstep):
     """``imitate --lockstep``: the GAIL-SAC learners of every --exp x --seeds pair in one process."""
     from capctl import pipeline
-    from capctl.cli.train import _split
 
     if not lockstep:
         raise UserError("several experiments or --seeds train together only with --lockstep")
@@ -142,8 +139,8 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
         raise UserError("--lockstep is its own trainer: leave --trainer out")
     if method != "gail" or learner != "sac":
         raise UserError("--lockstep trains GAIL-SAC learners (--method gail --learner sac)")
-    exps = _split(exp, "--exp")
-    seed_list = int_list(",".join(_split(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
+    exps = split_items(exp, "--exp")
+    seed_list = int_list(",".join(split_items(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
     if rollout is not None and len(exps) > 1:
         raise UserError("--rollout names one experiment's rollouts: give one --exp with it")
     for e in exps:
@@ -159,4 +156,4 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
     outs = with_progress(f"imitating {len(pairs)} learners in lockstep / gail-sac", lambda update:
                          pipeline.imitate_lockstep(st, m, learners=learners, profile=profile, timesteps=timesteps,
                                                    resume=resume, force=force, progress=update))
-    return [(f"exp {e} seed {s}: ", out) for (e, s), out in zip(pairs, outs)]
+    return st, [(f"exp {e} seed {s}: ", out) for (e, s), out in zip(pairs, outs)]

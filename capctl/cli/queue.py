@@ -12,9 +12,9 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from capctl.cli.app import app, console, db_url, err_console, fail, finite, int_list, matrix, results_dir, state, store
-from capctl.cli.report import with_globals
-from capctl.errors import CapctlError, UserError
+from capctl.cli._common import check_timing, show_frame, with_globals
+from capctl.cli.app import app, console, db_url, err_console, finite, int_list, matrix, results_dir, state, store
+from capctl.errors import UserError
 
 
 def _list(text: str | None, default: tuple[str, ...] = ()) -> list[str]:
@@ -60,24 +60,21 @@ def queue_cmd(
 ) -> None:
     """Expand the matrix into jobs with their dependencies (queuing twice adds nothing); with --missing,
     the jobs of the runs a report lacks."""
-    try:
-        m = matrix()
-        if profile is not None:
-            m.profile(profile)
-        if max_attempts < 1:
-            raise UserError("--max-attempts must be >= 1")
-        if missing:
-            out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
-                                       baseline, ablation)
-        else:
-            if table is not None or baseline or ablation is not None:
-                raise UserError("--table, --baseline and --ablation go with --missing (the report whose runs to "
-                                "queue); --ablations adds ablations to the matrix's jobs")
-            st = store()
-            out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer)
-            what = ""
-    except CapctlError as exc:
-        fail(exc)
+    m = matrix()
+    if profile is not None:
+        m.profile(profile)
+    if max_attempts < 1:
+        raise UserError("--max-attempts must be >= 1")
+    if missing:
+        out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
+                                   baseline, ablation)
+    else:
+        if table is not None or baseline or ablation is not None:
+            raise UserError("--table, --baseline and --ablation go with --missing (the report whose runs to "
+                            "queue); --ablations adds ablations to the matrix's jobs")
+        st = store()
+        out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer)
+        what = ""
     if missing and not out.jobs:
         console.print(f"{what}nothing to queue", highlight=False)
         return
@@ -127,20 +124,17 @@ def worker_cmd(name: Annotated[str, typer.Option("--name", help="ignored (older 
                heartbeat: Annotated[float, typer.Option("--heartbeat", callback=finite("--heartbeat"))] = 10.0,
                lockstep: Annotated[int, typer.Option("--lockstep")] = 1) -> None:
     """One worker process (what ``capctl run --workers N`` starts N of), named host:pid."""
+    from capctl import queue
     from capctl.store import repo
 
     me = repo.process_name()
     try:
-        from capctl import queue
-
         _refuse_memory_db()
-        queue.check_timing(stale_after, heartbeat)
+        check_timing(stale_after, heartbeat)
         m, st = matrix(), store()
         n = queue.work(st, m, stale_after_s=stale_after, heartbeat_s=heartbeat, lockstep=lockstep,
                        on_event=lambda ev, job, msg: err_console.print(f"{me}: {ev} job {job.id} {job.label} {msg}",
                                                                       highlight=False, markup=False))
-    except CapctlError as exc:
-        fail(exc)
     except KeyboardInterrupt:
         err_console.print(f"{me}: stopped; its job was handed back to the queue", markup=False)
         raise typer.Exit(code=130) from None
@@ -173,43 +167,38 @@ def run_cmd(
 
     Exits 1 when a job failed or was left unfinished (queued, blocked or still running), 0 when every
     job of the queue is done."""
-    try:
-        from capctl import queue
+    m = matrix()
+    if exp is not None:
+        m.experiment(exp)
+        m.profile(profile)
+    if backend not in ("local", "ray"):
+        raise UserError(f"unknown backend {backend!r}; known: local, ray")
+    if workers < 0:
+        raise UserError(f"--workers must be >= 0 (0: one per core), got {workers}")
+    if lockstep < 1:
+        raise UserError("--lockstep must be >= 1")
+    if trainer is not None and exp is None:
+        raise UserError("--trainer goes with --exp: it is part of the jobs it queues (queued jobs keep theirs)")
+    if lockstep > 1 and backend == "ray":
+        raise UserError("--lockstep is for local workers; Ray tasks train one run each")
+    check_timing(stale_after, heartbeat)
+    _refuse_memory_db()
+    st = store()
+    if exp is not None:
+        out = _queue(m, st, exp, None, None, seeds, profile, 3, trainer)
+        console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
+    if backend == "ray":
+        from capctl.config import default_matrix_path
+        from capctl.ray_backend import run_with_ray
 
-        m = matrix()
-        if exp is not None:
-            m.experiment(exp)
-            m.profile(profile)
-        if backend not in ("local", "ray"):
-            raise UserError(f"unknown backend {backend!r}; known: local, ray")
-        if workers < 0:
-            raise UserError(f"--workers must be >= 0 (0: one per core), got {workers}")
-        if lockstep < 1:
-            raise UserError("--lockstep must be >= 1")
-        if trainer is not None and exp is None:
-            raise UserError("--trainer goes with --exp: it is part of the jobs it queues (queued jobs keep theirs)")
-        if lockstep > 1 and backend == "ray":
-            raise UserError("--lockstep is for local workers; Ray tasks train one run each")
-        queue.check_timing(stale_after, heartbeat)
-        _refuse_memory_db()
-        st = store()
-        if exp is not None:
-            out = _queue(m, st, exp, None, None, seeds, profile, 3, trainer)
-            console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
-        if backend == "ray":
-            from capctl.config import default_matrix_path
-            from capctl.ray_backend import run_with_ray
-
-            n = run_with_ray(st, (state.experiments or default_matrix_path()).resolve(), address=address,
-                             max_parallel=workers or None, stale_after_s=stale_after,
-                             on_event=lambda ev, job, msg: err_console.print(
-                                 f"ray: {ev} job {getattr(job, 'id', job)} {msg}", markup=False, highlight=False))
-            console.print(f"ray: {n} job(s) done")
-        else:
-            n = workers or os.cpu_count() or 1
-            _drain(st, n, stale_after, lockstep, heartbeat)
-    except CapctlError as exc:
-        fail(exc)
+        n = run_with_ray(st, (state.experiments or default_matrix_path()).resolve(), address=address,
+                         max_parallel=workers or None, stale_after_s=stale_after,
+                         on_event=lambda ev, job, msg: err_console.print(
+                             f"ray: {ev} job {getattr(job, 'id', job)} {msg}", markup=False, highlight=False))
+        console.print(f"ray: {n} job(s) done")
+    else:
+        n = workers or os.cpu_count() or 1
+        _drain(st, n, stale_after, lockstep, heartbeat)
     _print_status(st, stale_after)
     if exp is not None and table:
         _paper_table_for(m, st, exp, profile)
@@ -344,19 +333,14 @@ def _print_status(st, stale_after: float = 120.0) -> None:
 
 
 def _paper_table_for(m, st, exp: str, profile: str) -> None:
-    """The paper's table that holds this experiment, with the published values beside."""
-    from capctl.cli.report import report_cmd
+    """The paper's table that holds this experiment, with the published values beside (as ``capctl
+    report --table N --paper`` shows it; none yet: said, with what is missing)."""
     from capctl.report import tables
 
     n = next((k for k, exps in tables.PAPER_TABLES.items() if m.experiment(exp).key in exps), None)
     if n is None:
         return
-    try:
-        report_cmd(table=n, paper=True, fmt="rich", out=None, profile=profile, baseline=False, ablation=None,
-                   all_=False, exp=None)
-    except typer.Exit as e:
-        if e.exit_code not in (0, 1, None):  # 1: nothing to print yet, already said why
-            raise
+    show_frame(tables.paper_table(st, m, n, profile=profile, paper=True), selectors={"--table": str(n)})
 
 
 @app.command("status")
@@ -366,18 +350,15 @@ def status_cmd(watch: Annotated[bool, typer.Option("--watch", help="live view un
                                                                "handed back)")] = 120.0) -> None:
     """The queue per stage (queued, running, done, failed), running jobs and whether their workers
     live (and when a silent one's job is handed back), failures and waiting jobs."""
-    try:
-        from capctl import queue
+    from capctl import queue
 
-        st = store(create=False)
-        if watch:
-            with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=1) as live:
-                try:
-                    while True:
-                        time.sleep(1)
-                        live.update(_status_table(queue.status_counts(st)))
-                except KeyboardInterrupt:
-                    pass
-    except CapctlError as exc:
-        fail(exc)
+    st = store(create=False)
+    if watch:
+        with Live(_status_table(queue.status_counts(st)), console=console, refresh_per_second=1) as live:
+            try:
+                while True:
+                    time.sleep(1)
+                    live.update(_status_table(queue.status_counts(st)))
+            except KeyboardInterrupt:
+                pass
     _print_status(st, stale_after)

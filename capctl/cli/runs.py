@@ -8,9 +8,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from capctl.cli.app import app, console, fail, store
-from capctl.cli.report import with_globals
-from capctl.errors import CapctlError
+from capctl.cli._common import print_rows, with_globals
+from capctl.cli.app import app, console, store
 
 runs_app = typer.Typer(help="List and inspect recorded runs.", invoke_without_command=True)
 app.add_typer(runs_app, name="runs")
@@ -27,14 +26,11 @@ def runs_list(
     """List recorded runs."""
     if ctx.invoked_subcommand is not None:
         return
-    try:
-        from capctl.store import repo
+    from capctl.store import repo
 
-        st = store(create=False)
-        repo.mark_stale_runs(st)
-        runs = repo.list_runs(st, kind=kind, experiment_key=exp)
-    except CapctlError as exc:
-        fail(exc)
+    st = store(create=False)
+    repo.mark_stale_runs(st)
+    runs = repo.list_runs(st, kind=kind, experiment_key=exp)
     t = runs_table(runs, title=f"Runs ({st.url})")
     if console.is_terminal:
         console.print(t)
@@ -88,15 +84,12 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
               config: Annotated[bool, typer.Option("--config/--no-config", help="print the resolved config")] = True
               ) -> None:
     """Everything recorded about one run."""
-    try:
-        from capctl.store import repo
+    from capctl.store import repo
 
-        st = store(create=False)
-        repo.mark_stale_runs(st)
-        r = repo.get_run(st, run_id)
-        metrics = repo.metric_summary(st, run_id)
-    except CapctlError as exc:
-        fail(exc)
+    st = store(create=False)
+    repo.mark_stale_runs(st)
+    r = repo.get_run(st, run_id)
+    metrics = repo.metric_summary(st, run_id)
     console.print(f"[bold]run {r.id}[/] {r.name}")
     for k in ("kind", "status", "algo", "reward", "profile", "seed", "total_timesteps", "timesteps_done",
               "config_hash", "git_commit", "host", "pid", "started_at", "ended_at", "heartbeat_at", "error",
@@ -129,7 +122,6 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
             t.add_row(name, str(n), f"{last:.6g}")
         console.print(t)
     if r.evaluations:
-        from capctl.cli.evaluate import print_rows
         from capctl.pipeline import _row_dict
 
         print_rows([_row_dict(e) for e in r.evaluations], "evaluation")

@@ -7,10 +7,9 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import TENSORBOARD_HELP, app, console, fail, int_list, matrix, store, tensorboard, with_progress
-from capctl.cli.evaluate import evaluate_and_show
-from capctl.cli.report import with_globals
-from capctl.errors import CapctlError, UserError
+from capctl.cli._common import check_positive, check_seed, evaluate_and_show, split_items, with_globals
+from capctl.cli.app import TENSORBOARD_HELP, app, console, int_list, matrix, store, tensorboard, with_progress
+from capctl.errors import UserError
 
 train_app = typer.Typer(help="Train experts.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
@@ -41,15 +40,14 @@ def expert_cmd(
                                ] = None,
 ) -> None:
     """Train one expert on an experiment of experiments.toml (several, with --lockstep), then evaluate it."""
-    try:
-        with tensorboard(tensorboard_dir):
-            _expert(exp, algo, reward, seed, profile, timesteps, resume, force, trainer, lockstep, seeds, evaluate)
-    except CapctlError as exc:
-        fail(exc)
+    check_positive("--timesteps", timesteps)
+    check_seed("--seed", seed)
+    with tensorboard(tensorboard_dir):
+        _expert(exp, algo, reward, seed, profile, timesteps, resume, force, trainer, lockstep, seeds, evaluate)
 
 
 def _expert(exp, algo, reward, seed, profile, timesteps, resume, force, trainer, lockstep, seeds, evaluate) -> None:
-    """``train expert``'s work (errors end at the command: one line)."""
+    """``train expert``'s work."""
     m = matrix()
     from capctl import pipeline
 
@@ -91,15 +89,6 @@ def _say(out, who: str = "", per: str = "", evaluated: bool = False) -> None:
                       soft_wrap=True)  # a command in a hint is never broken across lines
 
 
-def _split(text: str, what: str) -> list[str]:
-    items = [t.strip() for t in text.split(",")]
-    if not all(items):
-        raise UserError(f"{what}: empty item in {text!r}")
-    if len(set(items)) != len(items):
-        raise UserError(f"{what}: repeated item in {text!r}")
-    return items
-
-
 def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, force, trainer, lockstep, evaluate):
     from capctl import pipeline
 
@@ -107,8 +96,10 @@ def _lockstep(m, exp, algo, reward, seed, seeds, profile, timesteps, resume, for
         raise UserError("several experiments or --seeds train together only with --lockstep")
     if trainer is not None:
         raise UserError("--lockstep is its own trainer: leave --trainer out")
-    exps = _split(exp, "--exp")
-    seed_list = int_list(",".join(_split(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
+    exps = split_items(exp, "--exp")
+    seed_list = int_list(",".join(split_items(seeds, "--seeds")), "--seeds") if seeds is not None else [seed]
+    for s in seed_list:
+        check_seed("--seeds" if seeds is not None else "--seed", s)
     for e in exps:  # validate every config before writing anything
         pipeline.expert_config(m, e, algo, reward, seed_list[0], profile, timesteps, "lockstep")
     st = store()
