@@ -210,3 +210,47 @@ def test_the_cli_checks_see_a_command_calling_a_command(tmp_path):
     c.write_text("def c():\n    try:\n        x()\n    except UserError as exc:\n        fail(exc)\n"
                  "    try:\n        y()\n    except CapctlError:\n        return {}\n")
     assert _error_handlers(c) == ["c.py:4"]
+
+
+#: the library below the CLI: its errors are worded for any caller (a worker, a script), not as flags
+LIBRARY_MESSAGES = ("pipeline", "agents", "evaluation", "queue")
+
+
+def _raised_texts(path: Path) -> list[tuple[int, str]]:
+    """(line, text) of the message of every ``raise X("...")`` in ``path`` (an f-string's fields as ``{}``)."""
+    def text(node) -> str:
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            return node.value
+        if isinstance(node, ast.JoinedStr):
+            return "".join(text(v) if isinstance(v, ast.Constant) else "{}" for v in node.values)
+        if isinstance(node, ast.BinOp):
+            return text(node.left) + text(node.right)
+        return ""
+
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call) and node.exc.args:
+            out.append((node.lineno, text(node.exc.args[0])))
+    return out
+
+
+def _flags_named(message: str) -> list[str]:
+    """The ``--flag`` words of a message outside its quoted commands (`` `capctl ... --exp 1` ``)."""
+    import re
+
+    return re.findall(r"(?<![\w-])--[a-z][\w-]*", re.sub(r"`[^`]*`", "", message))
+
+
+def test_library_errors_name_no_cli_flag():
+    """``--timesteps must be > 0`` is the CLI's to say (it names the flag where it checks it); the
+    library says ``timesteps must be > 0``. A suggested command in backticks may carry its flags."""
+    bad = [f"{_rel(p)}:{line}: {msg}" for d in LIBRARY_MESSAGES for p in sorted((CAPCTL / d).rglob("*.py"))
+           for line, msg in _raised_texts(p) if _flags_named(msg)]
+    assert not bad, "library errors worded as CLI flags:\n" + "\n".join(bad)
+
+
+def test_the_flag_check_sees_a_flag(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text('def f(n):\n    raise UserError(f"--timesteps {n} must be > 0")\n'
+                 '    raise UserError("make it: `capctl train expert --exp 1`")\n')
+    assert [(line, _flags_named(msg)) for line, msg in _raised_texts(f)] == [(2, ["--timesteps"]), (3, [])]

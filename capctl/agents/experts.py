@@ -101,7 +101,7 @@ def _cls(algo: AlgoSpec, trainer: str) -> type[BaseAlgorithm]:
         raise ValueError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
     if trainer == "lean":
         if algo.kind != "sac":
-            raise ValueError("the lean trainer is SAC's: use --trainer sb3 for DDPG")
+            raise ValueError("the lean trainer is SAC's: DDPG trains with SB3's own (trainer sb3)")
         from capctl.agents.lean_sac import LeanSAC
 
         return LeanSAC

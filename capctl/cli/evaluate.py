@@ -58,7 +58,10 @@ def evaluate_cmd(
     from capctl.store import repo
 
     if run is not None:
-        repo.get_run(st, run)  # a clear error before the progress bar
+        src = repo.get_run(st, run)  # a clear error before the progress bar
+        if step is not None and src.config.get("method") == "bc":
+            raise UserError(f"run {run} is a BC learner: it has one policy and no checkpoints; evaluate it "
+                            "without --step")
     evaluate_and_show(st, m, exp=exp, controller=controller, run=run, profile=profile, horizon=horizon,
                       force=force, step=step, plot=plot)
 

@@ -38,9 +38,9 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     records ``policy_step`` in its config; the reports never take it for the run's own.
     ``figure``: write the trace figure (capctl.report.plots.write_evaluation_figure) once it is stored."""
     if (run_id is None) == (controller is None):
-        raise UserError("give either --run ID or --controller NAME")
+        raise UserError("give a run id or a controller name (one of them)")
     if step is not None and run_id is None:
-        raise UserError("--step needs --run ID: it picks one of that run's checkpoints")
+        raise UserError("a step needs a run id: it picks one of that run's checkpoints")
     if run_id is not None:
         src = repo.get_run(store, run_id)
         if src.kind not in ("expert", "learner"):
@@ -54,13 +54,13 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         label = f"run{run_id}" if step is None else f"run{run_id}at{step}"
     else:
         if exp is None:
-            raise UserError("--exp is required with --controller")
+            raise UserError("a controller is evaluated on an experiment: give one")
         e = matrix.experiment(exp)
         spec = matrix.env_spec(exp, profile=profile)
         label = controller
     if horizon_s is not None:
         if not (np.isfinite(horizon_s) and horizon_s > 0):
-            raise UserError(f"--horizon must be a finite number of seconds > 0, got {horizon_s}")
+            raise UserError(f"the horizon must be a finite number of seconds > 0, got {horizon_s}")
         spec = spec.with_overrides(eval_horizon_s=float(horizon_s))
     cfg = evaluation_config(e.key, spec, controller=controller, run_id=run_id, step=step)
     h = repo.config_hash(cfg)

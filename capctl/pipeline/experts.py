@@ -39,14 +39,14 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     e = matrix.experiment(exp)
     a = matrix.algorithm(algo)
     if a.kind == "ppo":
-        raise UserError("ppo is a learner ablation (capctl imitate --learner ppo), not an expert algorithm")
+        raise UserError("ppo is a learner ablation (`capctl imitate --learner ppo`), not an expert algorithm")
     p = matrix.profile(profile)
     spec = matrix.env_spec(exp, reward=reward, profile=profile)
     steps = timesteps if timesteps is not None else p.budget(e.timesteps)
     if steps <= 0:
-        raise UserError("--timesteps must be > 0")
+        raise UserError(f"timesteps must be > 0, got {steps}")
     if not 0 <= seed < 2**32:  # numpy's and torch's seeding range, checked before any row is written
-        raise UserError(f"--seed must be in [0, 2**32), got {seed}")
+        raise UserError(f"the seed must be in [0, 2**32), got {seed}")
     algo_d = asdict(a)
     algo_d["net_arch"] = list(a.net_arch)
     if p.buffer_size is not None:
@@ -205,7 +205,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         prev = repo.find_run(store, h, "expert", ["interrupted", "failed", "stale"])
         if prev is None:
             raise UserError(f"nothing to resume: no interrupted run of this config ({e.label}, {algo}, seed {seed}, "
-                            f"profile {profile}); run it without --resume")
+                            f"profile {profile}); train it afresh instead")
         run_id = prev.id
         model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn, trainer=model_trainer)
         if model is None:

@@ -88,7 +88,7 @@ def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
         _resume_gail(store, run_id, g)
     per_round = g.trainer.gen_train_timesteps
     if total < per_round:
-        raise UserError(f"--timesteps {total} is less than one GAIL round ({per_round} generator steps)")
+        raise UserError(f"a budget of {total} timesteps is less than one GAIL round ({per_round} generator steps)")
     return _GailRun(store, row, cfg, g, int(g.gen.num_timesteps))
 
 

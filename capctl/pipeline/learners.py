@@ -43,7 +43,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
     if learner not in ("sac", "ppo"):
         raise UserError(f"unknown learner {learner!r}; known: sac, ppo")
     if method == "bc" and trainer is not None:
-        raise UserError("--trainer is for GAIL learners' generators; BC trains with imitation's BC")
+        raise UserError("a trainer is for GAIL learners' generators; BC trains with imitation's BC")
     if method == "gail":
         trainer = trainer or default_learner_trainer(method, learner)
         if trainer not in ("sb3", "lean", "lockstep"):
@@ -51,7 +51,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         if trainer not in LEARNER_TRAINERS[learner]:
             raise UserError(f"the {trainer} trainer is for GAIL-SAC learners; GAIL-PPO trains with SB3's own PPO")
     if expert_buffer is not None and expert_buffer <= 0:
-        raise UserError("--expert-buffer must be > 0")
+        raise UserError(f"the expert buffer must be > 0 transitions, got {expert_buffer}")
     p = matrix.profile(profile)
     if rollout_run is not None:
         ro = repo.get_run(store, rollout_run)
@@ -63,7 +63,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         if ro is None:
             raise UserError(f"no expert rollouts of a {profile}-profile expert for experiment {e.key}: make them "
                             f"with `capctl train expert --exp {e.key} --profile {profile}` then "
-                            f"`capctl rollout --exp {e.key}` (or name other rollouts with --rollout ID)")
+                            f"`capctl rollout --exp {e.key}` (or name other rollouts by their run id)")
     expert = repo.get_run(store, ro.parent_run_id) if ro.parent_run_id is not None else None
     if ro.config.get("experiment") != e.key:
         raise UserError(f"rollout run {ro.id} is of experiment {ro.config.get('experiment')}, not {e.key}")
@@ -79,7 +79,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         algo_d["gamma"] = p.gamma  # a preset (not the expert's own config): the profile's discount
     steps = timesteps if timesteps is not None else p.budget(e.timesteps)
     if steps <= 0:
-        raise UserError("--timesteps must be > 0")
+        raise UserError(f"timesteps must be > 0, got {steps}")
     im = matrix.imitation_for(profile)
     cfg = {"kind": "learner", "method": method, "learner": learner if method == "gail" else None,
            "experiment": e.key, "rollout_run": ro.id, "expert_run": expert.id if expert is not None else None,
@@ -130,7 +130,7 @@ def _open_learner(store: Store, matrix: Matrix, cfg: dict[str, Any], ro, *, resu
     if resume:
         prev = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"])
         if prev is None:
-            raise UserError(f"nothing to resume: no interrupted {tag} learner of this config; run it without --resume")
+            raise UserError(f"nothing to resume: no interrupted {tag} learner of this config; train it afresh instead")
         run_id = prev.id
         repo.reopen_run(store, run_id)
     else:

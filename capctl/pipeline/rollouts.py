@@ -48,7 +48,7 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
     if episodes is None and timesteps is None:
         episodes = matrix.imitation_for(expert.profile or "quick").rollout_episodes
     if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
-        raise UserError("--episodes and --timesteps must be > 0")
+        raise UserError("episodes and timesteps must be > 0")
     cfg = rollout_config(e.key, expert.id, expert.config["env"], episodes=episodes, timesteps=timesteps, seed=seed,
                          checkpoint=checkpoint)
     stored = None if force else _stored_rollout(store, cfg)
@@ -87,7 +87,7 @@ def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profil
     if episodes is None and timesteps is None:
         episodes = matrix.imitation_for(profile).rollout_episodes
     if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
-        raise UserError("--episodes and --timesteps must be > 0")
+        raise UserError("episodes and timesteps must be > 0")
     cfg = {"kind": "rollout", "experiment": e.key, "expert_run": None, "controller": controller,
            "episodes": episodes, "timesteps": timesteps, "seed": seed, "deterministic": True,
            "env": env_spec_to_dict(spec)}

@@ -62,7 +62,7 @@ def checkpoint_evaluations(store: Store, matrix: Matrix, *, run_id: int, horizon
     if run.kind != "expert":
         raise UserError(f"run {run_id} is a {run.kind} run; checkpoint curves are for expert runs")
     if not horizon_s > 0:
-        raise UserError("--horizon must be > 0")
+        raise UserError(f"the horizon must be > 0 s, got {horizon_s}")
     spec = env_spec_from_dict(run.config["env"], matrix.env.model_path.parent).with_overrides(
         eval_horizon_s=float(horizon_s))
     ckpts = [art for _, art in sorted(model_candidates(store, run_id).items())]

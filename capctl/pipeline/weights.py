@@ -33,7 +33,7 @@ def _weights_at(store: Store, run, step: int):
     that lists the steps it has."""
     if run.config.get("method") == "bc":
         raise UserError(f"run {run.id} is a BC learner: it has one policy and no checkpoints; "
-                        "evaluate it without --step")
+                        "evaluate the policy itself (no step)")
     cands = model_candidates(store, run.id)
     if step not in cands:
         raise UserError(f"run {run.id} has no weights at step {step}; it has: "

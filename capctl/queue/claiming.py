@@ -24,7 +24,7 @@ def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S) -> None
     if not (math.isfinite(heartbeat_s) and heartbeat_s > 0):
         raise UserError(f"the heartbeat interval must be a finite number of seconds > 0, got {heartbeat_s:g}")
     if not math.isfinite(stale_after_s) or stale_after_s < STALE_HEARTBEATS * heartbeat_s:
-        raise UserError(f"--stale-after {stale_after_s:g} s is too short: a job heartbeats every {heartbeat_s:g} s, "
+        raise UserError(f"a stale-after of {stale_after_s:g} s is too short: a job heartbeats every {heartbeat_s:g} s, "
                         f"so a running job would look dead between heartbeats and run twice; use at least "
                         f"{STALE_HEARTBEATS * heartbeat_s:g} s ({STALE_HEARTBEATS} heartbeats)")
 
