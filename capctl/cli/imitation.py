@@ -92,23 +92,23 @@ def imitate_cmd(
     if method == "bc" and trainer is not None:
         raise UserError("--trainer is for GAIL learners' generators; BC trains with imitation's BC")
     with tensorboard(tensorboard_dir):
-        st, outs = _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume,
-                            force, trainer, lockstep)
+        outs = _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume,
+                        force, trainer, lockstep)
     for who, out in outs:
         if out.status == "already-finished":
             console.print(f"{who}learner run {out.run_id} already trained this exact config; nothing to do (--force)")
         else:
             rate = f" at {out.steps_per_s:,.0f} steps/s" + (" per run" if who else "") if out.steps_per_s else ""
             console.print(f"{who}learner run {out.run_id} finished{rate}")
-    if evaluate:
-        m = matrix()
+    if evaluate:  # a store of its own, as capctl evaluate would open (the --tensorboard mirror is closed)
+        m, st = matrix(), store()
         for _, out in outs:
             evaluate_and_show(st, m, run=out.run_id, profile=profile)
 
 
 def _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout, resume, force, trainer,
              lockstep) -> list:
-    """``imitate``'s training: (its store, [(who, outcome)])."""
+    """``imitate``'s training: [(who, outcome)]."""
     m = matrix()
     if lockstep or "," in exp or seeds is not None:
         return _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, timesteps, rollout,
@@ -122,7 +122,7 @@ def _imitate(exp, method, learner, expert_buffer, seed, seeds, profile, timestep
                             seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout,
                             trainer=trainer)  # validate
     label = f"imitating exp {exp} / {method}" + (f"-{learner}" if method == "gail" else "")
-    return st, [("", with_progress(label, lambda update: pipeline.imitate(
+    return [("", with_progress(label, lambda update: pipeline.imitate(
         st, m, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer, seed=seed,
         profile=profile, timesteps=timesteps, rollout_run=rollout, resume=resume, force=force,
         progress=update, trainer=trainer)))]
@@ -156,4 +156,4 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
     outs = with_progress(f"imitating {len(pairs)} learners in lockstep / gail-sac", lambda update:
                          pipeline.imitate_lockstep(st, m, learners=learners, profile=profile, timesteps=timesteps,
                                                    resume=resume, force=force, progress=update))
-    return st, [(f"exp {e} seed {s}: ", out) for (e, s), out in zip(pairs, outs)]
+    return [(f"exp {e} seed {s}: ", out) for (e, s), out in zip(pairs, outs)]
