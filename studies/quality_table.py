@@ -22,9 +22,8 @@ import statistics
 from scipy import stats
 
 from capctl.config import load_matrix
-from capctl.report import queries
 from capctl.report.tables import EXPERT, Catalog
-from capctl.store import repo
+from capctl.store import queries, repo
 from capctl.store.db import Store
 
 LEARNED = 0.9  # duty cycle over T from which a seed counts as having learned the task

@@ -3,7 +3,8 @@
 A job is one pipeline call (train an expert, roll it out, train a learner, evaluate a run) with its
 arguments. Jobs depend on jobs: a rollout on its expert, a learner on its rollout, an evaluation on
 what it evaluates. Workers claim ready jobs atomically (``UPDATE ... WHERE status = 'queued'``,
-one row or none, on SQLite and PostgreSQL alike), heartbeat while they run, and record the run id
+one row or none, on SQLite and PostgreSQL alike: :func:`capctl.store.jobs.take`, where all the
+queue's SQL is), heartbeat while they run, and record the run id
 or the error. A job whose worker died (:func:`capctl.store.repo.dead_reason`: no heartbeat for
 ``stale_after_s``, or its process gone on this host) goes back to the queue with the runs its worker
 had open marked stale, so that its next attempt resumes them from their newest valid checkpoint; a

@@ -1,17 +1,23 @@
-"""Who holds which job: atomic claims, heartbeats, outcomes, and jobs of dead workers handed back."""
+"""Who holds which job: atomic claims, heartbeats, outcomes, and jobs of dead workers handed back.
+
+The rules live here; every read and write of the job table is :mod:`capctl.store.jobs` (a claim is
+its atomic :func:`~capctl.store.jobs.take`).
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
-
-from sqlalchemy import exists, select, update
-from sqlalchemy.orm import aliased
+from collections.abc import Iterable
 
 from capctl.errors import UserError
-from capctl.store import repo
+from capctl.store import jobs, repo
 from capctl.store.db import Store, utcnow
-from capctl.store.models import Job, JobDep
+from capctl.store.jobs import fail, finish, hand_back
+from capctl.store.jobs import heartbeat as job_heartbeat
+from capctl.store.models import Job
+
+__all__ = ["JOB_STALE_AFTER_S", "HEARTBEAT_S", "STALE_HEARTBEATS", "check_timing", "dead_jobs", "requeue_stale",
+           "adopt", "claim", "job_heartbeat", "finish", "fail", "hand_back"]
 
 JOB_STALE_AFTER_S = 120.0
 HEARTBEAT_S = 10.0
@@ -32,10 +38,8 @@ def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S) -> None
 def dead_jobs(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[tuple[Job, str]]:
     """Running jobs whose worker is dead (:func:`capctl.store.repo.dead_reason`), with why."""
     now = utcnow()
-    with store.session() as s:
-        running = list(s.scalars(select(Job).where(Job.status == "running").order_by(Job.id)))
     out = []
-    for job in running:
+    for job in jobs.running_jobs(store):
         host, pid = repo.parse_process(job.worker) or (None, None)
         why = repo.dead_reason(host, pid, job.heartbeat_at, stale_after_s, now)
         if why:
@@ -55,11 +59,7 @@ def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> lis
         if proc is not None:
             repo.mark_process_runs_stale(store, *proc, f"{why}; its job {job.id} was handed back")
         status = "queued" if job.attempts < job.max_attempts else "failed"
-        with store.session() as s:
-            got = s.execute(update(Job).where(Job.id == job.id, Job.status == "running", Job.worker == job.worker)
-                            .values(status=status, worker=None, finished_at=utcnow() if status == "failed" else None,
-                                    error=f"{why} (attempt {job.attempts} of {job.max_attempts})"))
-        if got.rowcount == 1:
+        if jobs.requeue(store, job.id, job.worker, status, f"{why} (attempt {job.attempts} of {job.max_attempts})"):
             handed.append(job.id)
     return handed
 
@@ -68,90 +68,22 @@ def adopt(store: Store, job_id: int, worker: str) -> Job | None:
     """Make ``worker`` the holder of a running job (a Ray task taking over the job the driver claimed,
     or a retry of a task whose node died); a previous holder's open runs are marked stale so that
     this attempt resumes them. The job, or None when it is no longer running."""
-    with store.session() as s:
-        job = s.get(Job, job_id)
-        if job is None or job.status != "running":
-            return None
-        prev = job.worker
+    job = jobs.get_job(store, job_id)
+    if job is None or job.status != "running":
+        return None
+    prev = job.worker
     proc = repo.parse_process(prev)
     if proc is not None and prev != worker:
         repo.mark_process_runs_stale(store, *proc, f"its job {job_id} was taken over by {worker}")
-    with store.session() as s:
-        s.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(
-            worker=worker, heartbeat_at=utcnow()))
-        return s.get(Job, job_id)
-
-
-def _ready_query():
-    dep = aliased(Job)
-    not_done = exists().where(JobDep.job_id == Job.id, JobDep.depends_on == dep.id, dep.status != "done")
-    return select(Job.id).where(Job.status == "queued", ~not_done).order_by(Job.id)
+    return jobs.set_worker(store, job_id, worker)
 
 
 def claim(store: Store, worker: str, stale_after_s: float = JOB_STALE_AFTER_S,
           stages: Iterable[str] | None = None) -> Job | None:
     """Atomically take the oldest ready job: at most one worker gets each."""
     requeue_stale(store, stale_after_s)
-    q = _ready_query()
-    if stages is not None:
-        q = q.where(Job.stage.in_(list(stages)))
-    with store.session() as s:
-        candidates = list(s.scalars(q.limit(20)))
-    for jid in candidates:
-        job = _take(store, jid, worker)
+    for jid in jobs.ready_ids(store, stages, limit=20):
+        job = jobs.take(store, jid, worker)
         if job is not None:
             return job
     return None
-
-
-def _take(store: Store, job_id: int, worker: str, want: Callable[[Job], bool] | None = None) -> Job | None:
-    """Atomically mark a queued job running for ``worker`` (None if another worker got it first, or
-    ``want`` refuses it)."""
-    with store.session() as s:
-        if want is not None:
-            job = s.get(Job, job_id)
-            if job is None or job.status != "queued" or not want(job):
-                return None
-        now = utcnow()
-        got = s.execute(update(Job).where(Job.id == job_id, Job.status == "queued").values(
-            status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
-        return s.get(Job, job_id) if got.rowcount == 1 else None
-
-
-def _held(job_id: int, worker: str | None):
-    """The job's row while ``worker`` (if given) still holds it: a worker whose job was handed back
-    records nothing more for it."""
-    q = (Job.id == job_id,)
-    return q if worker is None else (*q, Job.status == "running", Job.worker == worker)
-
-
-def job_heartbeat(store: Store, job_id: int, worker: str | None = None) -> None:
-    with store.session() as s:
-        s.execute(update(Job).where(*_held(job_id, worker), Job.status == "running").values(heartbeat_at=utcnow()))
-
-
-def finish(store: Store, job_id: int, run_id: int | None, worker: str | None = None) -> None:
-    with store.session() as s:
-        s.execute(update(Job).where(*_held(job_id, worker)).values(status="done", run_id=run_id,
-                                                                    finished_at=utcnow(), error=None))
-
-
-def fail(store: Store, job_id: int, error: str, worker: str | None = None) -> str:
-    """Record a failure: back to the queue while attempts remain, else failed. The new status."""
-    with store.session() as s:
-        job = s.get(Job, job_id)
-        if worker is not None and (job.status != "running" or job.worker != worker):
-            return job.status  # handed back meanwhile: the job is no longer this worker's
-        status = "queued" if job.attempts < job.max_attempts else "failed"
-        job.status, job.error, job.worker = status, error, None
-        if status == "failed":
-            job.finished_at = utcnow()
-        return status
-
-
-def hand_back(store: Store, job_id: int, worker: str | None, why: str) -> None:
-    """A job its worker stops on purpose (SIGTERM, Ctrl-C): queued again at once, its attempt not counted."""
-    with store.session() as s:
-        job = s.get(Job, job_id)
-        if job is not None and job.status == "running" and (worker is None or job.worker == worker):
-            job.status, job.worker, job.error, job.attempts = "queued", None, why, max(job.attempts - 1, 0)

@@ -9,15 +9,12 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
-
 from capctl.config import Matrix
 from capctl.errors import UserError
 from capctl.paper import ABLATIONS as PAPER_ABLATIONS
 from capctl.paper import LEARNER_EXPERIMENTS
-from capctl.store import repo
-from capctl.store.db import Store, utcnow
-from capctl.store.models import Job, JobDep
+from capctl.store import jobs, repo
+from capctl.store.db import Store
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 TRAINERS = ("lean", "lockstep", "sb3")
@@ -32,20 +29,8 @@ def _key(stage: str, spec: dict[str, Any], deps: Sequence[int]) -> str:
 def add_job(store: Store, stage: str, experiment: str, label: str, spec: dict[str, Any],
             deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None) -> tuple[int, bool]:
     """Queue a job (or find the identical one); ``(id, created)``. ``done_run`` adds it as done."""
-    key = _key(stage, spec, deps)
-    with store.session() as s:
-        old = s.scalar(select(Job.id).where(Job.key == key))
-        if old is not None:
-            return old, False
-        now = utcnow()
-        job = Job(key=key, stage=stage, experiment=experiment, label=label, spec=spec, max_attempts=max_attempts,
-                  status="done" if done_run else "queued", run_id=done_run, created_at=now,
-                  finished_at=now if done_run else None)
-        s.add(job)
-        s.flush()
-        for d in deps:
-            s.add(JobDep(job_id=job.id, depends_on=d))
-        return job.id, True
+    return jobs.add_job(store, _key(stage, spec, deps), stage, experiment, label, spec, deps=deps,
+                        max_attempts=max_attempts, done_run=done_run)
 
 
 def parse_experiments(matrix: Matrix, text: str) -> list[str]:

@@ -6,9 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
-
 from capctl.queue.status import status_counts
+from capctl.store import jobs, repo
 from capctl.store.db import Store
 from capctl.store.models import Job
 
@@ -51,20 +50,16 @@ class ProgressMeter:
         self._first: dict[int, tuple[Any, int]] = {}
 
     def sample(self, store: Store) -> QueueProgress:
-        from capctl.store.models import Experiment, Run
-
         counts: dict[str, int] = {}
         for c in status_counts(store).values():
             for k, v in c.items():
                 counts[k] = counts.get(k, 0) + v
-        with store.session() as s:
-            running = list(s.scalars(select(Job).where(Job.status == "running").order_by(Job.id)))
-            runs = list(s.execute(select(Run, Experiment.key).join(Experiment, Run.experiment_id == Experiment.id)
-                                  .where(Run.status == "running").order_by(Run.id.desc())))
+        running = jobs.running_jobs(store)
+        runs = repo.list_runs(store, status="running")[::-1]  # the newest first
         out = []
         for j in running:
-            run = next((r for r, key in runs if f"{r.host}:{r.pid}" == j.worker and r.kind == RUN_KIND.get(j.stage)
-                        and key == j.experiment and j.spec.get("seed", r.seed) == r.seed), None)
+            run = next((r for r in runs if f"{r.host}:{r.pid}" == j.worker and r.kind == RUN_KIND.get(j.stage)
+                        and r.exp_key == j.experiment and j.spec.get("seed", r.seed) == r.seed), None)
             out.append(self._progress(j, run))
         return QueueProgress(counts, out)
 

@@ -1,13 +1,15 @@
-"""The queue's state: counts per stage and status, blocked jobs and why, whether it is drained."""
+"""The queue's state: counts per stage and status, blocked jobs and why, whether it is drained
+(read through :mod:`capctl.store.jobs`)."""
 
 from __future__ import annotations
 
-from sqlalchemy import and_, func, select
-from sqlalchemy.orm import aliased
-
 from capctl.queue.expand import STAGES
+from capctl.store import jobs as _jobs
 from capctl.store.db import Store
-from capctl.store.models import Job, JobDep
+from capctl.store.jobs import queued_ids
+from capctl.store.models import Job
+
+__all__ = ["drained", "any_ready_later", "queued_ids", "status_counts", "blocked", "jobs"]
 
 
 def drained(store: Store) -> bool:
@@ -21,43 +23,31 @@ def any_ready_later(store: Store) -> bool:
     return bool(set(queued_ids(store)) - set(blocked(store)))
 
 
-def queued_ids(store: Store) -> list[int]:
-    with store.session() as s:
-        return list(s.scalars(select(Job.id).where(Job.status == "queued")))
-
-
 def status_counts(store: Store) -> dict[str, dict[str, int]]:
-    """{stage: {status: count}}."""
+    """{stage: {status: count}}, every stage named (those without jobs empty)."""
     out: dict[str, dict[str, int]] = {st: {} for st in STAGES}
-    with store.session() as s:
-        for stage, status, n in s.execute(select(Job.stage, Job.status, func.count()).group_by(Job.stage, Job.status)):
-            out.setdefault(stage, {})[status] = int(n)
+    for stage, counts in _jobs.status_counts(store).items():
+        out.setdefault(stage, {}).update(counts)
     return out
 
 
 def blocked(store: Store) -> dict[int, str]:
     """Queued jobs that cannot start because a dependency failed: {job id: why}."""
-    dep = aliased(Job)
-    with store.session() as s:
-        rows = s.execute(select(Job.id, dep.id, dep.label, dep.error).join(JobDep, JobDep.job_id == Job.id)
-                         .join(dep, and_(dep.id == JobDep.depends_on, dep.status == "failed"))
-                         .where(Job.status == "queued"))
-        out: dict[int, str] = {}
-        for jid, did, dlabel, derr in rows:
-            out[jid] = f"waits for job {did} ({dlabel}), which failed: {derr}"
+    out: dict[int, str] = {}
+    for jid, did, dlabel, derr in _jobs.failed_dependencies(store):
+        out[jid] = f"waits for job {did} ({dlabel}), which failed: {derr}"
     # transitively: a job waiting on a blocked job is blocked too
+    edges = _jobs.queued_dependencies(store)
     changed = True
     while changed:
         changed = False
-        with store.session() as s:
-            for jid, did in s.execute(select(JobDep.job_id, JobDep.depends_on).join(Job, Job.id == JobDep.job_id)
-                                      .where(Job.status == "queued")):
-                if did in out and jid not in out:
-                    out[jid] = f"waits for job {did}, which is blocked"
-                    changed = True
+        for jid, did in edges:
+            if did in out and jid not in out:
+                out[jid] = f"waits for job {did}, which is blocked"
+                changed = True
     return out
 
 
 def jobs(store: Store) -> list[Job]:
-    with store.session() as s:
-        return list(s.scalars(select(Job).order_by(Job.id)))
+    """Every job, by id."""
+    return _jobs.all_jobs(store)

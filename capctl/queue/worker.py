@@ -8,30 +8,17 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 
-from sqlalchemy import select
-
 from capctl.config import Matrix
-from capctl.queue.claiming import (
-    JOB_STALE_AFTER_S,
-    _ready_query,
-    _take,
-    check_timing,
-    claim,
-    fail,
-    finish,
-    hand_back,
-    job_heartbeat,
-)
+from capctl.queue.claiming import JOB_STALE_AFTER_S, check_timing, claim, fail, finish, hand_back, job_heartbeat
 from capctl.queue.status import drained
+from capctl.store import jobs as _jobs
 from capctl.store import repo
 from capctl.store.db import Store
-from capctl.store.models import Job, JobDep
+from capctl.store.models import Job
 
 
 def _dep_run(store: Store, job: Job) -> int:
-    with store.session() as s:
-        runs = list(s.scalars(select(Job.run_id).join(JobDep, JobDep.depends_on == Job.id)
-                              .where(JobDep.job_id == job.id)))
+    runs = _jobs.dependency_run_ids(store, job.id)
     if len(runs) != 1 or runs[0] is None:
         raise RuntimeError(f"job {job.id} needs exactly one finished dependency, found {runs}")
     return runs[0]
@@ -97,12 +84,10 @@ def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Jo
     group = [first]
     if key is None:
         return group
-    with store.session() as s:
-        candidates = list(s.scalars(_ready_query().where(Job.stage == first.stage).limit(200)))
-    for jid in candidates:
+    for jid in _jobs.ready_ids(store, [first.stage], limit=200):
         if len(group) >= limit:
             break
-        job = _take(store, jid, worker, want=lambda j: _lockstep_key(j) == key)
+        job = _jobs.take(store, jid, worker, want=lambda j: _lockstep_key(j) == key)
         if job is not None:
             group.append(job)
     return group

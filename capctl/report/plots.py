@@ -24,9 +24,7 @@ import numpy as np
 from capctl.config import Matrix
 from capctl.errors import CapctlError, UserError
 from capctl.paper import FIGURE_GROUPS
-from capctl.report import queries
 from capctl.report.figures import _pyplot, draw_trace, plot_trace, save, wrap_title, zoom_window
-from capctl.report.queries import RunRow
 from capctl.report.tables import (
     EXPERT,
     LEARNER,
@@ -38,8 +36,9 @@ from capctl.report.tables import (
     resolve_profile,
     suggested_buffer,
 )
-from capctl.store import repo
+from capctl.store import queries, repo
 from capctl.store.db import Store
+from capctl.store.queries import RunRow
 
 __all__ = ["GROUPS", "CURVE_ABLATIONS", "Figure", "load_trace", "trace_figure", "evaluation_figure",
            "write_evaluation_figure", "trace_stem", "group_figure", "curves_figure", "runs_figure"]

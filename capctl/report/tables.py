@@ -35,9 +35,9 @@ import pandas as pd
 from capctl.config import Matrix, recorded_env_problem
 from capctl.errors import CapctlError, UserError
 from capctl.paper import ABLATIONS, LEARNER_EXPERIMENTS, PAPER_TABLES
-from capctl.report import queries
-from capctl.report.queries import EvalMeans, RunRow
+from capctl.store import queries
 from capctl.store.db import Store
+from capctl.store.queries import EvalMeans, RunRow
 
 __all__ = [
     "METRICS", "PAPER_TABLES", "ABLATIONS", "FORMATS", "Missing", "NothingToReport", "Role", "Catalog",

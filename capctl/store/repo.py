@@ -1,4 +1,7 @@
-"""Repository functions: the only SQL in capctl. Callers pass plain values and get rows back."""
+"""Repository functions of runs, artifacts, metrics and evaluations. Callers pass plain values and get
+values back (runs as :class:`~capctl.store.records.RunRecord`). All of capctl's SQL is under
+:mod:`capctl.store`: this module, :mod:`~capctl.store.jobs` (the queue's), :mod:`~capctl.store.queries`
+(the reports'), :mod:`~capctl.store.bundle` (bundles'), :mod:`~capctl.store.db` (the schema's)."""
 
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ from sqlalchemy import delete, func, select, update
 from capctl.errors import CapctlError, UserError
 from capctl.store.db import Store, utcnow
 from capctl.store.models import Artifact, EvalResult, Experiment, Metric, Run
+from capctl.store.records import RunRecord, load_runs
 
 __all__ = [
     "config_hash", "sha256_file", "ensure_experiment", "create_run", "finish_run", "end_run", "heartbeat",
@@ -238,34 +242,35 @@ def add_eval_results(store: Store, run_id: int, rows: Sequence[dict[str, Any]]) 
             s.add(EvalResult(run_id=run_id, **r))
 
 
-def find_run(store: Store, config_hash_: str, kind: str, statuses: Sequence[str]) -> Run | None:
+def find_run(store: Store, config_hash_: str, kind: str, statuses: Sequence[str]) -> RunRecord | None:
     """The newest run of this kind and config in one of the given statuses."""
     with store.session() as s:
-        return s.scalar(select(Run).where(Run.config_hash == config_hash_, Run.kind == kind,
-                                          Run.status.in_(list(statuses))).order_by(Run.id.desc()).limit(1))
+        found = load_runs(s, Run.config_hash == config_hash_, Run.kind == kind, Run.status.in_(list(statuses)),
+                          newest_first=True, limit=1)
+        return found[0] if found else None
 
 
-def get_run(store: Store, run_id: int) -> Run:
+def get_run(store: Store, run_id: int) -> RunRecord:
+    """The run, with its artifacts and per-state evaluation rows."""
     with store.session() as s:
-        run = s.get(Run, run_id)
-        if run is None:
+        found = load_runs(s, Run.id == run_id, with_rows=True)
+        if not found:
             raise UserError(f"run {run_id} is not in {store.url}")
-        # load what the caller will read once the session is closed
-        _ = run.experiment, list(run.artifacts), list(run.evaluations)
-        return run
+        return found[0]
 
 
-def list_runs(store: Store, kind: str | None = None, experiment_key: str | None = None) -> list[Run]:
+def list_runs(store: Store, kind: str | None = None, experiment_key: str | None = None,
+              status: str | None = None) -> list[RunRecord]:
+    """The runs (of this kind, experiment, status), oldest first."""
+    where = []
+    if kind:
+        where.append(Run.kind == kind)
+    if experiment_key:
+        where.append(Experiment.key == experiment_key)
+    if status:
+        where.append(Run.status == status)
     with store.session() as s:
-        q = select(Run).join(Experiment)
-        if kind:
-            q = q.where(Run.kind == kind)
-        if experiment_key:
-            q = q.where(Experiment.key == experiment_key)
-        runs = list(s.scalars(q.order_by(Run.id)))
-        for r in runs:
-            _ = r.experiment
-        return runs
+        return load_runs(s, *where)
 
 
 def _pid_alive(pid: int) -> bool:

@@ -1,20 +1,22 @@
-"""Read-only queries for the reports: plain rows out, nothing written, no ORM objects kept alive.
+"""Read-only queries for the reports: values out, nothing written.
 
-Everything the tables and figures read from the results database goes through here (and
-:mod:`capctl.store.repo` for artifacts). SQL is portable SQLAlchemy (SQLite and PostgreSQL).
+Everything the tables and figures of :mod:`capctl.report` read from the results database goes
+through here (and :mod:`capctl.store.repo` for artifacts). Runs come out as the store's one read
+model, :class:`~capctl.store.records.RunRecord` (``RunRow``, the name the reports use). SQL is
+portable SQLAlchemy (SQLite and PostgreSQL).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from datetime import datetime
 from typing import Any
 
 from sqlalchemy import func, select
 
 from capctl.store.db import Store
-from capctl.store.models import Artifact, EvalResult, Experiment, Metric, Run
+from capctl.store.models import Artifact, EvalResult, Metric, Run
+from capctl.store.records import RunRecord, load_runs
 
 __all__ = ["RunRow", "EvalMeans", "runs", "eval_means", "eval_rows", "metric_series", "artifact_of", "METRIC_COLUMNS"]
 
@@ -22,30 +24,8 @@ __all__ = ["RunRow", "EvalMeans", "runs", "eval_means", "eval_rows", "metric_ser
 METRIC_COLUMNS = {"rms_deg": "RMS", "duty_cycle": "duty cycle", "max_deg": "max", "min_deg": "min"}
 
 
-@dataclass(frozen=True)
-class RunRow:
-    """What the reports need of a run (a detached, immutable copy of its row)."""
-
-    id: int
-    kind: str
-    status: str
-    exp_key: str
-    exp_number: int
-    exp_variant: str
-    exp_description: str
-    parent_run_id: int | None
-    profile: str | None
-    seed: int | None
-    algo: str | None
-    reward: str | None
-    started_at: datetime
-    timesteps_done: int = 0
-    config: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
-
-    @property
-    def exp_label(self) -> str:
-        """``exp02``, ``exp11-1e-2`` (the file-name label of the experiment)."""
-        return f"exp{self.exp_number:02d}" + ("" if self.exp_key == str(self.exp_number) else f"-{self.exp_variant}")
+#: the reports' name of a run record
+RunRow = RunRecord
 
 
 @dataclass(frozen=True)
@@ -60,17 +40,7 @@ class EvalMeans:
 def runs(store: Store, kinds: Iterable[str] | None = None) -> list[RunRow]:
     """Every run (of these kinds), oldest first."""
     with store.session() as s:
-        q = (select(Run.id, Run.kind, Run.status, Experiment.key, Experiment.number, Experiment.variant,
-                    Experiment.description, Run.parent_run_id, Run.profile, Run.seed, Run.algo, Run.reward,
-                    Run.started_at, Run.timesteps_done, Run.config)
-             .join(Experiment, Run.experiment_id == Experiment.id))
-        if kinds is not None:
-            q = q.where(Run.kind.in_(list(kinds)))
-        return [RunRow(id=r[0], kind=r[1], status=r[2], exp_key=r[3], exp_number=r[4], exp_variant=r[5],
-                       exp_description=r[6], parent_run_id=r[7], profile=r[8], seed=r[9], algo=r[10],
-                       reward=r[11], started_at=r[12], timesteps_done=int(r[13] or 0),
-                       config=dict(r[14] or {}))
-                for r in s.execute(q.order_by(Run.id))]
+        return load_runs(s, *([] if kinds is None else [Run.kind.in_(list(kinds))]))
 
 
 def eval_means(store: Store, run_ids: Iterable[int] | None = None) -> dict[int, EvalMeans]:

@@ -1,0 +1,180 @@
+"""The queue's tables (``jobs``, ``job_deps``): every read and write of :mod:`capctl.queue`.
+
+A claim is one ``UPDATE jobs SET status = 'running' ... WHERE id = ? AND status = 'queued'``: the
+database changes one row or none, on SQLite and PostgreSQL alike, so at most one worker gets each
+job (:func:`take`). Every change of a running job is conditioned the same way on the worker that
+holds it (``worker``), so a worker whose job was handed back records nothing more for it. Jobs come
+out as detached rows (:class:`~capctl.store.models.Job`): read their attributes, never write them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy.orm import aliased
+
+from capctl.store.db import Store, utcnow
+from capctl.store.models import Job, JobDep
+
+__all__ = [
+    "add_job", "get_job", "all_jobs", "running_jobs", "queued_ids", "ready_ids", "take", "requeue", "set_worker",
+    "heartbeat", "finish", "fail", "hand_back", "status_counts", "failed_dependencies", "queued_dependencies",
+    "dependency_run_ids",
+]
+
+
+# ------------------------------------------------------------------------------------ adding, reading
+def add_job(store: Store, key: str, stage: str, experiment: str, label: str, spec: dict[str, Any],
+            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None) -> tuple[int, bool]:
+    """Queue a job under ``key`` (or find the one of that key); ``(id, created)``. ``done_run`` adds it as done."""
+    with store.session() as s:
+        old = s.scalar(select(Job.id).where(Job.key == key))
+        if old is not None:
+            return old, False
+        now = utcnow()
+        job = Job(key=key, stage=stage, experiment=experiment, label=label, spec=spec, max_attempts=max_attempts,
+                  status="done" if done_run else "queued", run_id=done_run, created_at=now,
+                  finished_at=now if done_run else None)
+        s.add(job)
+        s.flush()
+        for d in deps:
+            s.add(JobDep(job_id=job.id, depends_on=d))
+        return job.id, True
+
+
+def get_job(store: Store, job_id: int) -> Job | None:
+    with store.session() as s:
+        return s.get(Job, job_id)
+
+
+def all_jobs(store: Store) -> list[Job]:
+    with store.session() as s:
+        return list(s.scalars(select(Job).order_by(Job.id)))
+
+
+def running_jobs(store: Store) -> list[Job]:
+    with store.session() as s:
+        return list(s.scalars(select(Job).where(Job.status == "running").order_by(Job.id)))
+
+
+def queued_ids(store: Store) -> list[int]:
+    with store.session() as s:
+        return list(s.scalars(select(Job.id).where(Job.status == "queued")))
+
+
+def ready_ids(store: Store, stages: Iterable[str] | None = None, limit: int = 20) -> list[int]:
+    """The oldest queued jobs (of these stages) whose dependencies are all done, oldest first."""
+    dep = aliased(Job)
+    not_done = exists().where(JobDep.job_id == Job.id, JobDep.depends_on == dep.id, dep.status != "done")
+    q = select(Job.id).where(Job.status == "queued", ~not_done).order_by(Job.id)
+    if stages is not None:
+        q = q.where(Job.stage.in_(list(stages)))
+    with store.session() as s:
+        return list(s.scalars(q.limit(limit)))
+
+
+def dependency_run_ids(store: Store, job_id: int) -> list[int | None]:
+    """The run ids of the jobs ``job_id`` depends on (None for one that has none yet)."""
+    with store.session() as s:
+        return list(s.scalars(select(Job.run_id).join(JobDep, JobDep.depends_on == Job.id)
+                              .where(JobDep.job_id == job_id)))
+
+
+# ------------------------------------------------------------------------------------ holding a job
+def take(store: Store, job_id: int, worker: str, want: Callable[[Job], bool] | None = None) -> Job | None:
+    """Atomically mark a queued job running for ``worker`` (None if another worker got it first, or
+    ``want`` refuses it)."""
+    with store.session() as s:
+        if want is not None:
+            job = s.get(Job, job_id)
+            if job is None or job.status != "queued" or not want(job):
+                return None
+        now = utcnow()
+        got = s.execute(update(Job).where(Job.id == job_id, Job.status == "queued").values(
+            status="running", worker=worker, claimed_at=now, heartbeat_at=now, attempts=Job.attempts + 1))
+        return s.get(Job, job_id) if got.rowcount == 1 else None
+
+
+def requeue(store: Store, job_id: int, worker: str | None, status: str, error: str) -> bool:
+    """A dead worker's job: ``status`` (queued again, or failed) with ``error``, only while that worker
+    still holds it; whether it did."""
+    with store.session() as s:
+        got = s.execute(update(Job).where(Job.id == job_id, Job.status == "running", Job.worker == worker)
+                        .values(status=status, worker=None, finished_at=utcnow() if status == "failed" else None,
+                                error=error))
+        return got.rowcount == 1
+
+
+def set_worker(store: Store, job_id: int, worker: str) -> Job | None:
+    """Make ``worker`` the holder of a running job; the job's row after."""
+    with store.session() as s:
+        s.execute(update(Job).where(Job.id == job_id, Job.status == "running").values(
+            worker=worker, heartbeat_at=utcnow()))
+        return s.get(Job, job_id)
+
+
+def _held(job_id: int, worker: str | None):
+    """The job's row while ``worker`` (if given) still holds it: a worker whose job was handed back
+    records nothing more for it."""
+    q = (Job.id == job_id,)
+    return q if worker is None else (*q, Job.status == "running", Job.worker == worker)
+
+
+def heartbeat(store: Store, job_id: int, worker: str | None = None) -> None:
+    with store.session() as s:
+        s.execute(update(Job).where(*_held(job_id, worker), Job.status == "running").values(heartbeat_at=utcnow()))
+
+
+def finish(store: Store, job_id: int, run_id: int | None, worker: str | None = None) -> None:
+    with store.session() as s:
+        s.execute(update(Job).where(*_held(job_id, worker)).values(status="done", run_id=run_id,
+                                                                    finished_at=utcnow(), error=None))
+
+
+def fail(store: Store, job_id: int, error: str, worker: str | None = None) -> str:
+    """Record a failure: back to the queue while attempts remain, else failed. The new status."""
+    with store.session() as s:
+        job = s.get(Job, job_id)
+        if worker is not None and (job.status != "running" or job.worker != worker):
+            return job.status  # handed back meanwhile: the job is no longer this worker's
+        status = "queued" if job.attempts < job.max_attempts else "failed"
+        job.status, job.error, job.worker = status, error, None
+        if status == "failed":
+            job.finished_at = utcnow()
+        return status
+
+
+def hand_back(store: Store, job_id: int, worker: str | None, why: str) -> None:
+    """A job its worker stops on purpose (SIGTERM, Ctrl-C): queued again at once, its attempt not counted."""
+    with store.session() as s:
+        job = s.get(Job, job_id)
+        if job is not None and job.status == "running" and (worker is None or job.worker == worker):
+            job.status, job.worker, job.error, job.attempts = "queued", None, why, max(job.attempts - 1, 0)
+
+
+# ------------------------------------------------------------------------------------ the queue's state
+def status_counts(store: Store) -> dict[str, dict[str, int]]:
+    """{stage: {status: count}} of the stages that have jobs."""
+    out: dict[str, dict[str, int]] = {}
+    with store.session() as s:
+        for stage, status, n in s.execute(select(Job.stage, Job.status, func.count()).group_by(Job.stage, Job.status)):
+            out.setdefault(stage, {})[status] = int(n)
+    return out
+
+
+def failed_dependencies(store: Store) -> list[tuple[int, int, str, str | None]]:
+    """(queued job, its failed dependency, that one's label and error) for every such pair."""
+    dep = aliased(Job)
+    with store.session() as s:
+        return [tuple(r) for r in s.execute(
+            select(Job.id, dep.id, dep.label, dep.error).join(JobDep, JobDep.job_id == Job.id)
+            .join(dep, and_(dep.id == JobDep.depends_on, dep.status == "failed")).where(Job.status == "queued"))]
+
+
+def queued_dependencies(store: Store) -> list[tuple[int, int]]:
+    """(queued job, a job it depends on) for every dependency of a queued job."""
+    with store.session() as s:
+        return [tuple(r) for r in s.execute(select(JobDep.job_id, JobDep.depends_on)
+                                            .join(Job, Job.id == JobDep.job_id).where(Job.status == "queued"))]
