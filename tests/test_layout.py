@@ -18,7 +18,6 @@ LONG_MODULES = {
     # issue 21: still to split
     "config.py": "issue 21: still to split (the TOML reader, specs and the perturbation factory)",
     "report/tables.py": "issue 21: still to split (catalog, tables, render)",
-    "store/bundle.py": "issue 21: still to split (export, import, comparison)",
 }
 
 # Package-level import cycles that are known and still to be broken.
