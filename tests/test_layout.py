@@ -85,6 +85,13 @@ def test_agents_and_sim_never_import_the_store():
     assert not bad, f"agents and sim must not import capctl.store: {bad}"
 
 
+def test_sqlalchemy_is_imported_only_under_the_store():
+    """All SQL is in ``capctl/store/`` (docs/layout.md): no other module imports SQLAlchemy at all,
+    not even in a function (a URL is parsed by :func:`capctl.store.db.password_hidden`)."""
+    bad = [_rel(p) for p in _modules() if CAPCTL / "store" not in p.parents and _imports_module(p, "sqlalchemy")]
+    assert not bad, f"only capctl/store/ may import sqlalchemy: {bad}"
+
+
 def test_reports_never_import_torch():
     bad = [_rel(p) for p in sorted((CAPCTL / "report").rglob("*.py")) if _imports_module(p, "torch")]
     assert not bad, f"capctl/report must not import torch: {bad}"
@@ -117,6 +124,7 @@ def test_no_import_cycle_between_packages():
 
 def test_the_checks_see_function_level_imports(tmp_path):
     f = tmp_path / "m.py"
-    f.write_text("def f():\n    from capctl.store import repo\n    import torch.nn\n")
-    assert _imports_module(f, "capctl.store") and _imports_module(f, "torch")
+    f.write_text("def f():\n    from capctl.store import repo\n    import torch.nn\n"
+                 "    from sqlalchemy.engine import make_url\n")
+    assert _imports_module(f, "capctl.store") and _imports_module(f, "torch") and _imports_module(f, "sqlalchemy")
     assert not _imports_module(f, "capctl.sim")

@@ -43,15 +43,10 @@ def global_options() -> str:
     if state.results is not None and os.environ.get("CAPCTL_RESULTS") != str(state.results):
         opts.append(f"--results {shlex.quote(str(state.results))}")
     if state.db and os.environ.get("CAPCTL_DB") != state.db:
-        url = shlex.quote(state.db)
-        try:
-            from sqlalchemy.engine import make_url
+        from capctl.store.db import password_hidden
 
-            u = make_url(state.db)
-            if u.password:  # masked: shown, not for typing as it is
-                url = u.render_as_string(hide_password=True)
-        except Exception:  # not a URL SQLAlchemy reads: shown as given
-            pass
+        # masked: shown, not for typing as it is; not a URL SQLAlchemy reads: shown as given
+        url = password_hidden(state.db) or shlex.quote(state.db)
         opts.append(f"--db {url}")
     return " ".join(opts)
 

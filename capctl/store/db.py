@@ -1,4 +1,5 @@
-"""Opening the results database: engine, schema check, and the one place sessions live."""
+"""Opening the results database: engine, schema check (created at head, older ones upgraded by
+:mod:`capctl.store.migrate`), and the one place sessions live."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from urllib.parse import quote
 
-from sqlalchemy import create_engine, event, inspect, select, text, update
+from sqlalchemy import create_engine, event, inspect, select, text
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
@@ -20,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from capctl.errors import CapctlError, UserError
 from capctl.store.models import SCHEMA_VERSION, Base, SchemaInfo
 
-__all__ = ["Store", "default_db_url", "sqlite_path", "utcnow"]
+__all__ = ["Store", "default_db_url", "sqlite_path", "utcnow", "is_memory_url", "password_hidden"]
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 #: any fixed number: the PostgreSQL advisory lock that serializes creating the schema
@@ -48,6 +49,15 @@ def sqlite_path(url: str) -> Path | None:
     if u.get_backend_name() != "sqlite" or is_memory_url(url):
         return None
     return Path(u.database)
+
+
+def password_hidden(url: str) -> str | None:
+    """``url`` with its password masked (``***``), or None when it has none (or is no database URL)."""
+    try:
+        u = make_url(url)
+    except Exception:  # not a URL SQLAlchemy reads
+        return None
+    return u.render_as_string(hide_password=True) if u.password else None
 
 
 def is_memory_url(url: str) -> bool:
@@ -153,12 +163,12 @@ class Store:
             return
         with self.session() as s:
             info = s.scalar(select(SchemaInfo).where(SchemaInfo.id == 1))
-        if info is not None and info.version in MIGRATIONS and info.version < SCHEMA_VERSION:
+        if info is not None and info.version < SCHEMA_VERSION and _upgradable(info.version):
             if self.read_only:
                 raise UserError(f"{self.url} has schema version {info.version} and is read-only: this capctl needs "
                                 f"{SCHEMA_VERSION}; open it once where it is writable to migrate it "
                                 "(docs/results-db.md, Migrations)")
-            self._migrate(info.version)
+            self._upgrade()
             with self.session() as s:
                 info = s.scalar(select(SchemaInfo).where(SchemaInfo.id == 1))
         if info is None or info.version != SCHEMA_VERSION:
@@ -166,30 +176,41 @@ class Store:
             raise UserError(f"{self.url} has schema version {found}; this capctl needs {SCHEMA_VERSION} "
                             "(docs/results-db.md, Migrations)")
 
+    def _locked(self, conn) -> None:
+        """Take the database's write lock for the transaction ``conn`` begins: a second process
+        creating or upgrading the schema at the same moment waits, then finds it done."""
+        if self.engine.dialect.name == "sqlite":
+            conn.exec_driver_sql("BEGIN IMMEDIATE")  # waits (busy timeout) for a concurrent writer
+        elif self.engine.dialect.name == "postgresql":
+            conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_CREATE_LOCK})
+
     def _create(self) -> None:
-        """Create the schema in one transaction that holds the database's write lock, so that two
-        processes opening a new database at once create it once (the second finds it made)."""
+        """Create the schema at head (the models' tables, ``schema_info``, Alembic's revision) in one
+        transaction that holds the database's write lock, so that two processes opening a new
+        database at once create it once (the second finds it made)."""
         from capctl import __version__
+        from capctl.store import migrate
 
         with self.engine.connect() as conn:
-            if self.engine.dialect.name == "sqlite":
-                conn.exec_driver_sql("BEGIN IMMEDIATE")  # waits (busy timeout) for a concurrent creator
-            elif self.engine.dialect.name == "postgresql":
-                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_CREATE_LOCK})
+            self._locked(conn)
             if not inspect(conn).has_table("schema_info"):
                 self.created = True
                 Base.metadata.create_all(conn)
                 conn.execute(SchemaInfo.__table__.insert().values(id=1, version=SCHEMA_VERSION, created_at=utcnow(),
                                                                   capctl_version=__version__))
+                migrate.stamp(conn, "head")
             conn.commit()
 
-    def _migrate(self, version: int) -> None:
-        """Bring an older schema up to date, one recorded step at a time, in one transaction each."""
-        while version < SCHEMA_VERSION:
-            MIGRATIONS[version](self.engine)
-            version += 1
-            with self.session() as s:
-                s.execute(update(SchemaInfo).where(SchemaInfo.id == 1).values(version=version))
+    def _upgrade(self) -> None:
+        """Bring an older schema to head by its Alembic revisions, in one transaction that holds the
+        database's write lock (a concurrent opener waits, then finds it upgraded)."""
+        from capctl.store import migrate
+
+        with self.engine.connect() as conn:
+            self._locked(conn)
+            version = conn.execute(select(SchemaInfo.version).where(SchemaInfo.id == 1)).scalar_one()
+            migrate.upgrade(conn, version)
+            conn.commit()
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -231,15 +252,11 @@ def _db_error(store: Store, exc: DBAPIError) -> Exception:
     return exc
 
 
-def _v1_to_v2(engine: Engine) -> None:
-    """Schema 2 adds the queue's tables (jobs, job_deps); nothing else changes."""
-    from capctl.store.models import Job, JobDep
+def _upgradable(version: int) -> bool:
+    """Whether a migration starts from schema ``version`` (a revision brings a database to it)."""
+    from capctl.store import migrate
 
-    Base.metadata.create_all(engine, tables=[Job.__table__, JobDep.__table__])
-
-
-#: version -> the step that upgrades a database of that version to the next one
-MIGRATIONS = {1: _v1_to_v2}
+    return migrate.revision_of(version) is not None
 
 
 def _connect_read_only(path: Path) -> sqlite3.Connection:

@@ -1,0 +1,1 @@
+"""Alembic revisions of the results database, one per schema version (``schema_version``)."""
