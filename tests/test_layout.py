@@ -79,6 +79,13 @@ def test_the_pipeline_stages_are_a_page_or_two():
         {_rel(p): len(p.read_text().splitlines()) for p in stages}
 
 
+def test_the_store_modules_are_a_page_or_two():
+    """The store's parts (repository, jobs, queries, records, migrations, the bundle's parts) stay short."""
+    sizes = {_rel(p): len(p.read_text().splitlines()) for p in sorted((CAPCTL / "store").rglob("*.py"))}
+    long = {k: n for k, n in sizes.items() if n > 350}
+    assert not long, long
+
+
 def test_agents_and_sim_never_import_the_store():
     bad = [_rel(p) for d in ("agents", "sim") for p in sorted((CAPCTL / d).rglob("*.py"))
            if _imports_module(p, "capctl.store")]
