@@ -17,7 +17,6 @@ MAX_LINES = 550
 LONG_MODULES = {
     # issue 21: still to split
     "report/tables.py": "issue 21: still to split (catalog, tables, render)",
-    "store/bundle.py": "issue 21: still to split (export, import, comparison)",
 }
 
 # Package-level import cycles that are known and still to be broken.
@@ -77,6 +76,13 @@ def test_the_pipeline_stages_are_a_page_or_two():
         {_rel(p): len(p.read_text().splitlines()) for p in stages}
 
 
+def test_the_store_modules_are_a_page_or_two():
+    """The store's parts (repository, jobs, queries, records, migrations, the bundle's parts) stay short."""
+    sizes = {_rel(p): len(p.read_text().splitlines()) for p in sorted((CAPCTL / "store").rglob("*.py"))}
+    long = {k: n for k, n in sizes.items() if n > 350}
+    assert not long, long
+
+
 def test_agents_and_sim_never_import_the_store():
     bad = [_rel(p) for d in ("agents", "sim") for p in sorted((CAPCTL / d).rglob("*.py"))
            if _imports_module(p, "capctl.store")]
@@ -95,6 +101,13 @@ def test_the_matrix_reader_is_modules_of_a_page_or_two():
     assert len(parts) >= 4
     assert all(len(p.read_text().splitlines()) <= 350 for p in parts), \
         {_rel(p): len(p.read_text().splitlines()) for p in parts}
+
+
+def test_sqlalchemy_is_imported_only_under_the_store():
+    """All SQL is in ``capctl/store/`` (docs/layout.md): no other module imports SQLAlchemy at all,
+    not even in a function (a URL is parsed by :func:`capctl.store.db.password_hidden`)."""
+    bad = [_rel(p) for p in _modules() if CAPCTL / "store" not in p.parents and _imports_module(p, "sqlalchemy")]
+    assert not bad, f"only capctl/store/ may import sqlalchemy: {bad}"
 
 
 def test_reports_never_import_torch():
@@ -129,8 +142,9 @@ def test_no_import_cycle_between_packages():
 
 def test_the_checks_see_function_level_imports(tmp_path):
     f = tmp_path / "m.py"
-    f.write_text("def f():\n    from capctl.store import repo\n    import torch.nn\n")
-    assert _imports_module(f, "capctl.store") and _imports_module(f, "torch")
+    f.write_text("def f():\n    from capctl.store import repo\n    import torch.nn\n"
+                 "    from sqlalchemy.engine import make_url\n")
+    assert _imports_module(f, "capctl.store") and _imports_module(f, "torch") and _imports_module(f, "sqlalchemy")
     assert not _imports_module(f, "capctl.sim")
 
 
