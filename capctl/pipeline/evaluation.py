@@ -13,6 +13,7 @@ from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
 from capctl.evaluation.runner import make_controller
 from capctl.pipeline.runs import EvalOutcome, Progress, run_dir, sigterm_as_interrupt, start_run
 from capctl.pipeline.weights import _load_policy
+from capctl.runs import EnvRecord, EvaluationSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -20,11 +21,9 @@ from capctl.store.db import Store
 def evaluation_config(exp_key: str, spec, *, controller: str | None = None, run_id: int | None = None,
                       step: int | None = None) -> dict[str, Any]:
     """The resolved config (the identity) of an evaluation of ``controller`` or of run ``run_id`` on ``spec``."""
-    cfg = {"kind": "evaluation", "experiment": exp_key, "controller": controller, "policy_run": run_id,
-           "env": env_spec_to_dict(spec), "horizon_s": spec.eval_horizon_s, "deterministic": True}
-    if step is not None:  # recorded only when given, so evaluations of the handed-on model keep their identity
-        cfg["policy_step"] = int(step)
-    return cfg
+    return EvaluationSpec(experiment=exp_key, controller=controller, policy_run=run_id,
+                          env=EnvRecord.from_record(env_spec_to_dict(spec)), horizon_s=spec.eval_horizon_s,
+                          policy_step=None if step is None else int(step)).to_record()
 
 
 def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,

@@ -7,7 +7,7 @@ import contextlib
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ from capctl.pipeline.runs import (
 )
 from capctl.pipeline.selection import ranked, validate, validation_scores
 from capctl.pipeline.weights import model_candidates
+from capctl.runs import EnvRecord, ExpertSpec, Selection
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -47,31 +48,22 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
         raise UserError("--timesteps must be > 0")
     if not 0 <= seed < 2**32:  # numpy's and torch's seeding range, checked before any row is written
         raise UserError(f"--seed must be in [0, 2**32), got {seed}")
-    algo_d = asdict(a)
-    algo_d["net_arch"] = list(a.net_arch)
-    if p.buffer_size is not None:
-        algo_d["buffer_size"] = p.buffer_size
-    if p.learning_starts is not None:
-        algo_d["learning_starts"] = p.learning_starts
-    if p.gamma is not None:
-        algo_d["gamma"] = p.gamma
-    cfg = {"kind": "expert", "experiment": e.key, "algo": algo_d, "reward": spec.reward_name,
-            "env": env_spec_to_dict(spec), "total_timesteps": steps, "seed": seed, "profile": p.name,
-            "checkpoint_every": min(p.checkpoint_every, steps)}
-    if p.model_selection != "final":  # recorded only when set, so runs of the final model keep their identity
-        cfg["selection"] = {"rule": p.model_selection, "seed": p.validation_seed,
-                            "horizon_s": p.validation_horizon_s}
-        if p.validation_every:  # recorded only when set, so runs validated at checkpoints keep their identity
-            cfg["selection"]["every"] = p.validation_every
+    algo = replace(a, **{k: getattr(p, k) for k in ("buffer_size", "learning_starts", "gamma")
+                         if getattr(p, k) is not None})  # the profile's overrides of the preset
+    selection = None
+    if p.model_selection != "final":
+        selection = Selection(rule=p.model_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
+                              every=p.validation_every)
     if trainer is None:
         trainer = default_trainer(a.kind)
     if trainer not in ("sb3", "lean", "lockstep"):
         raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
-    if trainer != "sb3":  # recorded only when not SB3's own, so SB3 runs keep their identity
-        if a.kind != "sac":
-            raise UserError(f"the {trainer} trainer is for SAC experts; DDPG trains with SB3's own update")
-        cfg["trainer"] = trainer
-    return cfg
+    if trainer != "sb3" and a.kind != "sac":
+        raise UserError(f"the {trainer} trainer is for SAC experts; DDPG trains with SB3's own update")
+    return ExpertSpec(experiment=e.key, algo=algo, reward=spec.reward_name,
+                      env=EnvRecord.from_record(env_spec_to_dict(spec)), total_timesteps=steps, seed=seed,
+                      profile=p.name, checkpoint_every=min(p.checkpoint_every, steps), selection=selection,
+                      trainer=trainer).to_record()
 
 
 def default_trainer(algo_kind: str) -> str:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +14,7 @@ from capctl.config import Matrix, env_spec_from_dict
 from capctl.errors import UserError
 from capctl.pipeline.gail import _gail_run, _GailRun
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, _imitation_from, run_dir, start_run
+from capctl.runs import ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -65,33 +66,33 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
                             f"with `capctl train expert --exp {e.key} --profile {profile}` then "
                             f"`capctl rollout --exp {e.key}` (or name other rollouts with --rollout ID)")
     expert = repo.get_run(store, ro.parent_run_id) if ro.parent_run_id is not None else None
-    if ro.config.get("experiment") != e.key:
-        raise UserError(f"rollout run {ro.id} is of experiment {ro.config.get('experiment')}, not {e.key}")
-    algo_d = dict(expert.config["algo"]) if learner == "sac" and expert is not None else {
-        **asdict(matrix.algorithm(learner)), "net_arch": list(matrix.algorithm(learner).net_arch)}
-    if learner == "sac" and expert is not None and expert.algo != "sac":
-        algo_d = {**asdict(matrix.algorithm("sac")), "net_arch": list(matrix.algorithm("sac").net_arch)}
+    ro_spec = RolloutSpec.from_record(ro.config)
+    if ro_spec.experiment != e.key:
+        raise UserError(f"rollout run {ro.id} is of experiment {ro_spec.experiment}, not {e.key}")
+    unrecorded: frozenset[str] = frozenset()
+    if learner == "sac" and expert is not None and expert.algo == "sac":  # the expert's own, as it recorded it
+        expert_spec = ExpertSpec.from_record(expert.config)
+        algo, unrecorded = expert_spec.algo, expert_spec.unrecorded
+    elif learner == "sac" and expert is not None:
+        algo = matrix.algorithm("sac")
+    else:
+        algo = matrix.algorithm(learner)
     if expert is None:  # a controller's rollouts: the preset under this profile, as an expert would get it
-        for k in ("buffer_size", "learning_starts"):
-            if getattr(p, k) is not None and k in algo_d:
-                algo_d[k] = getattr(p, k)
+        algo = replace(algo, **{k: getattr(p, k) for k in ("buffer_size", "learning_starts")
+                                if getattr(p, k) is not None})
     if p.gamma is not None and (expert is None or learner != "sac" or expert.algo != "sac"):
-        algo_d["gamma"] = p.gamma  # a preset (not the expert's own config): the profile's discount
+        algo = replace(algo, gamma=p.gamma)  # a preset (not the expert's own config): the profile's discount
     steps = timesteps if timesteps is not None else p.budget(e.timesteps)
     if steps <= 0:
         raise UserError("--timesteps must be > 0")
-    im = matrix.imitation_for(profile)
-    cfg = {"kind": "learner", "method": method, "learner": learner if method == "gail" else None,
-           "experiment": e.key, "rollout_run": ro.id, "expert_run": expert.id if expert is not None else None,
-           "expert_controller": ro.config.get("controller"), "expert_buffer": expert_buffer,
-           "seed": seed, "profile": profile, "total_timesteps": steps if method == "gail" else None,
-           "algo": algo_d, "imitation": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(im).items()},
-           "env": ro.config["env"], "checkpoint_every": min(p.checkpoint_every, steps)}
-    if cfg["expert_controller"] is None:  # learners of SAC experts keep the identity they had before
-        del cfg["expert_controller"]
-    if trainer is not None and trainer != "sb3":  # recorded only when not SB3's own: SB3 learners keep their identity
-        cfg["trainer"] = trainer
-    return cfg, ro
+    spec = LearnerSpec(method=method, learner=learner if method == "gail" else None, experiment=e.key,
+                       rollout_run=ro.id, expert_run=expert.id if expert is not None else None,
+                       expert_controller=ro_spec.controller, expert_buffer=expert_buffer, seed=seed,
+                       profile=profile, total_timesteps=steps if method == "gail" else None, algo=algo,
+                       imitation=matrix.imitation_for(profile), env=ro_spec.env,
+                       checkpoint_every=min(p.checkpoint_every, steps), trainer=trainer or "sb3",
+                       unrecorded=unrecorded)
+    return spec.to_record(), ro
 
 
 @dataclass

@@ -10,6 +10,7 @@ from capctl.errors import UserError
 from capctl.evaluation.runner import make_controller
 from capctl.pipeline.runs import RunRecorder, run_dir, start_run
 from capctl.pipeline.weights import _load_policy
+from capctl.runs import EnvRecord, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -66,11 +67,9 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
 def rollout_config(exp_key: str, expert_run: int, env: dict[str, Any], *, episodes: int | None,
                    timesteps: int | None, seed: int, checkpoint: int | None = None) -> dict[str, Any]:
     """The resolved config (the identity) of a rollout of expert run ``expert_run``."""
-    cfg = {"kind": "rollout", "experiment": exp_key, "expert_run": expert_run, "episodes": episodes,
-           "timesteps": timesteps, "seed": seed, "deterministic": True, "env": env}
-    if checkpoint is not None:  # recorded only when given, so rollouts of the model keep their identity
-        cfg["expert_step"] = int(checkpoint)
-    return cfg
+    return RolloutSpec(experiment=exp_key, expert_run=expert_run, episodes=episodes, timesteps=timesteps, seed=seed,
+                       env=EnvRecord.from_record(env),
+                       expert_step=None if checkpoint is None else int(checkpoint)).to_record()
 
 
 def _stored_rollout(store: Store, cfg: dict[str, Any]) -> tuple[int, dict[str, Any], bool] | None:
@@ -88,9 +87,8 @@ def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profil
         episodes = matrix.imitation_for(profile).rollout_episodes
     if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
         raise UserError("--episodes and --timesteps must be > 0")
-    cfg = {"kind": "rollout", "experiment": e.key, "expert_run": None, "controller": controller,
-           "episodes": episodes, "timesteps": timesteps, "seed": seed, "deterministic": True,
-           "env": env_spec_to_dict(spec)}
+    cfg = RolloutSpec(experiment=e.key, expert_run=None, controller=controller, episodes=episodes,
+                      timesteps=timesteps, seed=seed, env=EnvRecord.from_record(env_spec_to_dict(spec))).to_record()
     stored = None if force else _stored_rollout(store, cfg)
     if stored is not None:
         return stored
