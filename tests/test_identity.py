@@ -37,25 +37,28 @@ def _matrix():
 
 def current_identities(tmp_dir: Path) -> dict[str, str]:
     """Every pinned identity, computed by today's code (a scratch SQLite store for the learners)."""
+    return {name: repo.config_hash(cfg) for name, cfg in current_configs(tmp_dir).items()}
+
+
+def current_configs(tmp_dir: Path) -> dict[str, dict]:
+    """The config of every pinned identity, built by today's code (a scratch SQLite store for the learners)."""
     m = _matrix()
-    out: dict[str, str] = {}
+    out: dict[str, dict] = {}
     keys = [e.key for e in m.experiments]
     for profile in PROFILES:
         for key in keys:
             for algo, reward in EXPERT_VARIANTS:
                 cfg = pipeline.expert_config(m, key, algo, reward, 0, profile, None)
-                out[f"expert/{profile}/{key}/{algo}/{reward or 'refined'}/seed0"] = repo.config_hash(cfg)
+                out[f"expert/{profile}/{key}/{algo}/{reward or 'refined'}/seed0"] = cfg
             spec = m.env_spec(key, profile=profile)
-            out[f"evaluation/{profile}/{key}/pd"] = repo.config_hash(
-                pipeline.evaluation_config(key, spec, controller="pd"))
+            out[f"evaluation/{profile}/{key}/pd"] = pipeline.evaluation_config(key, spec, controller="pd")
     for key in keys:
         for trainer in ("sb3", "lockstep"):
             cfg = pipeline.expert_config(m, key, "sac", None, 0, "quick", None, trainer=trainer)
-            out[f"expert/quick/{key}/sac/refined/seed0/{trainer}"] = repo.config_hash(cfg)
-    out["expert/quick/1/sac/refined/seed2"] = repo.config_hash(pipeline.expert_config(m, "1", "sac", None, 2,
-                                                                                      "quick", None))
-    out["expert/smoke/1/sac/refined/seed0/timesteps1000"] = repo.config_hash(
-        pipeline.expert_config(m, "1", "sac", None, 0, "smoke", 1000))
+            out[f"expert/quick/{key}/sac/refined/seed0/{trainer}"] = cfg
+    out["expert/quick/1/sac/refined/seed2"] = pipeline.expert_config(m, "1", "sac", None, 2, "quick", None)
+    out["expert/smoke/1/sac/refined/seed0/timesteps1000"] = pipeline.expert_config(m, "1", "sac", None, 0, "smoke",
+                                                                                     1000)
 
     # the runs that depend on other runs: an expert (id 1) and its rollout (id 2) in a scratch store
     store = Store(f"sqlite:///{tmp_dir / 'identity.db'}", tmp_dir)
@@ -69,13 +72,12 @@ def current_identities(tmp_dir: Path) -> dict[str, str]:
         spec = pipeline.env_spec_from_dict(ecfg["env"], m.env.model_path.parent)
         if m.profile(profile).eval_horizon_s is not None:
             spec = spec.with_overrides(eval_horizon_s=m.profile(profile).eval_horizon_s)
-        out[f"evaluation/{profile}/{key}/run{eid}"] = repo.config_hash(
-            pipeline.evaluation_config(key, spec, run_id=eid))
-        out[f"evaluation/{profile}/{key}/run{eid}/step300"] = repo.config_hash(
-            pipeline.evaluation_config(key, spec, run_id=eid, step=300))
+        out[f"evaluation/{profile}/{key}/run{eid}"] = pipeline.evaluation_config(key, spec, run_id=eid)
+        out[f"evaluation/{profile}/{key}/run{eid}/step300"] = pipeline.evaluation_config(key, spec, run_id=eid,
+                                                                                         step=300)
         episodes = m.imitation_for(profile).rollout_episodes
         rcfg = pipeline.rollout_config(key, eid, ecfg["env"], episodes=episodes, timesteps=None, seed=0)
-        out[f"rollout/{profile}/{key}/expert{eid}"] = repo.config_hash(rcfg)
+        out[f"rollout/{profile}/{key}/expert{eid}"] = rcfg
         rid = repo.create_run(store, name="rollout", kind="rollout", experiment_id=exp_id, config=rcfg, versions={},
                               git_commit=None, seed=0, algo="sac", reward="refined", profile=profile,
                               parent_run_id=eid)
@@ -87,7 +89,7 @@ def current_identities(tmp_dir: Path) -> dict[str, str]:
                                               expert_buffer=expert_buffer, seed=0, profile=profile, timesteps=None,
                                               rollout_run=rid)
             name = f"learner/{profile}/{key}/{method}-{learner}/buffer{expert_buffer or 'all'}/rollout{rid}"
-            out[name] = repo.config_hash(lcfg)
+            out[name] = lcfg
     store.engine.dispose()
     return out
 

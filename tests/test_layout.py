@@ -86,6 +86,14 @@ def test_agents_and_sim_never_import_the_store():
     assert not bad, f"agents and sim must not import capctl.store: {bad}"
 
 
+def test_run_specs_are_pure_values():
+    """capctl/runs/ (a run's identity as typed specs) imports neither the store nor torch, SB3, imitation or MuJoCo."""
+    bad = [(_rel(p), m) for p in sorted((CAPCTL / "runs").rglob("*.py"))
+           for m in ("capctl.store", "capctl.pipeline", "capctl.queue", "torch", "stable_baselines3", "imitation",
+                     "mujoco") if _imports_module(p, m)]
+    assert (CAPCTL / "runs" / "specs.py").is_file() and not bad, f"capctl/runs must stay pure values: {bad}"
+
+
 def test_reports_never_import_torch():
     bad = [_rel(p) for p in sorted((CAPCTL / "report").rglob("*.py")) if _imports_module(p, "torch")]
     assert not bad, f"capctl/report must not import torch: {bad}"

@@ -82,15 +82,15 @@ def imitation_record(im: ImitationSpec) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class EnvRecord:
-    """The env a run recorded, kept exactly as recorded (canonical JSON), with typed accessors."""
+    """The env a run recorded, kept exactly as recorded (its JSON), with typed accessors."""
 
-    text: str  # the record as canonical JSON (sorted keys)
+    text: str  # the record as JSON, in its own key order
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> EnvRecord:
         if not isinstance(d, Mapping):
             raise RecordError(f"a run's env must be a mapping, got {type(d).__name__}")
-        return cls(json.dumps(d, sort_keys=True))
+        return cls(json.dumps(d))
 
     def to_record(self) -> dict[str, Any]:
         return json.loads(self.text)
