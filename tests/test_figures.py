@@ -27,6 +27,8 @@ def synthetic_db(results: Path) -> dict[str, int]:
     """Experts (seeds 0-2) and GAIL-SAC learners (seeds 0-2) of experiment 1 with learning curves, their
     evaluations at T = 20 s, and PD evaluations of experiments 2-4 at T = 2500 s, all at the smoke
     profile, each evaluation with a trace artifact."""
+    from run_records import record
+
     from capctl.store import repo
     from capctl.store.db import Store
 
@@ -40,7 +42,7 @@ def synthetic_db(results: Path) -> dict[str, int]:
         return repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
 
     def run(kind, key, name, seed=None, parent=None, **cfg):
-        config = {"kind": kind, "env": {"eval_horizon_s": cfg.pop("t", 20.0)}, **cfg}
+        config = record(m, kind, key, t=cfg.pop("t", 20.0), parent=parent, seed=seed, **cfg)  # as the pipeline does
         rid = repo.create_run(st, name=name, kind=kind, experiment_id=exp_id(key), config=config, versions={},
                               git_commit=None, seed=seed, algo="sac", reward="refined", profile="smoke",
                               parent_run_id=parent)

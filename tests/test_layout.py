@@ -17,7 +17,6 @@ MAX_LINES = 550
 LONG_MODULES = {
     # issue 21: still to split
     "config.py": "issue 21: still to split (the TOML reader, specs and the perturbation factory)",
-    "report/tables.py": "issue 21: still to split (catalog, tables, render)",
     "store/bundle.py": "issue 21: still to split (export, import, comparison)",
 }
 
@@ -92,6 +91,12 @@ def test_run_specs_are_pure_values():
            for m in ("capctl.store", "capctl.pipeline", "capctl.queue", "torch", "stable_baselines3", "imitation",
                      "mujoco") if _imports_module(p, m)]
     assert (CAPCTL / "runs" / "specs.py").is_file() and not bad, f"capctl/runs must stay pure values: {bad}"
+
+
+def test_the_tables_are_split_into_catalog_tables_render():
+    """report/tables.py (746 lines, three jobs) became the catalog, the tables and their rendering."""
+    sizes = {m: len((CAPCTL / "report" / f"{m}.py").read_text().splitlines()) for m in ("catalog", "tables", "render")}
+    assert all(n <= 360 for n in sizes.values()), sizes
 
 
 def test_reports_never_import_torch():

@@ -374,6 +374,8 @@ def test_reports_import_neither_torch_nor_mujoco(results, ids, tmp_path):
 
 def test_missing_commands_follow_the_pipeline(tmp_path):
     """Synthetic rows (no training): what each kind of gap says to run."""
+    from run_records import record
+
     from capctl.config import load_matrix
     from capctl.report import tables
     from capctl.store import repo
@@ -385,7 +387,7 @@ def test_missing_commands_follow_the_pipeline(tmp_path):
     def run(kind, exp, status="finished", parent=None, seed=0, **cfg):
         e = m.experiment(exp)
         eid = repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
-        config = {"kind": kind, "env": {"eval_horizon_s": 20.0}, "algo": {"kind": "sac"}, "reward": "refined", **cfg}
+        config = record(m, kind, exp, t=20.0, parent=parent, seed=seed, **cfg)  # as the pipeline records it
         rid = repo.create_run(st, name=f"{kind}{exp}", kind=kind, experiment_id=eid, config=config, versions={},
                               git_commit=None, seed=seed, algo="sac", reward="refined", profile="smoke",
                               parent_run_id=parent)

@@ -15,6 +15,7 @@ from capctl.config import Matrix
 from capctl.errors import UserError
 from capctl.paper import ABLATIONS as PAPER_ABLATIONS
 from capctl.paper import LEARNER_EXPERIMENTS
+from capctl.runs import spec_of
 from capctl.store import repo
 from capctl.store.db import Store, utcnow
 from capctl.store.models import Job, JobDep
@@ -221,7 +222,8 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
             _pd_job(add, m.exp, profile)
             continue
         # a broken run is resumed by the job of its own config (its seed and trainer)
-        t = run.config.get("trainer") if run is not None else trainer
+        # (SB3's own, recorded as no trainer, as None: the job of the default trainer, as before)
+        t = (None if (tr := spec_of(run.kind, run.config).trainer) == "sb3" else tr) if run is not None else trainer
         for seed in ([run.seed or 0] if run is not None else seeds):
             if role.kind == "expert":
                 algo = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)

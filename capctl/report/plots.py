@@ -38,6 +38,7 @@ from capctl.report.tables import (
     resolve_profile,
     suggested_buffer,
 )
+from capctl.runs import ExpertSpec, LearnerSpec, spec_of
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -87,34 +88,46 @@ def load_trace(store: Store, eval_run_id: int) -> tuple[np.ndarray, np.ndarray]:
 def _what(ev: RunRow) -> str:
     """The file-name label of what an evaluation evaluated: ``run7``, ``run7at300000``, ``pd``
     (the pipeline's own label of the evaluation)."""
+    s = spec_of(ev.kind, ev.config)
     if ev.parent_run_id is None:
-        return str(ev.config.get("controller") or "baseline")
-    step = ev.config.get("policy_step")
+        return str(s.controller or "baseline")
+    step = s.policy_step
     return f"run{ev.parent_run_id}" + ("" if step is None else f"at{int(step)}")
 
 
 def _who(parent: RunRow | None, ev: RunRow) -> str:
     """What an evaluation evaluated, in words: ``SAC expert run 3``, ``GAIL-SAC learner run 5``, ``PD controller``."""
+    s = spec_of(ev.kind, ev.config)
     if ev.parent_run_id is None:
-        c = str(ev.config.get("controller") or "baseline")
-        return f"{c.upper()} controller"
-    step = ev.config.get("policy_step")
+        return f"{str(s.controller or 'baseline').upper()} controller"
+    step = s.policy_step
     at = "" if step is None else f" at step {int(step):,}"
     if parent is None:
         return f"run {ev.parent_run_id}{at}"
-    c = parent.config
-    if parent.kind == "expert":
-        return f"{str((c.get('algo') or {}).get('kind') or parent.algo or '').upper()} expert run {parent.id}{at}"
-    if parent.kind == "learner":
-        m = str(c.get("method") or "gail")
-        what = f"GAIL-{str(c.get('learner') or 'sac').upper()}" if m == "gail" else m.upper()
+    p = spec_of(parent.kind, parent.config)
+    if isinstance(p, ExpertSpec):
+        return f"{p.algo.kind.upper()} expert run {parent.id}{at}"
+    if isinstance(p, LearnerSpec):
+        what = f"GAIL-{str(p.learner or 'sac').upper()}" if p.method == "gail" else p.method.upper()
         return f"{what} learner run {parent.id}{at}"
     return f"{parent.kind} run {parent.id}{at}"
 
 
 def _trace_title(ev: RunRow, parent: RunRow | None, t_end: float) -> str:
     return (f"Experiment {ev.exp_key}: {ev.exp_description}\n{_who(parent, ev)}, evaluation run {ev.id}, "
-            f"T = {float(ev.config.get('horizon_s', t_end)):g} s")
+            f"T = {_horizon(ev, t_end):g} s")
+
+
+def _horizon(ev: RunRow, default: float) -> float:
+    """The horizon T an evaluation recorded (``default``, the trace's end, where it recorded none)."""
+    h = spec_of(ev.kind, ev.config).horizon_s
+    return float(default if h is None else h)
+
+
+def _trainer(run: RunRow) -> str:
+    """The trainer of an expert or learner run (``sb3``, ``lean``, ``lockstep``); ``sb3`` for other kinds."""
+    s = spec_of(run.kind, run.config)
+    return s.trainer if isinstance(s, (ExpertSpec, LearnerSpec)) else "sb3"
 
 
 def resolve_evaluation(cat: Catalog, run_id: int) -> RunRow:
@@ -238,7 +251,7 @@ def group_figure(store: Store | Catalog, matrix: Matrix, group: str, role: str =
         _axes, handles, texts = draw_trace(sub, t, alpha, threshold_deg=threshold_deg)
         sub.suptitle(wrap_title(f"Experiment {key}: {ev.exp_description} ({_who(cat.by_id.get(ev.parent_run_id), ev)}, "
                                 f"evaluation run {ev.id}, "
-                                f"T = {float(ev.config.get('horizon_s', t[-1])):g} s)", 110), fontsize=8)
+                                f"T = {_horizon(ev, t[-1]):g} s)", 110), fontsize=8)
     fig.legend(handles, texts, loc="outside lower center", ncol=min(len(texts), 7), fontsize=7, frameon=False)
     fig.suptitle(wrap_title(short, 100), fontsize=10)
     paths = _save(fig, Path(out_dir) / f"group_{group}_{role}_{prof}_trace")
@@ -253,10 +266,10 @@ def _smooth(values: Sequence[float], window: int) -> np.ndarray:
 
 
 def _buffer_roles(cat: Catalog, exp: str, profile: str) -> list[tuple[Role, str]]:
-    ks = sorted({r.config.get("expert_buffer") for r in cat.runs
+    ks = sorted({s.expert_buffer for r in cat.runs
                  if r.kind == "learner" and r.exp_key == exp and r.profile == profile
-                 and r.config.get("method") == "gail" and r.config.get("learner") == "sac"
-                 and r.config.get("expert_buffer") is not None and r.config.get("expert_controller") is None})
+                 and (s := cat.spec(r)).method == "gail" and s.learner == "sac"
+                 and s.expert_buffer is not None and s.expert_controller is None})
     return [(Role(f"{k} expert transitions", "learner", expert_buffer=int(k)), LEARNER_REWARD) for k in ks]
 
 
@@ -351,7 +364,7 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     styles = ["-", "--", ":", "-."]
     for ax, (key, lines) in zip(axes.flat, panels):
-        imitated = {run.config.get("expert_run") for _, run, *_ in lines if run.kind == "learner"}
+        imitated = {cat.spec(run).expert_run for _, run, *_ in lines if run.kind == "learner"}
         groups = list(dict.fromkeys(lbl for lbl, *_ in lines))
         for lbl in groups:
             mine = [x for x in lines if x[0] == lbl]
@@ -364,7 +377,8 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
                 continue
             for k, (_lbl, run, _metric, steps, smooth) in enumerate(mine):
                 seed = f", seed {run.seed}" if run.seed is not None else ""
-                src = f", imitates run {run.config['expert_run']}" if run.config.get("expert_run") is not None else ""
+                ex = cat.spec(run).expert_run if run.kind == "learner" else None
+                src = f", imitates run {ex}" if ex is not None else ""
                 ax.plot(steps, smooth, lw=2.2 if run.id in imitated else 1.2, color=c, ls=styles[k % len(styles)],
                         label=f"{lbl} (run {run.id}{seed}{src})" + (": imitated" if run.id in imitated else ""))
         ax.set_title(wrap_title(f"Experiment {key}: {cat.matrix.experiment(key).description}"
@@ -432,13 +446,13 @@ def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = R
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), dpi=110, squeeze=False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    trainers = list(dict.fromkeys(r.config.get("trainer", "sb3") for r in rows.values() if r.id in run_ids))
+    trainers = list(dict.fromkeys(_trainer(r) for r in rows.values() if r.id in run_ids))
     order = [i for i in run_ids if i in rows]
     for ax, (metric, lines) in zip(axes.flat, panels):
         marker = "o" if metric.startswith(("eval_", "val_")) else None
         if band:
             for k, tr in enumerate(trainers):
-                mine = [(run, steps, y) for run, steps, y in lines if run.config.get("trainer", "sb3") == tr]
+                mine = [(run, steps, y) for run, steps, y in lines if _trainer(run) == tr]
                 if not mine:
                     continue
                 c = colors[k % len(colors)]
@@ -452,7 +466,7 @@ def runs_figure(store: Store, run_ids: Sequence[int], metrics: Sequence[str] = R
                 ax.fill_between(grid, mu - sd, mu + sd, color=c, alpha=0.2, lw=0)
                 ax.plot(grid, mu, lw=1.6, color=c, label=f"{tr}: mean of {len(mine)} runs ({ids})")
         for run, steps, y in ([] if band else lines):
-            tr = run.config.get("trainer", "sb3")
+            tr = _trainer(run)
             k = trainers.index(tr) if len(trainers) > 1 else order.index(run.id)
             ax.plot(steps, y, lw=1.2, marker=marker, ms=3,
                     color=colors[k % len(colors)], label=f"{tr}, seed {run.seed} (run {run.id})")

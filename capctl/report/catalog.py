@@ -1,0 +1,351 @@
+"""Which runs fill which cell of a report: the database's runs read once, each with its typed spec
+(:func:`capctl.runs.spec_of`), and the rules that pick a row's runs and say what is missing.
+
+Which runs make a row:
+
+* **expert**: finished expert runs of the experiment and profile, algorithm SAC, reward
+  ``refined`` (unless an ablation says otherwise);
+* **learner**: finished learner runs, method GAIL, generator SAC, all expert transitions
+  (``expert_buffer`` None), imitating a SAC / refined expert (unless an ablation says otherwise);
+* **PD**: the newest finished evaluation of the PD controller at the profile's horizon T.
+
+A run counts with the newest finished evaluation *at its own horizon T* (an evaluation made with
+``--horizon`` or another profile's T is not mixed in); with several runs of one seed, the newest
+finished one. A row whose runs are missing is not printed: the table's ``attrs["missing"]``
+says which run is missing and the commands that make it.
+
+Pure functions of the store and the matrix; neither torch nor MuJoCo is imported.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from capctl.config import Matrix
+from capctl.errors import CapctlError
+from capctl.report import queries
+from capctl.report.queries import RunRow
+from capctl.runs import ExpertSpec, RecordError, RunSpec, spec_of
+from capctl.store.db import Store
+
+__all__ = ["METRICS", "DEFAULT_PROFILE", "NothingToReport", "Missing", "Role", "EXPERT", "LEARNER", "PD", "Catalog",
+           "reports_at"]
+
+METRICS = tuple(queries.METRIC_COLUMNS.values())  # "RMS", "duty cycle", "max", "min"
+DEFAULT_PROFILE = "quick"  # the CLI's default profile, when the database has no evaluation yet
+
+class NothingToReport(CapctlError):
+    """A table or figure none of whose runs exist yet: the missing list says what to run."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, missing: Sequence[Missing] = ()) -> None:
+        super().__init__(message)
+        self.missing = list(missing)
+
+
+@dataclass(frozen=True)
+class Missing:
+    """A run a table row needs that is not in the database, and the commands that make it."""
+
+    exp: str
+    row: str
+    reason: str
+    commands: tuple[str, ...] = ()
+    role: Role | None = field(default=None, compare=False)  # what the row is (None: not a run of a role)
+    #: the run the row has but cannot use yet: finished without an evaluation at T, or to resume
+    run_id: int | None = field(default=None, compare=False)
+
+    def __str__(self) -> str:
+        text = f"experiment {self.exp}, {self.row}: {self.reason}"
+        if self.commands:
+            text += ": " + ", then ".join(self.commands)
+        return text
+
+
+@dataclass(frozen=True)
+class Role:
+    """What a row is: which runs of an experiment make it."""
+
+    label: str
+    kind: str  # "expert" | "learner" | "pd"
+    algo: str = "sac"  # expert: the algorithm's kind
+    reward: str = "refined"  # expert: the reward preset
+    method: str = "gail"  # learner: gail | bc
+    learner: str = "sac"  # learner: GAIL's generator
+    expert_buffer: int | None = None  # learner: expert transitions (None = all)
+
+    def describe(self, profile: str) -> str:
+        if self.kind == "pd":
+            return "PD controller evaluation"
+        if self.kind == "expert":
+            return f"{self.algo.upper()} expert (reward {self.reward}, profile {profile})"
+        buf = "all expert transitions" if self.expert_buffer is None else f"{self.expert_buffer} expert transitions"
+        what = f"GAIL-{self.learner.upper()} learner" if self.method == "gail" else f"{self.method.upper()} learner"
+        return f"{what} ({buf}, profile {profile})"
+
+
+EXPERT = Role("expert", "expert")
+LEARNER = Role("learner", "learner")
+PD = Role("PD", "pd")
+
+# --------------------------------------------------------------------------------- the catalog
+def _close(a: Any, b: Any) -> bool:
+    try:
+        return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-9)
+    except (TypeError, ValueError):
+        return False
+
+
+def reports_at(matrix: Matrix, exp: str, horizon_s: Any) -> str:
+    """Whose reports a controller's evaluation at ``horizon_s`` is a row of (every profile under which
+    the experiment's T is that; a controller has no training budget): ``in the reports of profiles
+    paper, quick``."""
+    at = [p for p in matrix.profiles if _close(matrix.env_spec(exp, profile=p).eval_horizon_s, horizon_s)]
+    if not at:
+        return "in no profile's reports"
+    return "in the reports of " + ("profile " if len(at) == 1 else "profiles ") + ", ".join(at)
+
+
+class Catalog:
+    """The database's runs and evaluation means, read once, and the row selection rules."""
+
+    def __init__(self, store: Store, matrix: Matrix) -> None:
+        self.store, self.matrix = store, matrix
+        everything = queries.runs(store)
+        # each run's typed spec; a run whose config does not read as its kind's spec (a newer
+        # capctl's, or no run's) is left out of every row and listed for the notes
+        self.specs: dict[int, RunSpec] = {}
+        self.unreadable: list[tuple[RunRow, str]] = []
+        for r in everything:
+            try:
+                self.specs[r.id] = spec_of(r.kind, r.config)
+            except RecordError as exc:
+                self.unreadable.append((r, str(exc)))
+        # runs whose recorded env may never be simulated or reported (the pre-fix misalignment):
+        # left out of every row, listed for the notes
+        self.invalid = [r for r in everything if r.id in self.specs and self.specs[r.id].env.problem()]
+        bad = {r.id for r in self.invalid}
+        self.runs = [r for r in everything if r.id in self.specs and r.id not in bad]
+        self.by_id = {r.id: r for r in self.runs}
+        self.means = queries.eval_means(store)
+        # by (evaluated run, policy_step): None for the run's own model, a step for the weights at
+        # that step (``capctl evaluate --step``), which is never taken for the run's own
+        self._evals: dict[tuple[int | None, int | None], list[RunRow]] = {}
+        for r in self.runs:
+            if r.kind == "evaluation" and r.status == "finished" and r.id in self.means:
+                self._evals.setdefault((r.parent_run_id, self.specs[r.id].policy_step), []).append(r)
+        for v in self._evals.values():
+            v.sort(key=lambda r: -r.id)
+
+    def spec(self, run: RunRow) -> RunSpec:
+        """The typed spec of a run (:func:`capctl.runs.spec_of` of its recorded config)."""
+        got = self.specs.get(run.id)
+        return got if got is not None else spec_of(run.kind, run.config)
+
+    def _sac_refined(self, run: RunRow | None) -> bool:
+        """An expert of SAC and the refined reward (what the paper's learners imitate)."""
+        s = self.spec(run) if run is not None else None
+        return isinstance(s, ExpertSpec) and s.algo.kind == "sac" and s.reward == "refined"
+
+    # ---- profile
+    def default_profile(self) -> tuple[str, int | None]:
+        """(profile of the newest finished evaluation, that evaluation's id); the CLI default if none."""
+        for ev in sorted((r for r in self.runs if r.kind == "evaluation" and r.status == "finished"),
+                         key=lambda r: -r.id):
+            parent = self.by_id.get(ev.parent_run_id) if ev.parent_run_id is not None else None
+            # the evaluated run's profile (an evaluation's own column records only its --profile flag)
+            prof = (parent.profile if parent else None) or ev.profile
+            if prof:
+                return prof, ev.id
+        return DEFAULT_PROFILE, None
+
+    def horizon(self, exp: str, profile: str) -> float:
+        """T of an experiment under a profile, as experiments.toml says now."""
+        try:
+            return float(self.matrix.env_spec(exp, profile=profile).eval_horizon_s)
+        except CapctlError:  # a profile the database knows and the matrix no longer does
+            return float(self.matrix.experiment(exp).eval_horizon_s)
+
+    # ---- runs
+    def matches(self, run: RunRow, role: Role, exp: str, profile: str) -> bool:
+        if run.kind != role.kind or run.exp_key != exp or run.profile != profile:
+            return False
+        s = self.spec(run)
+        if role.kind == "expert":
+            return s.algo.kind == role.algo and s.reward == role.reward
+        if s.method != role.method or s.expert_buffer != role.expert_buffer:
+            return False
+        if role.method == "gail" and s.learner != role.learner:
+            return False
+        if s.expert_controller is not None:  # imitates a classical controller: not a paper row
+            return False
+        ex = self.by_id.get(s.expert_run)  # the learner imitates a SAC expert of the refined reward
+        return ex is None or self._sac_refined(ex)
+
+    def candidates(self, role: Role, exp: str, profile: str) -> list[RunRow]:
+        return [r for r in self.runs if self.matches(r, role, exp, profile)]
+
+    def run_horizon(self, run: RunRow) -> float | None:
+        """T of the env a run recorded (None where its record has none)."""
+        return self.spec(run).env.eval_horizon_s
+
+    def evaluations(self, run_id: int | None, step: int | None = None) -> list[RunRow]:
+        """Finished evaluations (with results) of a run, newest first; ``None``: the baseline controllers'.
+        With ``step``: those of its weights at that step instead of its own model."""
+        return list(self._evals.get((run_id, step), []))
+
+    def evaluation_at_t(self, run: RunRow, step: int | None = None) -> RunRow | None:
+        """The newest finished evaluation of a run (with ``step``: of its weights at that step) at
+        the run's own horizon T."""
+        t = self.run_horizon(run)
+        for ev in self.evaluations(run.id, step):
+            if t is None or _close(self.spec(ev).horizon_s, t):
+                return ev
+        return None
+
+    def pd_evaluations(self, exp: str) -> list[RunRow]:
+        """The finished PD evaluations of an experiment, newest first, whatever their profile and T."""
+        return [ev for ev in self.evaluations(None) if ev.exp_key == exp and self.spec(ev).controller == "pd"]
+
+    def pd_evaluation(self, exp: str, profile: str) -> RunRow | None:
+        """The newest PD evaluation at this profile's T: a controller has no training budget, so one
+        evaluated under any profile (or none) counts for every profile whose T it was evaluated at."""
+        t = self.horizon(exp, profile)
+        return next((ev for ev in self.pd_evaluations(exp) if _close(self.spec(ev).horizon_s, t)), None)
+
+    def newest_finished(self, kind: str, exp: str, pred=lambda r: True) -> RunRow | None:
+        rows = [r for r in self.runs if r.kind == kind and r.exp_key == exp and r.status == "finished" and pred(r)]
+        return rows[-1] if rows else None
+
+    # ---- selection
+    def select(self, role: Role, exp: str, profile: str) -> tuple[list[tuple[RunRow, RunRow]], list[Missing]]:
+        """([(run, its evaluation)] one per seed, [what is missing]) for one row."""
+        if role.kind == "pd":
+            ev = self.pd_evaluation(exp, profile)
+            if ev is not None:
+                return [(ev, ev)], []
+            t = self.horizon(exp, profile)
+            why = f"no finished PD evaluation at T = {t:g} s"
+            other = next(iter(self.pd_evaluations(exp)), None)
+            if other is not None:  # say where the one there is counts, so it is not taken for lost
+                h = self.spec(other).horizon_s
+                why += f" (run {other.id} is at T = {float(h):g} s: {reports_at(self.matrix, exp, h)})"
+            return [], [Missing(exp, role.label, why,
+                                (f"capctl evaluate --exp {exp} --controller pd --profile {profile}",), role)]
+        cands = self.candidates(role, exp, profile)
+        used, missing = [], []
+        finished = self.finished_per_seed(role, exp, profile)
+        for r in finished:
+            seed = r.seed
+            ev = self.evaluation_at_t(r)
+            if ev is not None:
+                used.append((r, ev))
+                continue
+            t = self.run_horizon(r)
+            others = self.evaluations(r.id)
+            why = f"{role.describe(profile)} run {r.id} (seed {seed}) has no finished evaluation"
+            if t is not None:
+                why += f" at its T = {t:g} s"
+            if others:
+                why += " (only at T = " + ", ".join(sorted({f"{float(self.spec(o).horizon_s):g} s"
+                                                           for o in others})) + ")"
+            missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role, r.id))
+        if not finished:
+            missing.append(replace(self.missing_run(role, exp, profile, cands), role=role))
+        return used, missing
+
+    def finished_per_seed(self, role: Role, exp: str, profile: str) -> list[RunRow]:
+        """The newest finished run of each seed that makes this row, by seed."""
+        per_seed: dict[int | None, RunRow] = {}
+        for r in self.candidates(role, exp, profile):
+            if r.status == "finished":
+                per_seed[r.seed] = r  # runs are oldest first: the newest of each seed wins
+        return [per_seed[s] for s in sorted(per_seed, key=lambda s: (s is None, s or 0))]
+
+    def evaluate_command(self, run: RunRow, profile: str) -> str:
+        """``capctl evaluate --run N --profile P``: the evaluation of a run at its own T (``--profile``
+        left out where that profile's T is no longer the run's: it would evaluate at another T)."""
+        cmd = f"capctl evaluate --run {run.id}"
+        try:
+            t = self.matrix.profile(profile).eval_horizon_s
+        except CapctlError:  # a profile the database knows and the matrix no longer does
+            return cmd
+        own = self.run_horizon(run)
+        if run.profile == profile and (t is None or own is None or _close(t, own)):
+            cmd += f" --profile {profile}"
+        return cmd
+
+    def missing_run(self, role: Role, exp: str, profile: str, cands: list[RunRow]) -> Missing:
+        desc = role.describe(profile)
+        running = [r for r in cands if r.status == "running"]
+        broken = [r for r in cands if r.status in ("interrupted", "failed", "stale")]
+        if role.kind == "expert":
+            flags = _expert_flags(self.matrix, role)
+            if running:
+                return Missing(exp, role.label, f"no finished {desc}: run {running[-1].id} is still running")
+            if broken:  # train expert evaluates what it hands on: one command makes the row
+                r = broken[-1]
+                seed = f" --seed {r.seed}" if r.seed else ""
+                return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
+                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",),
+                               run_id=r.id)
+            return Missing(exp, role.label, f"no finished {desc}",
+                           (f"capctl train expert --exp {exp}{flags} --profile {profile}",))
+        flags = _imitate_flags(self, role, exp, profile)
+        if running:
+            return Missing(exp, role.label, f"no finished {desc}: run {running[-1].id} is still running")
+        if broken:
+            r = broken[-1]
+            seed = f" --seed {r.seed}" if r.seed else ""
+            return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
+                           (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
+        imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
+        expert = self.newest_finished("expert", exp, lambda r: self._sac_refined(r) and r.profile == profile)
+        if expert is None:
+            return Missing(exp, role.label, f"no finished {desc}, and no finished SAC expert (profile {profile}) "
+                                            "to imitate",
+                           (f"capctl train expert --exp {exp} --profile {profile}", f"capctl rollout --exp {exp}",
+                            imitate))
+        rollout = self.newest_finished("rollout", exp)
+        if rollout is not None and rollout.parent_run_id == expert.id:
+            return Missing(exp, role.label, f"no finished {desc}", (imitate,))
+        own = self.newest_finished("rollout", exp, lambda r: r.parent_run_id == expert.id)
+        if own is not None:  # imitate takes the newest rollout by default, which is another expert's
+            return Missing(exp, role.label, f"no finished {desc}",
+                           (imitate.replace(" --profile ", f" --rollout {own.id} --profile "),))
+        newest = self.newest_finished("expert", exp, self._sac_refined)
+        ro = f"capctl rollout --exp {exp}" + ("" if newest is not None and newest.id == expert.id
+                                               else f" --run {expert.id}")
+        return Missing(exp, role.label, f"no finished {desc}, and no rollouts of expert run {expert.id}", (ro, imitate))
+
+
+def _expert_flags(matrix: Matrix, role: Role) -> str:
+    flags = ""
+    if role.algo != "sac":
+        name = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
+        flags += f" --algo {name}"
+    if role.reward != matrix.env.reward_name:
+        flags += f" --reward {role.reward}"
+    return flags
+
+
+def _imitate_flags(cat: Catalog, role: Role, exp: str, profile: str) -> str:
+    flags = ""
+    if role.method != "gail":
+        flags += f" --method {role.method}"
+    elif role.learner != "sac":
+        flags += f" --learner {role.learner}"
+        ppo = next((a for a in cat.matrix.algorithms.values() if a.kind == role.learner), None)
+        try:
+            budget = cat.matrix.profile(profile).budget(cat.matrix.experiment(exp).timesteps)
+        except CapctlError:
+            budget = None
+        if ppo is not None and budget is not None and budget < ppo.n_steps:
+            flags += f" --timesteps {ppo.n_steps}"  # one PPO rollout is the smallest GAIL round
+    if role.expert_buffer is not None:
+        flags += f" --expert-buffer {role.expert_buffer}"
+    return flags
