@@ -152,7 +152,7 @@ class _Spec:
     def _read(cls, d: Mapping[str, Any]) -> dict[str, Any]:
         _check_keys(f"a recorded {cls.KIND} config", d, set(cls.REQUIRED) | {"kind"}, set(cls.OPTIONAL))
         if d["kind"] != cls.KIND:
-            raise RecordError(f"a {d['kind']!r} config is not an {cls.KIND} run's")
+            raise RecordError(f"a config of kind {d['kind']!r} is no {cls.KIND} run's")
         out = {k: v for k, v in d.items() if k != "kind"}
         out["env"] = EnvRecord.from_record(d["env"])
         return out
