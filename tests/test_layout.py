@@ -14,10 +14,7 @@ MAX_LINES = 550
 
 # Modules allowed over MAX_LINES, each with its reason. One algorithm may be that long; a module of
 # several jobs should be far shorter.
-LONG_MODULES = {
-    # issue 21: still to split
-    "report/tables.py": "issue 21: still to split (catalog, tables, render)",
-}
+LONG_MODULES: dict[str, str] = {}
 
 # Package-level import cycles that are known and still to be broken.
 KNOWN_CYCLES: set[frozenset[str]] = set()
@@ -108,6 +105,20 @@ def test_sqlalchemy_is_imported_only_under_the_store():
     not even in a function (a URL is parsed by :func:`capctl.store.db.password_hidden`)."""
     bad = [_rel(p) for p in _modules() if CAPCTL / "store" not in p.parents and _imports_module(p, "sqlalchemy")]
     assert not bad, f"only capctl/store/ may import sqlalchemy: {bad}"
+
+
+def test_run_specs_are_pure_values():
+    """capctl/runs/ (a run's identity as typed specs) imports neither the store nor torch, SB3, imitation or MuJoCo."""
+    bad = [(_rel(p), m) for p in sorted((CAPCTL / "runs").rglob("*.py"))
+           for m in ("capctl.store", "capctl.pipeline", "capctl.queue", "torch", "stable_baselines3", "imitation",
+                     "mujoco") if _imports_module(p, m)]
+    assert (CAPCTL / "runs" / "specs.py").is_file() and not bad, f"capctl/runs must stay pure values: {bad}"
+
+
+def test_the_tables_are_split_into_catalog_tables_render():
+    """report/tables.py (746 lines, three jobs) became the catalog, the tables and their rendering."""
+    sizes = {m: len((CAPCTL / "report" / f"{m}.py").read_text().splitlines()) for m in ("catalog", "tables", "render")}
+    assert all(n <= 360 for n in sizes.values()), sizes
 
 
 def test_reports_never_import_torch():
