@@ -239,3 +239,15 @@ def test_every_evaluation_writes_its_figure(tmp_path):
     assert not (results / "figures" / "exp02_pd_trace.png").exists() and not out2.reused
     assert out.run_id != out2.run_id
     st.dispose()
+
+
+def test_a_figure_saved_twice_is_the_same_bytes(tmp_path):
+    """A regenerated report bundle changes only where its figures do: no creation date in the PDF."""
+    from capctl.report import figures
+
+    t = np.arange(0.0, 100.0, 1.0)
+    alpha = np.stack([10 + 50 * np.exp(-t / 15.0)])
+    a = figures.plot_trace(t, alpha, tmp_path / "a", title="one")
+    b = figures.plot_trace(t, alpha, tmp_path / "b", title="one")
+    for x, y in zip(a, b, strict=True):
+        assert x.read_bytes() == y.read_bytes(), x.name

@@ -92,12 +92,13 @@ def draw_trace(container, time_s: np.ndarray, alpha_deg: np.ndarray, *, threshol
 
 
 def save(fig, stem: str | Path) -> list[Path]:
-    """``<stem>.png`` and ``<stem>.pdf``."""
+    """``<stem>.png`` and ``<stem>.pdf``, byte for byte the same for the same figure (no creation
+    date in the PDF), so a regenerated report bundle changes only where its figures do."""
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     out = [stem.with_name(stem.name + ".png"), stem.with_name(stem.name + ".pdf")]
     for p in out:
-        fig.savefig(p)
+        fig.savefig(p, metadata={"CreationDate": None} if p.suffix == ".pdf" else None)
     return out
 
 
