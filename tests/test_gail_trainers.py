@@ -163,6 +163,31 @@ def test_lean_generator_batches_follow_the_discriminator(matrix, demos, tmp_path
                                atol=0)
 
 
+def test_a_round_is_imitations_train_gen_then_the_discriminator(matrix, demos, tmp_path):
+    """``GailLearner.round`` trains its generator through imitation's public ``train_gen`` (the episode
+    callback riding in ``gen_callback``); the lockstep learners, whose generators step together, do the
+    same round by hand: ``learn`` with both callbacks, then ``train_discriminator``. Both give the same
+    bits, the episodes are reported, and ``gen_callback`` is left as it was."""
+    seen = {"round": [], "by hand": []}
+    a = _gail(matrix, demos, tmp_path, seed=3, total=400, per_round=200)
+    own = a.trainer.gen_callback
+    stats_a = [a.round(lambda step, vals: seen["round"].append(step)) for _ in range(2)]
+    assert a.trainer.gen_callback is own
+    b = _gail(matrix, demos, tmp_path / "b", seed=3, total=400, per_round=200)
+    stats_b = []
+    for _ in range(2):
+        cb = imitate._TrueRewardCallback(lambda step, vals: seen["by hand"].append(step))
+        b.gen.learn(total_timesteps=b.trainer.gen_train_timesteps, reset_num_timesteps=False,
+                    callback=[b.trainer.gen_callback, cb])
+        stats_b.append(b.train_discriminator())
+    assert stats_a == stats_b and seen["round"] == seen["by hand"] and seen["round"]
+    pa, pb = _params(a.gen), _params(b.gen)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert all(torch.equal(x, y) for x, y in zip(a.trainer.reward_train.state_dict().values(),
+                                                  b.trainer.reward_train.state_dict().values()))
+    assert a.trainer._global_step == b.trainer._global_step == 2
+
+
 def test_trainer_is_checked(matrix, demos, tmp_path):
     with pytest.raises(ValueError, match="lean or sb3"):
         _gail(matrix, demos, tmp_path, trainer="lockstep")

@@ -250,22 +250,35 @@ class GailLearner:
     reward_fn_holder: dict
 
     def round(self, on_episode=None) -> dict[str, float]:
-        """Generator for ``gen_train_timesteps`` steps, then the discriminator updates; its stats."""
+        """Generator for ``gen_train_timesteps`` steps (imitation's own ``train_gen``), then the
+        discriminator updates; its stats. ``train_gen`` passes ``gen_callback`` to the generator's
+        ``learn`` (a ``callback`` in its ``learn_kwargs`` would be a duplicate keyword), so the episode
+        callback rides along in ``gen_callback`` for this round and is taken off again after it."""
         cb = _TrueRewardCallback(on_episode)
-        callbacks = [cb] if self.trainer.gen_callback is None else [self.trainer.gen_callback, cb]
-        with self.trainer.logger.accumulate_means("gen"):
-            self.gen.learn(total_timesteps=self.trainer.gen_train_timesteps, reset_num_timesteps=False,
-                           callback=callbacks)
-        return self.train_discriminator()
+        own = self.trainer.gen_callback
+        self.trainer.gen_callback = [cb] if own is None else [own, cb]
+        try:
+            self.trainer.train_gen()
+        finally:
+            self.trainer.gen_callback = own
+        return self._discriminator_updates()
 
     def train_discriminator(self) -> dict[str, float]:
-        """The second half of a round: the generator's new trajectories into the discriminator's buffer
-        (imitation's ``train_gen`` after its ``learn``), then ``n_disc_updates_per_round`` updates."""
+        """The second half of a round for a generator that was stepped outside ``train_gen`` (the
+        lockstep learners step their generators together, :mod:`capctl.agents.gail_lockstep`): the
+        generator's new trajectories into the discriminator's buffer as ``train_gen`` does after its
+        ``learn``, then the updates. Here imitation offers no public call: ``train_gen`` always runs
+        one generator's ``learn`` first, so its tail (the round counter, the fixed-horizon check, the
+        store into the discriminator's buffer) is repeated on imitation's private members."""
         self.trainer._global_step += 1  # imitation's round counter (train_gen's own; logging only)
         gen_trajs, ep_lens = self.trainer.venv_buffering.pop_trajectories()
         self.trainer._check_fixed_horizon(ep_lens)  # private: train_gen's check, kept for its warning
         if gen_trajs:  # private: train_gen stores into this buffer; there is no public way to
             self.trainer._gen_replay_buffer.store(im_rollout.flatten_trajectories_with_rew(gen_trajs))
+        return self._discriminator_updates()
+
+    def _discriminator_updates(self) -> dict[str, float]:
+        """``n_disc_updates_per_round`` discriminator updates (imitation's public ``train_disc``)."""
         stats: dict[str, list[float]] = {}
         for _ in range(self.trainer.n_disc_updates_per_round):
             with networks.training(self.trainer.reward_train):
