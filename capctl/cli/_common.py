@@ -266,13 +266,7 @@ def check_horizon(horizon: float | None) -> None:
 
 
 def check_timing(stale_after: float, heartbeat: float) -> None:
-    """``--stale-after`` and ``--heartbeat``: a pair under which a live job never looks dead
-    (:func:`capctl.queue.check_timing`'s rule, named by the options)."""
-    from capctl.queue import STALE_HEARTBEATS
+    """``--stale-after`` and ``--heartbeat``: :func:`capctl.queue.check_timing`, naming the options."""
+    from capctl.queue import check_timing as check
 
-    if not (math.isfinite(heartbeat) and heartbeat > 0):
-        raise UserError(f"--heartbeat must be a finite number of seconds > 0, got {heartbeat:g}")
-    if not math.isfinite(stale_after) or stale_after < STALE_HEARTBEATS * heartbeat:
-        raise UserError(f"--stale-after {stale_after:g} s is too short: a job heartbeats every {heartbeat:g} s "
-                        f"(--heartbeat), so a running job would look dead between heartbeats and run twice; use "
-                        f"at least {STALE_HEARTBEATS * heartbeat:g} s ({STALE_HEARTBEATS} heartbeats)")
+    check(stale_after, heartbeat, names=("--stale-after", "--heartbeat"))

@@ -25,14 +25,17 @@ HEARTBEAT_S = 10.0
 STALE_HEARTBEATS = 3
 
 
-def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S) -> None:
-    """Refuse a heartbeat / hand-back pair under which a live job would look dead (and run twice)."""
+def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S, *,
+                 names: tuple[str, str] = ("a stale-after of", "the heartbeat interval")) -> None:
+    """Refuse a heartbeat / hand-back pair under which a live job would look dead (and run twice).
+    ``names``: how the message calls the stale-after and the heartbeat (the CLI passes its options')."""
+    stale, beat = names
     if not (math.isfinite(heartbeat_s) and heartbeat_s > 0):
-        raise UserError(f"the heartbeat interval must be a finite number of seconds > 0, got {heartbeat_s:g}")
+        raise UserError(f"{beat} must be a finite number of seconds > 0, got {heartbeat_s:g}")
     if not math.isfinite(stale_after_s) or stale_after_s < STALE_HEARTBEATS * heartbeat_s:
-        raise UserError(f"a stale-after of {stale_after_s:g} s is too short: a job heartbeats every {heartbeat_s:g} s, "
-                        f"so a running job would look dead between heartbeats and run twice; use at least "
-                        f"{STALE_HEARTBEATS * heartbeat_s:g} s ({STALE_HEARTBEATS} heartbeats)")
+        raise UserError(f"{stale} {stale_after_s:g} s is too short: a job heartbeats every {heartbeat_s:g} s "
+                        f"({beat}), so a running job would look dead between heartbeats and run twice; use at "
+                        f"least {STALE_HEARTBEATS * heartbeat_s:g} s ({STALE_HEARTBEATS} heartbeats)")
 
 
 def dead_jobs(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[tuple[Job, str]]:
