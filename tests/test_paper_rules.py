@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 from typer.testing import CliRunner
 
-from capctl import paper, queue
+from capctl import paper, pipeline, queue
+from capctl.config import load_matrix
 from capctl.cli import app
 from capctl.report import tables
 from capctl.store import repo
@@ -130,3 +131,25 @@ def test_queue_missing_bad_input_exit_2_nothing_queued(tmp_path, args, msg):
     r = CliRunner().invoke(app, ["--results", str(results), *args])
     assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output, r.output
     assert not (results / "capctl.db").exists()
+
+
+def test_queue_missing_resumes_a_broken_sb3_expert_as_its_own_run(tmp_path):
+    """A failed SAC expert of SB3's own trainer (which records no trainer) is resumed by the job of
+    its own config: the job records ``sb3`` and makes the failed run's identity, not a new lean run."""
+    results = tmp_path / "results"
+    cli = lambda *a: CliRunner().invoke(app, ["--results", str(results), *a])
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--trainer", "sb3", "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    st = Store(f"sqlite:///{results / 'capctl.db'}", results)
+    (expert,) = [r for r in repo.list_runs(st) if r.kind == "expert"]
+    assert "trainer" not in expert.config
+    repo.end_run(st, expert.id, "failed", error="killed on purpose")
+    r = cli("queue", "--missing", "--baseline", "--exp", "1", "--profile", "smoke")
+    assert r.exit_code == 0, r.output
+    # the expert row's job resumes the failed run (the learner row queues its own expert, lean)
+    (job,) = [j for j in queue.jobs(st) if j.stage == "expert" and j.spec.get("trainer") == "sb3"]
+    assert job.status == "queued"
+    m = load_matrix()
+    cfg = pipeline.expert_config(m, "1", "sac", None, job.spec["seed"], "smoke", None, trainer=job.spec["trainer"])
+    assert repo.config_hash(cfg) == expert.config_hash  # the job resumes the failed run
+    st.dispose()

@@ -206,9 +206,9 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
         if role.kind == "pd":
             _pd_job(add, m.exp, profile)
             continue
-        # a broken run is resumed by the job of its own config (its seed and trainer)
-        # (SB3's own, recorded as no trainer, as None: the job of the default trainer, as before)
-        t = (None if (tr := spec_of(run.kind, run.config).trainer) == "sb3" else tr) if run is not None else trainer
+        # a broken run is resumed by the job of its own config (its seed and trainer: SB3's own, which
+        # a run records as no trainer, is named in the job, since the queue's default is lean)
+        t = spec_of(run.kind, run.config).trainer if run is not None else trainer
         for seed in ([run.seed or 0] if run is not None else seeds):
             if role.kind == "expert":
                 algo = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
