@@ -6,8 +6,8 @@ import pytest
 from typer.testing import CliRunner
 
 from capctl import paper, pipeline, queue
-from capctl.config import load_matrix
 from capctl.cli import app
+from capctl.config import load_matrix
 from capctl.report import tables
 from capctl.store import repo
 from capctl.store.db import Store
