@@ -48,3 +48,27 @@ def test_missing_summary_without_a_queue_that_takes_missing():
     assert line == ("4 runs missing: `capctl report --table 3 --profile smoke --missing` lists them, "
                     "`capctl queue --exp 2-4,11:1e-2 --profile smoke` then `capctl run` makes them")
     assert site.exp_spec(["1", "2", "5", "6", "7"]) == "1,2,5-7"
+
+
+def test_a_new_report_removes_what_the_last_one_wrote_and_it_does_not(tmp_path):
+    """A figure whose name changed (its group grew) does not linger beside the new one; a file the
+    report never wrote is left alone."""
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    m = load_matrix(ROOT / "experiments.toml")
+    out = tmp_path / "report"
+    try:
+        site.write_all(st, m, out, None)
+        listed = (out / site.MANIFEST).read_text().split("\n")[2:]
+        assert "index.md" in listed and "tables/table2.csv" in listed
+        old, mine = out / "figures" / "curves_old_group.png", out / "figures" / "my_notes.png"
+        old.write_bytes(b"x")
+        mine.write_bytes(b"y")
+        with (out / site.MANIFEST).open("a") as f:
+            f.write("figures/curves_old_group.png\n../../outside.txt\n")
+        (tmp_path / "outside.txt").write_text("keep")
+        site.write_all(st, m, out, None)
+    finally:
+        st.dispose()
+    assert not old.exists() and mine.exists() and (tmp_path / "outside.txt").exists()
+    assert (out / "index.md").exists() and (out / "tables" / "table2.csv").exists()
+    assert "figures/curves_old_group.png" not in (out / site.MANIFEST).read_text()

@@ -193,4 +193,25 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
     (outdir / "missing.md").write_text("\n".join(todo).rstrip() + "\n", encoding="utf-8")
     index = outdir / "index.md"
     index.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
+    written = [tdir / f"{df.attrs['name']}.{ext}" for df in frames for ext in ("md", "csv")]
+    written += [p for _, fig in figures for p in fig.paths] + [outdir / "missing.md", index]
+    _prune(outdir, written)
     return index
+
+
+MANIFEST = "manifest.txt"
+
+
+def _prune(outdir: Path, written: list[Path]) -> None:
+    """Remove what the last report into ``outdir`` wrote and this one did not (a figure of an
+    experiment group that has since grown, say), then record what this one wrote in
+    ``outdir/manifest.txt``. Only files a report listed there are ever removed."""
+    manifest = outdir / MANIFEST
+    now = sorted({p.relative_to(outdir).as_posix() for p in written})
+    before = manifest.read_text(encoding="utf-8").split("\n")[2:] if manifest.is_file() else []
+    for rel in set(before) - set(now):
+        p = outdir / rel
+        if rel and ".." not in Path(rel).parts and p.is_file():
+            p.unlink()
+    manifest.write_text("# the files `capctl report --all` wrote here; the next one removes those it no longer "
+                        "writes\n\n" + "\n".join(now) + "\n", encoding="utf-8")
