@@ -199,12 +199,12 @@ def evaluate_and_show(st, m, *, exp: str | None = None, controller: str | None =
                               f"{same[1]:.3g}" + (" (reproduced exactly)" if same[1] == 0 else ""),
                               highlight=False, soft_wrap=True)
     if plot and out.trace_path is not None:
-        from capctl.report import plots
+        from capctl.report import traces
 
-        stem = plots.trace_stem(results_dir() / "figures", m.experiment(ev.experiment.key).label, out.label)
+        stem = traces.trace_stem(results_dir() / "figures", m.experiment(ev.experiment.key).label, out.label)
         png = stem.with_name(stem.name + ".png")
         if out.reused or not png.exists():  # a new evaluation's figure is the pipeline's; a stored one's, drawn here
-            png = plots.evaluation_figure(st, out.run_id, stem.parent).paths[0]
+            png = traces.evaluation_figure(st, out.run_id, stem.parent).paths[0]
         console.print(f"figure: {png}  (pdf beside it)", highlight=False, soft_wrap=True)
 
 

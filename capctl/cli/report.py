@@ -1,9 +1,10 @@
 """``capctl report`` and ``capctl plot``: the paper's tables and figures from the results database.
 
 Options are parsed and checked here; the tables, figures and the ``--all`` directory are the
-library's (:mod:`capctl.report`: ``tables``, ``plots``, ``site``), which only reads the database
-(and the sha256-checked trace artifacts) and never imports torch or MuJoCo. A row or panel whose
-runs are missing is not printed: the missing runs are listed with the commands that make them.
+library's (:mod:`capctl.report`: ``tables``; ``traces``, ``groups``, ``curves``, ``run_curves``; ``site``),
+which only reads the database (and the sha256-checked trace artifacts) and never imports torch or MuJoCo.
+A row or panel whose runs are missing is not printed: the missing runs are listed with the commands that
+make them.
 """
 
 from __future__ import annotations
@@ -152,23 +153,23 @@ def plot_trace_cmd(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
 ) -> None:
     """alpha(t) from the six initial states: one evaluation, or one panel per experiment of a group."""
-    from capctl.report import plots
+    from capctl.report import groups, traces
 
     def build():
         if (run is None) == (exp_group is None):
             raise UserError("give either --run ID or --exp-group NAME")
-        if exp_group is not None and exp_group not in plots.GROUPS:
-            raise UserError(f"unknown experiment group {exp_group!r}; known: {', '.join(plots.GROUPS)}")
-        if role not in plots.ROLES:
-            raise UserError(f"unknown role {role!r}; known: {', '.join(plots.ROLES)}")
+        if exp_group is not None and exp_group not in groups.GROUPS:
+            raise UserError(f"unknown experiment group {exp_group!r}; known: {', '.join(groups.GROUPS)}")
+        if role not in groups.ROLES:
+            raise UserError(f"unknown role {role!r}; known: {', '.join(groups.ROLES)}")
         m = matrix()
         if profile is not None:
             m.profile(profile)
         st = store(create=False)
         if run is not None:
-            return plots.trace_figure(st, m, run, _figure_out(out))
+            return traces.trace_figure(st, m, run, _figure_out(out))
         else:
-            return plots.group_figure(st, m, exp_group, role, profile, _figure_out(out))
+            return groups.group_figure(st, m, exp_group, role, profile, _figure_out(out))
 
     _draw(build)
 
@@ -185,11 +186,11 @@ def plot_curves_cmd(
                                                               "band (default: a line per seed)")] = False,
 ) -> None:
     """Mean episode reward over timesteps: learner (true reward) vs expert, or an ablation."""
-    from capctl.report import plots
+    from capctl.report import curves
 
     def build():
         keys = _exps(exp)
-        if ablation is not None and ablation not in plots.CURVE_ABLATIONS and ablation != "reward":
+        if ablation is not None and ablation not in curves.CURVE_ABLATIONS and ablation != "reward":
             raise UserError(f"unknown ablation {ablation!r}; known: algo, learner, expert-buffer")
         m = matrix()
         for k in keys:
@@ -197,7 +198,7 @@ def plot_curves_cmd(
         if profile is not None:
             m.profile(profile)
         st = store(create=False)
-        return plots.curves_figure(st, m, keys, profile, ablation, window, _figure_out(out), band=band)
+        return curves.curves_figure(st, m, keys, profile, ablation, window, _figure_out(out), band=band)
 
     _draw(build)
 
@@ -215,11 +216,11 @@ def plot_runs_cmd(
                                                               "std band (default: a line per run)")] = False,
 ) -> None:
     """Metrics of several runs over timesteps, colored by trainer (e.g. SB3 vs lean vs lockstep seeds)."""
-    from capctl.report import plots
+    from capctl.report import run_curves
 
     def build():
-        return plots.runs_figure(store(create=False), int_list(run, "--run"),
-                                 tuple(metric) if metric else plots.RUN_METRICS, window, _figure_out(out), name,
-                                 band=band)
+        return run_curves.runs_figure(store(create=False), int_list(run, "--run"),
+                                      tuple(metric) if metric else run_curves.RUN_METRICS, window,
+                                      _figure_out(out), name, band=band)
 
     _draw(build)

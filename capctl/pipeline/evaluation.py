@@ -35,7 +35,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     ``step``: evaluate the run's weights at that step (a checkpoint, or the final weights at the
     run's last step, :func:`model_candidates`) instead of the model it hands on. Such an evaluation
     records ``policy_step`` in its config; the reports never take it for the run's own.
-    ``figure``: write the trace figure (capctl.report.plots.write_evaluation_figure) once it is stored."""
+    ``figure``: write the trace figure (capctl.report.traces.write_evaluation_figure) once it is stored."""
     if (run_id is None) == (controller is None):
         raise UserError("give a run id or a controller name (one of them)")
     if step is not None and run_id is None:
@@ -98,7 +98,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     repo.add_artifact(store, eval_id, "trace", trace, meta={"wall_s": res.wall_s, "n_steps": res.n_steps})
     repo.finish_run(store, eval_id, res.n_steps)
     if figure:  # every evaluation, queued or not, writes <results>/figures/<exp>_<what>_trace.{png,pdf}
-        from capctl.report.plots import write_evaluation_figure
+        from capctl.report.traces import write_evaluation_figure
 
         write_evaluation_figure(store, eval_id)
     return EvalOutcome(eval_id, res, False, rows, trace, label)

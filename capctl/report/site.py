@@ -98,7 +98,7 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
     """Every table (markdown + csv), every figure the database supports, ``outdir/missing.md`` and
     ``outdir/index.md`` (returned). ``profile=None``: the reports' default profile."""
     from capctl import __version__
-    from capctl.report import plots, tables
+    from capctl.report import curves, figbase, groups, tables, traces
 
     cat = tables.Catalog(st, m)
     prof, how = tables.resolve_profile(cat, profile)
@@ -145,18 +145,19 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
             for cell in df["evals"]:
                 eval_ids += [int(x) for x in str(cell).split() if x.isdigit()]
 
-    figures: list[tuple[str, plots.Figure]] = []
+    figures: list[tuple[str, figbase.Figure]] = []
     skipped: list[str] = []
     for eid in dict.fromkeys(eval_ids):
         try:
-            figures.append(("Evaluations: alpha(t) from the six initial states", plots.trace_figure(cat, m, eid, fdir)))
+            figures.append(("Evaluations: alpha(t) from the six initial states",
+                            traces.trace_figure(cat, m, eid, fdir)))
         except CapctlError as exc:  # its trace is missing or changed: the report says so and goes on
             skipped.append(f"trace of evaluation run {eid} ({exc})")
-    for group in plots.GROUPS:
+    for group in groups.GROUPS:
         lacking = []
-        for role in plots.ROLES:
+        for role in groups.ROLES:
             try:
-                figures.append(("Experiment groups", plots.group_figure(cat, m, group, role, prof, fdir)))
+                figures.append(("Experiment groups", groups.group_figure(cat, m, group, role, prof, fdir)))
             except tables.NothingToReport:
                 lacking.append(role)
         if lacking:
@@ -165,7 +166,7 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
     curve_sets += [(kind, list(tables.ABLATIONS[kind][0])) for kind in ("algo", "learner", "expert-buffer")]
     for abl, keys in curve_sets:
         try:
-            figures.append(("Learning curves", plots.curves_figure(cat, m, keys, prof, abl, out_dir=fdir, band=True)))
+            figures.append(("Learning curves", curves.curves_figure(cat, m, keys, prof, abl, out_dir=fdir, band=True)))
         except tables.NothingToReport:
             skipped.append(f"curves ({abl or 'learner vs expert'})")
 
