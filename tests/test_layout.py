@@ -121,6 +121,42 @@ def test_the_tables_are_split_into_catalog_tables_render():
     assert all(n <= 360 for n in sizes.values()), sizes
 
 
+#: the modules that became several (one job each) and the names they still re-export, private ones too
+SPLIT_SHIMS = {
+    "report/plots.py": ("report", ("traces", "groups", "curves", "run_curves", "figbase"),
+                        {"GROUPS", "ROLES", "CURVE_ABLATIONS", "EXPERT_REWARD", "LEARNER_REWARD", "RUN_METRICS",
+                         "Figure", "load_trace", "resolve_evaluation", "trace_figure", "trace_stem",
+                         "evaluation_figure", "write_evaluation_figure", "group_figure", "curves_figure",
+                         "runs_figure", "_band", "_smooth", "_grid", "_cat", "_save", "_who", "_what", "_horizon",
+                         "_trace_title", "_run_row", "_trainer", "_label", "_series_names", "_buffer_roles"}),
+    "agents/imitate.py": ("agents", ("rollouts", "generators", "gail", "bc"),
+                          {"RolloutStats", "make_venv", "generate_rollouts", "save_rollouts", "load_transitions",
+                           "subset", "GailLearner", "build_gail", "GAIL_TRAINERS", "LearnerSAC", "LearnerSB3SAC",
+                           "LearnerPPO", "ProcessedReward", "ReplayBufferRewardWrapper", "_TrueRewardCallback",
+                           "_GlobalProgress", "_as_float_tensor", "train_bc", "bc_policy", "save_bc_policy",
+                           "load_bc_policy", "bc_policy_function"}),
+}
+
+
+def _bound_names(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    return {a.asname or a.name for node in tree.body if isinstance(node, ast.ImportFrom) for a in node.names}
+
+
+def test_the_figures_and_imitation_are_split_into_modules_of_one_job():
+    """report/plots.py (487 lines: traces, groups, curves) and agents/imitate.py (430: rollouts, GAIL, BC)
+    became modules of a page or two; the old modules only re-export, every name callers used."""
+    for shim, (pkg, parts, names) in SPLIT_SHIMS.items():
+        sizes = {p: len((CAPCTL / pkg / f"{p}.py").read_text().splitlines()) for p in parts}
+        assert all(n <= 350 for n in sizes.values()), sizes
+        tree = ast.parse((CAPCTL / shim).read_text())
+        defs = [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
+        assert not defs, f"{shim} re-exports only: {defs}"
+        assert names <= _bound_names(CAPCTL / shim), f"{shim} lacks {sorted(names - _bound_names(CAPCTL / shim))}"
+        inner = [_rel(p) for p in _modules() if p != CAPCTL / shim
+                 and _imports_module(p, "capctl." + shim.removesuffix(".py").replace("/", "."))]
+        assert not inner, f"{inner} import {shim}: capctl imports from its parts (the re-export is for callers)"
+
 def test_reports_never_import_torch():
     bad = [_rel(p) for p in sorted((CAPCTL / "report").rglob("*.py")) if _imports_module(p, "torch")]
     assert not bad, f"capctl/report must not import torch: {bad}"

@@ -1,6 +1,6 @@
 """Several GAIL-SAC learners in one process: their generators trained in lockstep, networks stacked.
 
-N GAIL learners (:class:`~capctl.agents.imitate.GailLearner`, each built by ``build_gail`` as for a
+N GAIL learners (:class:`~capctl.agents.gail.GailLearner`, each built by ``build_gail`` as for a
 single run: its own env, demonstrations, discriminator, replay buffer and seed) play their GAIL
 rounds together. In a round every generator takes ``gen_train_timesteps`` environment steps, each
 followed by one SAC gradient step, all runs' updates stacked as
@@ -36,7 +36,8 @@ from collections.abc import Callable, Iterator, Sequence
 import numpy as np
 import torch as th
 
-from capctl.agents.imitate import GailLearner, LearnerSAC
+from capctl.agents.gail import GailLearner
+from capctl.agents.generators import LearnerSAC
 from capctl.agents.lockstep import LockstepSAC, RunRNG
 
 __all__ = ["LockstepGAIL", "run_streams"]

@@ -23,7 +23,7 @@ class _GailRun:
     store: Store
     row: _LearnerRow
     cfg: dict[str, Any]
-    g: Any  # capctl.agents.imitate.GailLearner
+    g: Any  # capctl.agents.gail.GailLearner
     start: int
 
     def __post_init__(self) -> None:
@@ -75,14 +75,14 @@ class _GailRun:
 
 def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
     """Build the GAIL learner of ``cfg`` and, for a resumed row, load its newest checkpoint."""
-    from capctl.agents import imitate as im
+    from capctl.agents.gail import build_gail
 
     total = cfg["total_timesteps"]
     algo_spec = _algo_from(cfg["algo"])
     trainer = cfg.get("trainer", "sb3")
-    g = im.build_gail(algo_spec, cfg["learner"], row.spec, row.demos, row.icfg, seed=cfg["seed"],
-                      total_timesteps=total, log_dir=row.rdir / "log", buffer_size=algo_spec.buffer_size,
-                      learning_starts=algo_spec.learning_starts, trainer="lean" if trainer == "lockstep" else trainer)
+    g = build_gail(algo_spec, cfg["learner"], row.spec, row.demos, row.icfg, seed=cfg["seed"],
+                   total_timesteps=total, log_dir=row.rdir / "log", buffer_size=algo_spec.buffer_size,
+                   learning_starts=algo_spec.learning_starts, trainer="lean" if trainer == "lockstep" else trainer)
     run_id = row.run_id
     if row.resumed:
         _resume_gail(store, run_id, g)

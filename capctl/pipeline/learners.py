@@ -111,7 +111,7 @@ class _LearnerRow:
 def _open_learner(store: Store, matrix: Matrix, cfg: dict[str, Any], ro, *, resume: bool | str,
                   force: bool) -> _LearnerRow | TrainOutcome:
     """The row of ``cfg`` (a :class:`TrainOutcome` instead when an identical run finished, unless ``force``)."""
-    from capctl.agents import imitate as im
+    from capctl.agents.rollouts import load_transitions
 
     method, seed, profile = cfg["method"], cfg["seed"], cfg["profile"]
     e = matrix.experiment(cfg["experiment"])
@@ -125,8 +125,8 @@ def _open_learner(store: Store, matrix: Matrix, cfg: dict[str, Any], ro, *, resu
         resume = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"]) is not None
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
     icfg = _imitation_from(cfg["imitation"])
-    demos = im.load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),
-                                cfg["expert_buffer"], seed)
+    demos = load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),
+                             cfg["expert_buffer"], seed)
     tag = f"{method}-{cfg['learner']}" if method == "gail" else "bc"
     if resume:
         prev = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"])
@@ -152,7 +152,7 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
     ``trainer``: the GAIL-SAC generator's update, ``"lean"`` (the default) or ``"sb3"``; ``"lockstep"``
     trains it as a lockstep group of one (:func:`imitate_lockstep`).
     """
-    from capctl.agents import imitate as im
+    from capctl.agents.bc import save_bc_policy, train_bc
 
     cfg, ro = learner_config(store, matrix, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
                              seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run, trainer=trainer)
@@ -166,9 +166,9 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
     rec, rdir, icfg = row.rec, row.rdir, row.icfg
     if method == "bc":
         with rec.recording(lambda: 0):
-            policy = im.train_bc(row.spec, row.demos, icfg, seed=seed, log_dir=rdir / "log", on_epoch=rec.metrics)
+            policy = train_bc(row.spec, row.demos, icfg, seed=seed, log_dir=rdir / "log", on_epoch=rec.metrics)
             path = rdir / "policy.pt"
-            im.save_bc_policy(policy, path)
+            save_bc_policy(policy, path)
             repo.add_artifact(store, row.run_id, "policy", path, step=icfg.bc_epochs)
         return TrainOutcome(row.run_id, "finished", 0)
 

@@ -99,13 +99,13 @@ def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profil
 
 def _record_rollout(store: Store, rid: int, e, policy, spec, seed: int, episodes: int | None,
                     timesteps: int | None) -> dict[str, Any]:
-    from capctl.agents import imitate
+    from capctl.agents.rollouts import generate_rollouts, save_rollouts
 
     rec = RunRecorder(store, rid)
     with rec.recording(lambda: 0):
-        trajs, stats = imitate.generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
+        trajs, stats = generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
         path = run_dir(store, rid, f"{e.label}-rollout") / "trajectories"
-        imitate.save_rollouts(trajs, path)
+        save_rollouts(trajs, path)
         meta = asdict(stats)
         repo.add_artifact(store, rid, "rollouts", path, meta=meta)
         rec.metrics(0, {f"rollout/{k}": float(v) for k, v in meta.items()})

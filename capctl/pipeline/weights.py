@@ -51,14 +51,14 @@ def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: i
     if step is not None:
         art = _weights_at(store, run, step)
     elif run.config.get("method") == "bc":
-        from capctl.agents import imitate
+        from capctl.agents.bc import bc_policy_function, load_bc_policy
 
         art = repo.latest_artifact(store, run.id, "policy")
         if art is None:
             raise CapctlError(f"run {run.id} has no recorded policy artifact")
         icfg = _imitation_from(run.config["imitation"])
         spec = env_spec_from_dict(run.config["env"], model_dir)
-        return imitate.bc_policy_function(imitate.load_bc_policy(spec, icfg, repo.verified_artifact_path(store, art)))
+        return bc_policy_function(load_bc_policy(spec, icfg, repo.verified_artifact_path(store, art)))
     elif checkpoint is not None:
         ckpts = {int(c.step): c for c in repo.artifacts_of(store, run.id, "checkpoint")}
         if checkpoint not in ckpts:
