@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import traceback
 from typing import Any
 
 import numpy as np
@@ -11,7 +10,7 @@ from capctl.config import Matrix, env_spec_from_dict, env_spec_to_dict
 from capctl.errors import UserError
 from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
 from capctl.evaluation.runner import make_controller
-from capctl.pipeline.runs import EvalOutcome, Progress, run_dir, sigterm_as_interrupt, start_run
+from capctl.pipeline.runs import EvalOutcome, Progress, RunRecorder, run_dir, start_run
 from capctl.pipeline.weights import _load_policy
 from capctl.runs import EnvRecord, EvaluationSpec
 from capctl.store import repo
@@ -78,25 +77,19 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     eval_id = start_run(store, e, name=f"{e.label}__eval__{label}", kind="evaluation", config=cfg,
                         parent_run_id=run_id, algo=controller or src.algo,
                         reward=spec.reward_name, profile=src.profile if run_id is not None else profile)
-    try:
-        with sigterm_as_interrupt():
-            res = evaluate_policy(spec, policy, progress=progress)
-    except KeyboardInterrupt:
-        repo.end_run(store, eval_id, "interrupted", "interrupted")
-        raise
-    except BaseException as exc:
-        repo.end_run(store, eval_id, "failed", "".join(traceback.format_exception_only(exc)).strip())
-        raise
-    init = initial_errors_deg(spec)
-    rows = [{"state_index": i, "initial_error_deg": float(init[i]), **res.per_state[i],
-             "episode_return": float(res.returns[i]), "rate_limit_exceeded_s": res.rate_limit_exceeded_s[i]}
-            for i in range(len(res.per_state))]
-    repo.add_eval_results(store, eval_id, rows)
-    d = run_dir(store, eval_id, f"{e.label}-eval-{label}")
-    trace = d / "trace.npz"
-    np.savez_compressed(trace, time_s=res.time_s, alpha_deg=res.alpha_deg.astype(np.float32))
-    repo.add_artifact(store, eval_id, "trace", trace, meta={"wall_s": res.wall_s, "n_steps": res.n_steps})
-    repo.finish_run(store, eval_id, res.n_steps)
+    done = {"steps": 0}
+    with RunRecorder(store, eval_id).recording(lambda: done["steps"]):  # finished, interrupted or failed
+        res = evaluate_policy(spec, policy, progress=progress)
+        init = initial_errors_deg(spec)
+        rows = [{"state_index": i, "initial_error_deg": float(init[i]), **res.per_state[i],
+                 "episode_return": float(res.returns[i]), "rate_limit_exceeded_s": res.rate_limit_exceeded_s[i]}
+                for i in range(len(res.per_state))]
+        repo.add_eval_results(store, eval_id, rows)
+        d = run_dir(store, eval_id, f"{e.label}-eval-{label}")
+        trace = d / "trace.npz"
+        np.savez_compressed(trace, time_s=res.time_s, alpha_deg=res.alpha_deg.astype(np.float32))
+        repo.add_artifact(store, eval_id, "trace", trace, meta={"wall_s": res.wall_s, "n_steps": res.n_steps})
+        done["steps"] = res.n_steps
     if figure:  # every evaluation, queued or not, writes <results>/figures/<exp>_<what>_trace.{png,pdf}
         from capctl.report.traces import write_evaluation_figure
 

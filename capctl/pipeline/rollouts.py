@@ -101,14 +101,13 @@ def _record_rollout(store: Store, rid: int, e, policy, spec, seed: int, episodes
                     timesteps: int | None) -> dict[str, Any]:
     from capctl.agents.rollouts import generate_rollouts, save_rollouts
 
-    rec = RunRecorder(store, rid)
-    with rec.recording(lambda: 0):
+    rec, done = RunRecorder(store, rid), {"steps": 0}
+    with rec.recording(lambda: done["steps"]):  # finished, interrupted or failed
         trajs, stats = generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
         path = run_dir(store, rid, f"{e.label}-rollout") / "trajectories"
         save_rollouts(trajs, path)
         meta = asdict(stats)
         repo.add_artifact(store, rid, "rollouts", path, meta=meta)
         rec.metrics(0, {f"rollout/{k}": float(v) for k, v in meta.items()})
-        repo.heartbeat(store, rid, stats.transitions)
-    repo.end_run(store, rid, "finished", timesteps_done=stats.transitions)
+        done["steps"] = stats.transitions
     return meta
