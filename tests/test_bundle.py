@@ -179,6 +179,16 @@ def test_import_then_reevaluation_recomputes_the_stored_metrics(full, tmp_path):
         assert len(new) == 6 and new == old  # recomputed from the shipped weights, bit for bit
 
 
+def test_an_export_that_adds_nothing_changes_no_byte(source, tmp_path):
+    """Exporting again before a new run finished leaves the bundle as it was (git sees no change)."""
+    out = tmp_path / "again"
+    _ok(_cli(source, "export", "--out", str(out), "--profile", "smoke"))
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    r = _ok(_cli(source, "export", "--out", str(out), "--profile", "smoke"))
+    assert "0 run(s) added" in r.output, r.output
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
 def test_import_twice_adds_nothing(full, tmp_path):
     dest = tmp_path / "twice"
     _ok(_cli(dest, "import", str(full)))

@@ -179,7 +179,10 @@ def export_bundle(store: Store, out: str | os.PathLike[str], *, profile: str | N
             for p in out.iterdir():
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
         raise
-    _compact(target)
+    if fresh or report.n_added:  # an export that adds nothing leaves the bundle's bytes as they were
+        _compact(target)
+    else:
+        target.dispose()
     left_by_bundle_id = {report.id_map[i]: v for i, v in left.items()}
     summary = _write_manifest(out, left_by_bundle_id)
     gi = out / ".gitignore"
@@ -231,11 +234,19 @@ def _write_manifest(out: Path, left: dict[int, dict[str, list[int]]]) -> dict[st
             "left_out": "checkpoints, replay buffers, discriminators, selection candidates, final weights "
                         "and rollout trajectories (capctl rollout remakes them from the shipped expert); "
                         "per run: kind -> [files, bytes]"}
-    body = json.dumps(head, indent=2)[:-2]
-    body += ',\n  "runs": [\n' + ",\n".join("    " + json.dumps(x) for x in lines) + "\n  ]\n}\n"
-    tmp = out / f".{BUNDLE_FILE}.tmp"
-    tmp.write_text(body, encoding="utf-8")
-    os.replace(tmp, out / BUNDLE_FILE)
+    def render(updated_at: str) -> str:
+        body = json.dumps({**head, "updated_at": updated_at}, indent=2)[:-2]
+        return body + ',\n  "runs": [\n' + ",\n".join("    " + json.dumps(x) for x in lines) + "\n  ]\n}\n"
+
+    try:
+        before = (out / BUNDLE_FILE).read_text(encoding="utf-8")
+        unchanged = before == render(json.loads(before)["updated_at"])  # only its time would change
+    except (OSError, ValueError, KeyError, TypeError):
+        unchanged = False
+    if not unchanged:
+        tmp = out / f".{BUNDLE_FILE}.tmp"
+        tmp.write_text(render(head["updated_at"]), encoding="utf-8")
+        os.replace(tmp, out / BUNDLE_FILE)
     return {"runs": head["runs_by_kind"], "files": head["files"], "file_bytes": head["file_bytes"],
             "db_bytes": db_bytes, "largest_file": head["largest_file_bytes"]}
 
