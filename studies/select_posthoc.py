@@ -18,6 +18,7 @@ from capctl import pipeline
 from capctl.agents import experts
 from capctl.config import env_spec_from_dict, load_matrix
 from capctl.evaluation.batch import evaluate_policy
+from capctl.runs import spec_of
 from capctl.store import repo
 from capctl.store.db import Store, default_db_url
 
@@ -33,7 +34,7 @@ def main() -> None:
     for run_id in (int(x) for x in args.run.split(",")):
         run = repo.get_run(store, run_id)
         spec = env_spec_from_dict(run.config["env"], None)
-        algo = pipeline._algo_from(run.config["algo"])
+        algo = spec_of(run.kind, run.config).algo
         final = repo.latest_artifact(store, run_id, "final_model") or repo.latest_artifact(store, run_id, "model")
         cands = pipeline.model_candidates(store, run_id)
         done = pipeline.validation_scores(store, run_id, sel)

@@ -23,7 +23,7 @@ import numpy as np
 from capctl.agents import experts
 from capctl.config import env_spec_from_dict
 from capctl.evaluation.runner import make_controller
-from capctl.pipeline import _algo_from
+from capctl.runs import spec_of
 from capctl.sim.task import AttitudeTask, evaluation_initial_states, evaluation_seeds, load_model
 from capctl.store import repo
 from capctl.store.db import Store, default_db_url
@@ -66,7 +66,7 @@ def main() -> None:
         art = next((c for c in repo.artifacts_of(store, run.id, "checkpoint") if c.step == args.checkpoint), None)
     if art is None:
         raise SystemExit(f"run {args.run} has no such model")
-    sac = experts.load_model(_algo_from(run.config["algo"]), repo.verified_artifact_path(store, art))
+    sac = experts.load_model(spec_of(run.kind, run.config).algo, repo.verified_artifact_path(store, art))
     for label, policy in ((f"run {args.run} @ {art.step}", experts.policy_function(sac)),
                           ("PD", make_controller(spec, "pd").act)):
         res = simulate(spec, policy, args.horizon)

@@ -39,9 +39,7 @@ from capctl.pipeline.runs import (
     start_run,
     warn,
 )
-from capctl.pipeline.runs import _algo_from as _algo_from
 from capctl.pipeline.runs import _drop_artifacts_after as _drop_artifacts_after
-from capctl.pipeline.runs import _imitation_from as _imitation_from
 from capctl.pipeline.selection import checkpoint_curve, checkpoint_evaluations, ranked, validate, validation_scores
 from capctl.pipeline.weights import _load_policy as _load_policy
 from capctl.pipeline.weights import _load_weights as _load_weights

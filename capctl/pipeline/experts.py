@@ -17,7 +17,6 @@ from capctl.pipeline.runs import (
     Progress,
     RunRecorder,
     TrainOutcome,
-    _algo_from,
     _drop_artifacts_after,
     run_dir,
     start_run,
@@ -183,12 +182,12 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
     if resume == "auto":  # the queue: resume an interrupted run of this config if there is one
         resume = repo.find_run(store, h, "expert", ["interrupted", "failed", "stale"]) is not None
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
-    algo_spec = _algo_from(cfg["algo"])
+    algo_spec = ExpertSpec.from_record(cfg).algo
     env = experts.make_env(spec)
 
     def build():
-        model = experts.build_model(algo_spec, env, seed, buffer_size=cfg["algo"]["buffer_size"],
-                                    learning_starts=cfg["algo"]["learning_starts"], trainer=model_trainer)
+        model = experts.build_model(algo_spec, env, seed, buffer_size=algo_spec.buffer_size,
+                                    learning_starts=algo_spec.learning_starts, trainer=model_trainer)
         if on_built is not None:
             on_built()
         return model

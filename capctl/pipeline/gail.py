@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from capctl.errors import CapctlError, UserError
-from capctl.pipeline.runs import RunRecorder, _algo_from, warn
+from capctl.pipeline.runs import RunRecorder, warn
+from capctl.runs import LearnerSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -78,8 +79,8 @@ def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
     from capctl.agents.gail import build_gail
 
     total = cfg["total_timesteps"]
-    algo_spec = _algo_from(cfg["algo"])
-    trainer = cfg.get("trainer", "sb3")
+    lspec = LearnerSpec.from_record(cfg)
+    algo_spec, trainer = lspec.algo, lspec.trainer
     g = build_gail(algo_spec, cfg["learner"], row.spec, row.demos, row.icfg, seed=cfg["seed"],
                    total_timesteps=total, log_dir=row.rdir / "log", buffer_size=algo_spec.buffer_size,
                    learning_starts=algo_spec.learning_starts, trainer="lean" if trainer == "lockstep" else trainer)

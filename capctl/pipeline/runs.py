@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from capctl.config import AlgoSpec, ImitationSpec
 from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
@@ -81,18 +80,6 @@ def run_dir(store: Store, run_id: int, name: str) -> Path:
     d = store.results_dir / "runs" / f"{run_id:05d}-{name}"
     d.mkdir(parents=True, exist_ok=True)
     return d
-
-
-def _imitation_from(cfg: dict[str, Any]):
-    """The ImitationSpec a learner run recorded (JSON lists back to tuples)."""
-    return ImitationSpec(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
-
-
-def _algo_from(cfg: dict[str, Any]):
-    """The AlgoSpec a run recorded (its ``net_arch`` list back to a tuple)."""
-    d = dict(cfg)
-    d["net_arch"] = tuple(d["net_arch"])
-    return AlgoSpec(**d)
 
 
 def warn(msg: str) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 
 from capctl.config import env_spec_from_dict
 from capctl.errors import CapctlError, UserError
-from capctl.pipeline.runs import _algo_from, _imitation_from
+from capctl.runs import spec_of
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -56,7 +56,7 @@ def _load_policy(store: Store, run, model_dir: Path | None = None, checkpoint: i
         art = repo.latest_artifact(store, run.id, "policy")
         if art is None:
             raise CapctlError(f"run {run.id} has no recorded policy artifact")
-        icfg = _imitation_from(run.config["imitation"])
+        icfg = spec_of(run.kind, run.config).imitation
         spec = env_spec_from_dict(run.config["env"], model_dir)
         return bc_policy_function(load_bc_policy(spec, icfg, repo.verified_artifact_path(store, art)))
     elif checkpoint is not None:
@@ -77,7 +77,7 @@ def _load_weights(store: Store, run, art):
     weights-only file a results bundle ships instead (:mod:`capctl.agents.slim`)."""
     from capctl.agents import experts
 
-    path, algo = repo.verified_artifact_path(store, art), _algo_from(run.config["algo"])
+    path, algo = repo.verified_artifact_path(store, art), spec_of(run.kind, run.config).algo
     if (art.meta or {}).get("format") is not None:
         from capctl.agents import slim
 
