@@ -128,7 +128,7 @@ SPLIT_SHIMS = {
                          "Figure", "load_trace", "resolve_evaluation", "trace_figure", "trace_stem",
                          "evaluation_figure", "write_evaluation_figure", "group_figure", "curves_figure",
                          "runs_figure", "_band", "_smooth", "_grid", "_cat", "_save", "_who", "_what", "_horizon",
-                         "_trace_title", "_run_row", "_trainer", "_label", "_series_names", "_buffer_roles"}),
+                         "_trace_title", "_trainer", "_label", "_series_names", "_buffer_roles"}),
     "agents/imitate.py": ("agents", ("rollouts", "generators", "gail", "bc"),
                           {"RolloutStats", "make_venv", "generate_rollouts", "save_rollouts", "load_transitions",
                            "subset", "GailLearner", "build_gail", "GAIL_TRAINERS", "LearnerSAC", "LearnerSB3SAC",

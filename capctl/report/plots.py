@@ -26,7 +26,6 @@ from capctl.report.groups import GROUPS, ROLES, group_figure
 from capctl.report.run_curves import RUN_METRICS, runs_figure
 from capctl.report.run_curves import _trainer as _trainer
 from capctl.report.traces import _horizon as _horizon
-from capctl.report.traces import _run_row as _run_row
 from capctl.report.traces import _trace_title as _trace_title
 from capctl.report.traces import _what as _what
 from capctl.report.traces import _who as _who

@@ -111,23 +111,14 @@ def trace_stem(out_dir: str | Path, exp_label: str, what: str) -> Path:
     return Path(out_dir) / f"{exp_label}_{what}_trace"
 
 
-def _run_row(run) -> RunRow:
-    """A RunRow of an ORM run (as repo.get_run returns it)."""
-    e = run.experiment
-    return RunRow(id=run.id, kind=run.kind, status=run.status, exp_key=e.key, exp_number=e.number,
-                  exp_variant=e.variant, exp_description=e.description, parent_run_id=run.parent_run_id,
-                  profile=run.profile, seed=run.seed, algo=run.algo, reward=run.reward, started_at=run.started_at,
-                  timesteps_done=int(run.timesteps_done or 0), config=dict(run.config or {}))
-
-
 def evaluation_figure(store: Store, eval_run_id: int, out_dir: str | Path | None = None) -> Figure:
     """The trace figure of one evaluation run, from its database row and trace artifact alone (no
     catalog of the whole database): what every evaluation writes, queued or not, under
     ``<results>/figures`` by default."""
-    ev = _run_row(repo.get_run(store, eval_run_id))
+    ev = repo.get_run(store, eval_run_id)
     if ev.kind != "evaluation":
         raise UserError(f"run {eval_run_id} is a {ev.kind} run, not an evaluation")
-    parent = _run_row(repo.get_run(store, ev.parent_run_id)) if ev.parent_run_id is not None else None
+    parent = repo.get_run(store, ev.parent_run_id) if ev.parent_run_id is not None else None
     t, alpha = load_trace(store, ev.id)
     title = _trace_title(ev, parent, float(t[-1]))
     out = Path(out_dir) if out_dir is not None else Path(store.results_dir) / "figures"
