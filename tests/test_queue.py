@@ -155,6 +155,27 @@ def test_worker_trains_ready_experts_in_lockstep(store, results):
     assert {j.run_id for j in queue.jobs(store) if j.stage == "expert"} == {r.id for r in runs}
 
 
+def test_short_jobs_go_first_so_that_ready_learners_train_as_one_lockstep_group(store):
+    """Claims as a worker with --lockstep 2 makes them (nothing runs: each claimed job is marked done).
+    Rollouts and evaluations are taken before the long stages, so both experiments' rollouts are
+    done before a learner is claimed, and the two learners go as one group. Oldest-first took
+    experiment 1's learner as soon as its rollout was done, alone (experiment 2's rollout was younger)."""
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1", "2"], profile="smoke", trainer="lockstep", baseline=False)
+    taken = []
+    while (job := queue.claim(store, "w")) is not None:
+        group = queue.claim_lockstep(store, "w", job, 2)
+        taken.append([j.label for j in group])
+        for j in group:
+            queue.finish(store, j.id, None, "w")
+    learners = [g for g in taken if any(label.startswith("gail-sac") for label in g)]
+    assert learners == [["gail-sac exp 1 seed 0 (lockstep)", "gail-sac exp 2 seed 0 (lockstep)"]], taken
+    first_learner = taken.index(learners[0])
+    assert [g[0].split()[0] for g in taken[:first_learner]] == ["expert", "rollout", "rollout", "evaluate", "evaluate"]
+    assert [g[0].split()[0] for g in taken[first_learner + 1:]] == ["evaluate", "evaluate"]
+    assert {j.status for j in queue.jobs(store)} == {"done"}
+
+
 def test_a_jobs_run_never_depends_on_the_worker_that_claims_it(tmp_path):
     """The same queue drained by a worker with --lockstep 1 and by one with --lockstep 3 makes runs of
     the same identities; jobs queued with the default trainer are never grouped."""

@@ -16,13 +16,19 @@ from capctl.store.jobs import fail, finish, hand_back
 from capctl.store.jobs import heartbeat as job_heartbeat
 from capctl.store.models import Job
 
-__all__ = ["JOB_STALE_AFTER_S", "HEARTBEAT_S", "STALE_HEARTBEATS", "check_timing", "dead_jobs", "requeue_stale",
-           "adopt", "claim", "job_heartbeat", "finish", "fail", "hand_back"]
+__all__ = ["JOB_STALE_AFTER_S", "HEARTBEAT_S", "STALE_HEARTBEATS", "SHORT_FIRST", "check_timing", "dead_jobs",
+           "requeue_stale", "adopt", "claim", "job_heartbeat", "finish", "fail", "hand_back"]
 
 JOB_STALE_AFTER_S = 120.0
 HEARTBEAT_S = 10.0
 #: ``stale_after_s`` must span this many heartbeats: a live job must never look dead between two
 STALE_HEARTBEATS = 3
+#: Stages claimed before the others when ready: minutes where an expert or a learner takes hours.
+#: Each finished one makes its dependents ready sooner, and rollouts first means that the learners
+#: they feed become ready together, so that a worker with ``--lockstep N`` trains them as one group
+#: instead of taking the first one alone (the oldest-first order took a learner as soon as its own
+#: rollout was done, before the next experiment's rollout had run).
+SHORT_FIRST = ("rollout", "evaluate")
 
 
 def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S, *,
@@ -83,9 +89,10 @@ def adopt(store: Store, job_id: int, worker: str) -> Job | None:
 
 def claim(store: Store, worker: str, stale_after_s: float = JOB_STALE_AFTER_S,
           stages: Iterable[str] | None = None) -> Job | None:
-    """Atomically take the oldest ready job: at most one worker gets each."""
+    """Atomically take a ready job, at most one worker each: the oldest of the short stages
+    (:data:`SHORT_FIRST`) if one is ready, else the oldest ready job."""
     requeue_stale(store, stale_after_s)
-    for jid in jobs.ready_ids(store, stages, limit=20):
+    for jid in jobs.ready_ids(store, stages, limit=20, first=SHORT_FIRST):
         job = jobs.take(store, jid, worker)
         if job is not None:
             return job

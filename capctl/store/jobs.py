@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-from sqlalchemy import and_, exists, func, select, update
+from sqlalchemy import and_, case, exists, func, select, update
 from sqlalchemy.orm import aliased
 
 from capctl.store.db import Store, utcnow
@@ -64,11 +64,16 @@ def queued_ids(store: Store) -> list[int]:
         return list(s.scalars(select(Job.id).where(Job.status == "queued")))
 
 
-def ready_ids(store: Store, stages: Iterable[str] | None = None, limit: int = 20) -> list[int]:
-    """The oldest queued jobs (of these stages) whose dependencies are all done, oldest first."""
+def ready_ids(store: Store, stages: Iterable[str] | None = None, limit: int = 20,
+              first: Sequence[str] = ()) -> list[int]:
+    """The oldest queued jobs (of these stages) whose dependencies are all done, oldest first; jobs
+    of the stages in ``first`` come before the others, in that order of stages."""
     dep = aliased(Job)
     not_done = exists().where(JobDep.job_id == Job.id, JobDep.depends_on == dep.id, dep.status != "done")
-    q = select(Job.id).where(Job.status == "queued", ~not_done).order_by(Job.id)
+    q = select(Job.id).where(Job.status == "queued", ~not_done)
+    if first:
+        q = q.order_by(case({s: i for i, s in enumerate(first)}, value=Job.stage, else_=len(first)))
+    q = q.order_by(Job.id)
     if stages is not None:
         q = q.where(Job.stage.in_(list(stages)))
     with store.session() as s:
