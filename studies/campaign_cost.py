@@ -1,0 +1,187 @@
+"""What the campaign cost, per phase, from the results database's own timestamps.
+
+    python studies/campaign_cost.py --results DIR [--results DIR ...] [--shipped results/quick]
+
+The shipped bundle leaves checkpoints out, so the times are read from the working databases that
+trained the runs (``--results``, any number: a run found in several is counted once, by its
+identity, from the one that trained it furthest); ``--shipped`` counts only the runs that are in
+that bundle.
+
+A run's phase is read from its typed spec (issue 18's phases): phase 2 is an ablation (a DDPG or
+previous-reward expert, a PPO learner, a learner of a smaller expert buffer), phase 3 a seed other
+than 0, phase 1 the rest; an evaluation or rollout takes the phase of the run it reads (a PD
+evaluation is phase 1).
+
+Training time of an expert or learner: the sum of the intervals between its consecutive checkpoints
+(``created_at``), except those that span a stop and a resume (longer than 3 x the run's median
+interval, as ``long_run_rate.py``), whose steps are counted at the run's median rate instead.
+Core time: each interval divided by the number of runs of one lockstep process, which checkpoint
+the same step at the same moment (within ``--together`` s): the runs of a lockstep group share one
+core. The steps before a run's first checkpoint are counted at its median rate too. Evaluations and
+rollouts count ``ended_at - started_at``, one core each. Every process ran on one torch thread,
+one process per core, so core time is what the campaign took from the machine; while the
+machine was shared (other work on the same cores) a run's rate, and so its core time, is worse
+than the machine alone would give.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+from capctl.runs.specs import spec_of
+from capctl.store import repo
+from capctl.store.db import Store, default_db_url
+
+TRAINED = ("expert", "learner")
+
+
+def phase_of(run, by_id) -> int:
+    """1, 2 or 3 (see the module's text)."""
+    spec = spec_of(run.kind, run.config)
+    if run.kind in ("evaluation", "rollout"):
+        parent = getattr(spec, "policy_run", None) or getattr(spec, "expert_run", None)
+        return phase_of(by_id[parent], by_id) if parent in by_id else 1
+    if run.kind == "expert":
+        ablation = spec.algo.name != "sac" or spec.reward != "refined"
+    else:
+        ablation = getattr(spec, "learner", "sac") != "sac" or getattr(spec, "expert_buffer", None) is not None
+    if ablation:
+        return 2
+    return 3 if spec.seed else 1
+
+
+def checkpoints(store: Store, runs) -> dict[int, list[tuple[int, float]]]:
+    """run id -> [(step, unix time)] of its checkpoints, by step."""
+    out = {}
+    for r in runs:
+        cks = sorted(repo.artifacts_of(store, r.id, "checkpoint"), key=lambda a: a.step or 0)
+        out[r.id] = [(a.step, a.created_at.timestamp()) for a in cks if a.step is not None]
+    return out
+
+
+def group_sizes(cks: dict[int, list[tuple[int, float]]], together_s: float) -> dict[tuple[int, int], int]:
+    """(run, step) -> how many runs saved a checkpoint of that step within ``together_s`` of it."""
+    by_step = defaultdict(list)
+    for rid, lst in cks.items():
+        for step, t in lst:
+            by_step[step].append((t, rid))
+    out = {}
+    for step, lst in by_step.items():
+        for t, rid in lst:
+            out[rid, step] = sum(1 for u, _ in lst if abs(u - t) <= together_s)
+    return out
+
+
+PARENTS = ("expert_run", "rollout_run", "policy_run")
+
+
+def identity(run, by_id) -> str:
+    """What a run is in any database: its config, with each run it reads replaced by that run's
+    identity (run ids differ between databases; a bundle's import renumbers them)."""
+    cfg = dict(run.config)
+    for k in PARENTS:
+        if cfg.get(k) in by_id:
+            cfg[k] = identity(by_id[cfg[k]], by_id)
+    return json.dumps([run.kind, run.seed, cfg], sort_keys=True)
+
+
+def training_cost(run, lst, sizes) -> tuple[float, float, float | None]:
+    """(training seconds, core seconds, median steps/s) of an expert or learner run; ``sizes``:
+    checkpoint step -> runs of its lockstep process."""
+    iv = [(a[0], b[0] - a[0], b[1] - a[1]) for a, b in zip(lst, lst[1:]) if b[1] > a[1] and b[0] > a[0]]
+    if not iv:
+        return 0.0, 0.0, None
+    typical = statistics.median(dt for _, _, dt in iv)
+    kept = [(s, n, dt) for s, n, dt in iv if dt <= 3 * typical]
+    rate = statistics.median(n / dt for _, n, dt in kept)
+    wall = sum(dt for _, _, dt in kept)
+    core = sum(dt / sizes.get(s + n, 1) for s, n, dt in kept)
+    # steps not inside a kept interval (before the first checkpoint, across a stop) at the median rate
+    share = core / wall if wall else 1.0
+    missing = (run.timesteps_done or 0) - sum(n for _, n, _ in kept)
+    extra = max(missing, 0) / rate
+    return wall + extra, core + extra * share, rate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", type=Path, action="append", help="a working results directory (repeat)")
+    ap.add_argument("--shipped", type=Path, default=None, help="count only the runs of this bundle")
+    ap.add_argument("--together", type=float, default=60.0,
+                    help="checkpoints of one step this close (s) are one lockstep process's")
+    ap.add_argument("--finished", action="store_true", help="finished runs only")
+    a = ap.parse_args()
+    shipped = None
+    if a.shipped is not None:
+        st = Store(default_db_url(a.shipped), results_dir=a.shipped, create=False)
+        ship = {r.id: r for r in repo.list_runs(st)}
+        shipped = {identity(r, ship) for r in ship.values()}
+        st.dispose()
+    best: dict[tuple, tuple] = {}  # identity -> (run, its database's runs by id, its checkpoints)
+    for d in a.results or [Path("results")]:
+        store = Store(default_db_url(d), results_dir=d, create=False)
+        by_id = {r.id: r for r in repo.list_runs(store)}
+        runs = [r for r in by_id.values() if not a.finished or r.status == "finished"]
+        cks = checkpoints(store, [r for r in runs if r.kind in TRAINED])
+        store.dispose()
+        for r in runs:
+            key = identity(r, by_id)
+            if shipped is not None and key not in shipped:
+                continue
+            if key not in best or (r.timesteps_done or 0) > (best[key][0].timesteps_done or 0):
+                best[key] = (r, by_id, cks.get(r.id, []))
+    # lockstep groups are found per database (runs of one process share one database)
+    sizes: dict[tuple[int, int, int], int] = {}
+    groups = defaultdict(dict)
+    for r, by_id, lst in best.values():
+        groups[id(by_id)][r.id] = lst
+    for db_key, cks in groups.items():
+        for (rid, step), n in group_sizes(cks, a.together).items():
+            sizes[db_key, rid, step] = n
+
+    rows = defaultdict(lambda: {"runs": 0, "steps": 0, "wall": 0.0, "core": 0.0})
+    rates = defaultdict(list)
+    for r, by_id, lst in best.values():
+        ph = phase_of(r, by_id)
+        row = rows[ph, r.kind]
+        row["runs"] += 1
+        if r.kind in TRAINED:
+            own = {s: sizes.get((id(by_id), r.id, s), 1) for s, _ in lst}
+            wall, core, rate = training_cost(r, lst, own)
+            row["steps"] += r.timesteps_done or 0
+            if rate is not None:
+                trainer = r.config.get("trainer", "sb3")
+                rates[r.kind, trainer, max(own.values(), default=1)].append(rate)
+        else:
+            wall = core = (r.ended_at - r.started_at).total_seconds() if r.ended_at and r.started_at else 0.0
+        row["wall"] += wall
+        row["core"] += core
+
+    print("| phase | kind | runs | steps trained | run hours | core-hours |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    for ph in sorted({p for p, _ in rows}):
+        tot = {"runs": 0, "steps": 0, "wall": 0.0, "core": 0.0}
+        for kind in ("expert", "learner", "rollout", "evaluation"):
+            row = rows.get((ph, kind))
+            if not row:
+                continue
+            for k in tot:
+                tot[k] += row[k]
+            print(f"| {ph} | {kind} | {row['runs']} | {row['steps']:,} | {row['wall'] / 3600:.1f} | "
+                  f"{row['core'] / 3600:.1f} |")
+        print(f"| {ph} | **all** | {tot['runs']} | {tot['steps']:,} | {tot['wall'] / 3600:.1f} | "
+              f"**{tot['core'] / 3600:.1f}** |")
+    print()
+    print("| kind | trainer | runs per process (most seen) | runs | steps/s per run (median of run medians) | range |")
+    print("| --- | --- | ---: | ---: | ---: | --- |")
+    for (kind, trainer, n), lst in sorted(rates.items()):
+        print(f"| {kind} | {trainer} | {n} | {len(lst)} | {statistics.median(lst):.0f} | "
+              f"{min(lst):.0f}-{max(lst):.0f} |")
+
+
+if __name__ == "__main__":
+    main()
