@@ -12,6 +12,11 @@ class CapctlError(Exception):
     exit_code = 1
 
 
+class RunTakenOver(CapctlError):
+    """A run this process was training was resumed by another process (its job was handed back while
+    this one was paused or cut off): this process stops writing to it, and leaves its row alone."""
+
+
 class UserError(CapctlError):
     """Bad input: a wrong option, an unknown experiment, an invalid config file."""
 

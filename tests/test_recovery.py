@@ -96,6 +96,38 @@ def test_handed_back_job_marks_the_dead_workers_run_stale(store):
     assert queue.jobs(store)[0].status == "queued"
 
 
+def test_a_process_whose_run_another_process_resumed_stops_and_writes_nothing_more(results, store):
+    """A worker paused past its stale-after (SIGSTOP, a lost network) has its job handed back, and the
+    next attempt resumes the same run in another process. When the first one wakes it must not go on
+    training that run beside the second: at its next heartbeat it stops (RunTakenOver), saves no
+    checkpoint, and leaves the row (status, holder, curve) to the process that holds it now. Real
+    training (smoke), the takeover by a real second process resuming the run's row."""
+    from capctl import pipeline
+    from capctl.errors import RunTakenOver
+
+    m = load_matrix()
+    took: list[int] = []
+
+    def progress(n: int, total: int) -> None:
+        if n >= 350 and not took:  # after the first checkpoint (300): another process resumes the run
+            (rid,) = [r.id for r in repo.list_runs(store, kind="expert")]
+            subprocess.run([sys.executable, "-c", "import sys; from capctl.store import repo; "
+                            "from capctl.store.db import Store; "
+                            "repo.reopen_run(Store(sys.argv[1], results_dir=sys.argv[2]), int(sys.argv[3]))",
+                            store.url, str(results), str(rid)], check=True, cwd=ROOT)
+            took.append(rid)
+
+    with pytest.raises(RunTakenOver, match=r"held by another process now"):
+        pipeline.train_expert(store, m, exp="1", profile="smoke", progress=progress)
+    (run,) = repo.list_runs(store, kind="expert")
+    assert took == [run.id] and run.status == "running" and run.pid != os.getpid()  # the other process's row
+    steps = [a.step for a in repo.artifacts_of(store, run.id, "checkpoint")]
+    assert steps == [300]  # the first process saved nothing after the takeover (smoke: 600 steps, every 300)
+    assert not repo.artifacts_of(store, run.id, "model")
+    assert not repo.heartbeat(store, run.id, 1, own=True)  # this process holds it no more
+    assert repo.heartbeat(store, run.id, 1)  # a write that does not ask who holds it still lands
+
+
 def test_a_zombie_worker_is_dead_at_once(store):
     """On this host a worker whose process is gone (a zombie counts as gone) is dead without waiting."""
     pid = _zombie()

@@ -220,6 +220,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         rec.flush()
 
     def on_checkpoint(model, step: int) -> None:
+        rec.heartbeat(step)  # nothing is saved once another process holds the run (RunTakenOver)
         rec.flush()
         zp = rdir / f"checkpoint_{step:09d}.zip"
         model.save(zp)
@@ -229,22 +230,23 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         if sel is not None:
             rec.metrics(step, validate(model, spec, sel))
             rec.flush()  # the checkpoint and its score land together
-        repo.heartbeat(store, run_id, step)
+        rec.heartbeat(step)
 
     def on_validate(model, step: int) -> None:
         """Score the policy between checkpoints; keep its weights only while they are the best so far."""
+        rec.heartbeat(step)
         rec.metrics(step, validate(model, spec, sel))
         rec.flush()
         scores, cands = validation_scores(store, run_id, sel), model_candidates(store, run_id)
         if ranked({k: v for k, v in scores.items() if k in cands or k == step})[0] == step:
             rec.replace_artifact("validation_best", rdir / f"model_val_{step:09d}.zip", model.save, step)
-        repo.heartbeat(store, run_id, step)
+        rec.heartbeat(step)
 
     every = int((sel or {}).get("every", 0))
     hooks = experts.TrainHooks(
         on_progress=(lambda n: progress(n, total)) if progress else None,
         on_episode=rec.metrics, on_checkpoint=on_checkpoint,
-        on_heartbeat=lambda n: repo.heartbeat(store, run_id, n),
+        on_heartbeat=rec.heartbeat,
         on_validate=on_validate if every else None,
         checkpoint_every=cfg["checkpoint_every"], validate_every=every)
     return _ExpertRun(run_id, cfg, model, env, start, rec, hooks, rdir, spec)

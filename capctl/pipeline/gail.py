@@ -48,6 +48,7 @@ class _GailRun:
 
     def checkpoint(self, step: int) -> None:
         store, rdir, g = self.store, self.row.rdir, self.g
+        self.rec.heartbeat(step)  # nothing is saved once another process holds the run (RunTakenOver)
         self.rec.flush()
         zp = rdir / f"checkpoint_{step:09d}.zip"
         g.gen.save(zp)
@@ -57,13 +58,13 @@ class _GailRun:
         repo.add_artifact(store, self.run_id, "discriminator", dp, step=step)
         if self.cfg["learner"] == "sac":
             self.rec.replace_artifact("replay_buffer", rdir / f"replay_{step:09d}.pkl", g.save_replay_buffer, step)
-        repo.heartbeat(store, self.run_id, step)
+        self.rec.heartbeat(step)
 
     def after_round(self, stats: dict[str, float]) -> None:
         """A round's discriminator stats into the curve, a heartbeat, a checkpoint when one is due."""
         n = self.steps
         self.rec.metrics(n, stats)
-        repo.heartbeat(self.store, self.run_id, n)
+        self.rec.heartbeat(n)
         if n - self.last_ckpt >= self.cfg["checkpoint_every"]:
             self.checkpoint(n)
             self.last_ckpt = n

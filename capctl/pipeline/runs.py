@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from capctl.errors import RunTakenOver
 from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
@@ -117,6 +118,16 @@ class RunRecorder:
         repo.add_metrics(self.store, self.run_id, self._buf)
         self._buf.clear()
 
+    def heartbeat(self, step: int | None = None) -> None:
+        """The run's heartbeat and steps done; :class:`~capctl.errors.RunTakenOver` when another
+        process has resumed the run since (this one was paused past its stale-after, or cut off
+        from the database, and its job went to another worker): this process must write no more."""
+        if not repo.heartbeat(self.store, self.run_id, step, own=True):
+            run = repo.get_run(self.store, self.run_id)
+            holder = f"{run.host}:{run.pid}, {run.status}" if run is not None else "the run is gone"
+            raise RunTakenOver(f"run {self.run_id} is held by another process now ({holder}), so "
+                               f"{repo.process_name()} stops training it and writes nothing more to it")
+
     def replace_artifact(self, kind: str, path: Path, save: Callable[[Path], None], step: int) -> None:
         """Write a new artifact of this kind and drop the older ones (the big replay buffers)."""
         _remove_artifacts(self.store, repo.artifacts_of(self.store, self.run_id, kind))
@@ -129,17 +140,21 @@ class RunRecorder:
         try:
             with sigterm_as_interrupt():
                 yield self
+        except RunTakenOver:
+            raise  # the run is another process's now: its curve and status are that one's to write
         except KeyboardInterrupt:
             _safe_flush(self.flush)
-            repo.end_run(self.store, self.run_id, "interrupted", "interrupted (Ctrl-C or SIGTERM)", steps_done())
+            repo.end_run(self.store, self.run_id, "interrupted", "interrupted (Ctrl-C or SIGTERM)", steps_done(),
+                         own=True)
             raise
         except BaseException as exc:
             _safe_flush(self.flush)
             repo.end_run(self.store, self.run_id, "failed", "".join(traceback.format_exception_only(exc)).strip(),
-                         steps_done())
+                         steps_done(), own=True)
             raise
+        self.heartbeat()  # refuses (RunTakenOver) before anything is written if another process holds the run
         self.flush()
-        repo.finish_run(self.store, self.run_id, steps_done())
+        repo.finish_run(self.store, self.run_id, steps_done(), own=True)
 
 
 def _safe_flush(flush: Callable[[], None]) -> None:

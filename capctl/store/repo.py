@@ -128,25 +128,36 @@ def reopen_run(store: Store, run_id: int) -> None:
                                                             host=this_host()))
 
 
-def heartbeat(store: Store, run_id: int, timesteps_done: int | None = None) -> None:
+def _run_row(run_id: int, own: bool) -> tuple:
+    """The run's row; with ``own``, only while this process holds it: the run's ``host`` and ``pid``
+    are this process's (a resume by another process, :func:`reopen_run`, makes them that one's)."""
+    q = (Run.id == run_id,)
+    return (*q, Run.host == this_host(), Run.pid == os.getpid()) if own else q
+
+
+def heartbeat(store: Store, run_id: int, timesteps_done: int | None = None, *, own: bool = False) -> bool:
+    """The run's heartbeat (and its steps done); ``own``: only while this process holds the run.
+    Whether a row was written."""
     values: dict[str, Any] = {"heartbeat_at": utcnow()}
     if timesteps_done is not None:
         values["timesteps_done"] = timesteps_done
     with store.session() as s:
-        s.execute(update(Run).where(Run.id == run_id).values(**values))
+        return s.execute(update(Run).where(*_run_row(run_id, own)).values(**values)).rowcount == 1
 
 
 def end_run(store: Store, run_id: int, status: str, error: str | None = None,
-            timesteps_done: int | None = None) -> None:
+            timesteps_done: int | None = None, *, own: bool = False) -> bool:
+    """Mark the run ended with ``status``; ``own``: only while this process holds it. Whether a row
+    was written."""
     values: dict[str, Any] = {"status": status, "ended_at": utcnow(), "error": error, "heartbeat_at": utcnow()}
     if timesteps_done is not None:
         values["timesteps_done"] = timesteps_done
     with store.session() as s:
-        s.execute(update(Run).where(Run.id == run_id).values(**values))
+        return s.execute(update(Run).where(*_run_row(run_id, own)).values(**values)).rowcount == 1
 
 
-def finish_run(store: Store, run_id: int, timesteps_done: int | None = None) -> None:
-    end_run(store, run_id, "finished", timesteps_done=timesteps_done)
+def finish_run(store: Store, run_id: int, timesteps_done: int | None = None, *, own: bool = False) -> bool:
+    return end_run(store, run_id, "finished", timesteps_done=timesteps_done, own=own)
 
 
 def add_artifact(store: Store, run_id: int, kind: str, path: str | os.PathLike[str], step: int | None = None,
