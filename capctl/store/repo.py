@@ -8,9 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
 from collections.abc import Iterable, Sequence
-from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +16,16 @@ from sqlalchemy import delete, func, select, update
 
 from capctl.errors import CapctlError, UserError
 from capctl.store.db import Store, utcnow
+from capctl.store.liveness import (
+    STALE_AFTER_S,
+    dead_reason,
+    end_own_runs,
+    mark_process_runs_stale,
+    mark_stale_runs,
+    parse_process,
+    process_name,
+    this_host,
+)
 from capctl.store.models import Artifact, EvalResult, Experiment, Metric, Run
 from capctl.store.records import RunRecord, load_runs
 
@@ -27,44 +35,6 @@ __all__ = [
     "list_runs", "mark_stale_runs", "latest_artifact", "metrics_of", "STALE_AFTER_S", "this_host", "process_name",
     "parse_process", "dead_reason", "end_own_runs", "mark_process_runs_stale",
 ]
-
-STALE_AFTER_S = 120.0
-
-
-# ------------------------------------------------------------------------------------ processes
-def this_host() -> str:
-    """The host name capctl records for runs and workers: ``$CAPCTL_HOST``, else the machine's."""
-    return os.environ.get("CAPCTL_HOST") or socket.gethostname()
-
-
-def process_name(pid: int | None = None) -> str:
-    """``host:pid``: what names a worker (unique while it lives, on every machine)."""
-    return f"{this_host()}:{os.getpid() if pid is None else pid}"
-
-
-def parse_process(name: str | None) -> tuple[str, int] | None:
-    """``(host, pid)`` of a :func:`process_name`; None for any other name (older workers' ``w0``)."""
-    if not name:
-        return None
-    host, sep, pid = name.rpartition(":")
-    if not sep or not host or not pid.isdigit():
-        return None
-    return host, int(pid)
-
-
-def dead_reason(host: str | None, pid: int | None, beat, stale_after_s: float, now=None) -> str | None:
-    """The one rule for when a running job or run is dead, or None while it may be alive.
-
-    Dead: its heartbeat is older than ``stale_after_s`` (killed with -9, machine lost, on any host),
-    or at once when it ran on this host and its process no longer exists (a zombie counts as gone).
-    """
-    now = now or utcnow()
-    if beat is None or beat < now - timedelta(seconds=stale_after_s):
-        return f"no heartbeat for more than {stale_after_s:g} s (process died?)"
-    if host == this_host() and pid is not None and pid != os.getpid() and not _pid_alive(pid):
-        return f"process {pid} on {host} is gone (killed?)"
-    return None
-
 
 def config_hash(config: dict[str, Any]) -> str:
     """sha256 of the canonical JSON of a resolved config."""
@@ -129,15 +99,14 @@ def reopen_run(store: Store, run_id: int) -> None:
 
 
 def _run_row(run_id: int, own: bool) -> tuple:
-    """The run's row; with ``own``, only while this process holds it: the run's ``host`` and ``pid``
-    are this process's (a resume by another process, :func:`reopen_run`, makes them that one's)."""
+    """The run's row; ``own``: only while this process holds it (its ``host`` and ``pid``, which a
+    resume by another process, :func:`reopen_run`, makes that one's)."""
     q = (Run.id == run_id,)
     return (*q, Run.host == this_host(), Run.pid == os.getpid()) if own else q
 
 
 def heartbeat(store: Store, run_id: int, timesteps_done: int | None = None, *, own: bool = False) -> bool:
-    """The run's heartbeat (and its steps done); ``own``: only while this process holds the run.
-    Whether a row was written."""
+    """The run's heartbeat (and steps done); ``own``: see :func:`_run_row`. Whether a row was written."""
     values: dict[str, Any] = {"heartbeat_at": utcnow()}
     if timesteps_done is not None:
         values["timesteps_done"] = timesteps_done
@@ -147,8 +116,7 @@ def heartbeat(store: Store, run_id: int, timesteps_done: int | None = None, *, o
 
 def end_run(store: Store, run_id: int, status: str, error: str | None = None,
             timesteps_done: int | None = None, *, own: bool = False) -> bool:
-    """Mark the run ended with ``status``; ``own``: only while this process holds it. Whether a row
-    was written."""
+    """The run ended with ``status``; ``own``: see :func:`_run_row`. Whether a row was written."""
     values: dict[str, Any] = {"status": status, "ended_at": utcnow(), "error": error, "heartbeat_at": utcnow()}
     if timesteps_done is not None:
         values["timesteps_done"] = timesteps_done
@@ -282,64 +250,6 @@ def list_runs(store: Store, kind: str | None = None, experiment_key: str | None 
         where.append(Run.status == status)
     with store.session() as s:
         return load_runs(s, *where)
-
-
-def _pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` of this host exists and is not a zombie (dead, not yet reaped)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        pass
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            state = f.read().rsplit(b")", 1)[1].split()[0]
-        return state not in (b"Z", b"X")
-    except (OSError, IndexError):  # no /proc: trust kill(pid, 0)
-        return True
-
-
-def mark_stale_runs(store: Store, stale_after_s: float = STALE_AFTER_S) -> list[int]:
-    """Runs marked running that are not (:func:`dead_reason`): mark them stale.
-
-    A read-only database is left as it is (nothing is marked; the runs show as recorded).
-    """
-    if store.read_only:
-        return []
-    now = utcnow()
-    with store.session() as s:
-        running = list(s.execute(select(Run.id, Run.heartbeat_at, Run.host, Run.pid).where(Run.status == "running")))
-        stale = {}
-        for rid, beat, rhost, pid in running:
-            why = dead_reason(rhost, pid, beat, stale_after_s, now)
-            if why:
-                stale[rid] = why
-        for rid, why in stale.items():
-            s.execute(update(Run).where(Run.id == rid, Run.status == "running").values(status="stale", error=why))
-        return sorted(stale)
-
-
-def mark_process_runs_stale(store: Store, host: str, pid: int, why: str) -> list[int]:
-    """The running runs of a process that is dead (its job was handed back): stale, so that the
-    job's next attempt resumes them instead of starting another run of their config."""
-    with store.session() as s:
-        ids = list(s.scalars(select(Run.id).where(Run.status == "running", Run.host == host, Run.pid == pid)))
-        if ids:
-            s.execute(update(Run).where(Run.id.in_(ids), Run.status == "running").values(status="stale", error=why))
-        return ids
-
-
-def end_own_runs(store: Store, status: str, error: str) -> list[int]:
-    """Runs this process opened that are still running (a failure while one was being set up, before
-    its recorder took over): give them ``status`` and the error, so none is left running."""
-    with store.session() as s:
-        ids = list(s.scalars(select(Run.id).where(Run.status == "running", Run.host == this_host(),
-                                                  Run.pid == os.getpid())))
-        if ids:
-            s.execute(update(Run).where(Run.id.in_(ids), Run.status == "running").values(
-                status=status, error=error, ended_at=utcnow()))
-        return ids
 
 
 def delete_metrics_after(store: Store, run_id: int, step: int) -> None:
