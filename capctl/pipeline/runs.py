@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from capctl.errors import RunTakenOver
+from capctl.errors import RunTakenOver, UserError
 from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
@@ -123,8 +123,11 @@ class RunRecorder:
         process has resumed the run since (this one was paused past its stale-after, or cut off
         from the database, and its job went to another worker): this process must write no more."""
         if not repo.heartbeat(self.store, self.run_id, step, own=True):
-            run = repo.get_run(self.store, self.run_id)
-            holder = f"{run.host}:{run.pid}, {run.status}" if run is not None else "the run is gone"
+            try:
+                run = repo.get_run(self.store, self.run_id)
+                holder = f"{run.host}:{run.pid}, {run.status}"
+            except UserError:  # get_run's answer for a run that is not in the database
+                holder = "the run is gone"
             raise RunTakenOver(f"run {self.run_id} is held by another process now ({holder}), so "
                                f"{repo.process_name()} stops training it and writes nothing more to it")
 
