@@ -121,36 +121,30 @@ def main() -> None:
         ship = {r.id: r for r in repo.list_runs(st)}
         shipped = {identity(r, ship) for r in ship.values()}
         st.dispose()
-    best: dict[tuple, tuple] = {}  # identity -> (run, its database's runs by id, its checkpoints)
+    best: dict[str, tuple] = {}  # identity -> (run, its database's runs by id, its checkpoints, group sizes)
     for d in a.results or [Path("results")]:
         store = Store(default_db_url(d), results_dir=d, create=False)
         by_id = {r.id: r for r in repo.list_runs(store)}
         runs = [r for r in by_id.values() if not a.finished or r.status == "finished"]
-        cks = checkpoints(store, [r for r in runs if r.kind in TRAINED])
+        cks = checkpoints(store, [r for r in by_id.values() if r.kind in TRAINED])
         store.dispose()
+        # lockstep groups within one database (the runs of one process share it), over all its runs
+        sizes = group_sizes(cks, a.together)
         for r in runs:
             key = identity(r, by_id)
             if shipped is not None and key not in shipped:
                 continue
             if key not in best or (r.timesteps_done or 0) > (best[key][0].timesteps_done or 0):
-                best[key] = (r, by_id, cks.get(r.id, []))
-    # lockstep groups are found per database (runs of one process share one database)
-    sizes: dict[tuple[int, int, int], int] = {}
-    groups = defaultdict(dict)
-    for r, by_id, lst in best.values():
-        groups[id(by_id)][r.id] = lst
-    for db_key, cks in groups.items():
-        for (rid, step), n in group_sizes(cks, a.together).items():
-            sizes[db_key, rid, step] = n
+                lst = cks.get(r.id, [])
+                best[key] = (r, by_id, lst, {s: sizes.get((r.id, s), 1) for s, _ in lst})
 
     rows = defaultdict(lambda: {"runs": 0, "steps": 0, "wall": 0.0, "core": 0.0})
     rates = defaultdict(list)
-    for r, by_id, lst in best.values():
+    for r, by_id, lst, own in best.values():
         ph = phase_of(r, by_id)
         row = rows[ph, r.kind]
         row["runs"] += 1
         if r.kind in TRAINED:
-            own = {s: sizes.get((id(by_id), r.id, s), 1) for s, _ in lst}
             wall, core, rate = training_cost(r, lst, own)
             row["steps"] += r.timesteps_done or 0
             if rate is not None:
