@@ -128,6 +128,33 @@ def test_a_process_whose_run_another_process_resumed_stops_and_writes_nothing_mo
     assert repo.heartbeat(store, run.id, 1)  # a write that does not ask who holds it still lands
 
 
+def test_a_paused_process_takes_its_stale_run_back_at_its_next_heartbeat_unless_its_job_was_handed_back(store):
+    """A worker paused for a while (SIGSTOP for a CI run) shows its runs stale (``capctl runs`` marks
+    a silent run so); the row still names it, so its next heartbeat sets the run running again. Once
+    its job has been handed back the run is released (no process named), and the woken process's
+    next heartbeat writes nothing and stops it, before any other process has resumed the run."""
+    from capctl.errors import RunTakenOver
+    from capctl.pipeline.runs import RunRecorder
+
+    rid = _fake_run(store)
+    _set(store, Run, rid, host=repo.this_host(), pid=os.getpid(), heartbeat_at=utcnow() - timedelta(minutes=10))
+    assert repo.mark_stale_runs(store, stale_after_s=60) == [rid]
+    assert repo.get_run(store, rid).status == "stale"
+    RunRecorder(store, rid).heartbeat(7)  # woken: still its own
+    run = repo.get_run(store, rid)
+    assert (run.status, run.error, run.timesteps_done, run.pid) == ("running", None, 7, os.getpid())
+
+    jid = _running_job(store, repo.process_name(), beat_age_s=600)  # paused past the job's stale-after
+    assert queue.requeue_stale(store, stale_after_s=120) == [jid]  # another worker's claim hands it back
+    run = repo.get_run(store, rid)
+    assert run.status == "stale" and run.pid is None and repo.process_name() in run.error
+    with pytest.raises(RunTakenOver, match="released, stale"):
+        RunRecorder(store, rid).heartbeat(8)
+    run = repo.get_run(store, rid)
+    assert (run.status, run.timesteps_done) == ("stale", 7)  # nothing written
+    assert repo.find_run(store, repo.config_hash({"k": 1}), "expert", ["interrupted", "failed", "stale"]).id == rid
+
+
 def test_a_zombie_worker_is_dead_at_once(store):
     """On this host a worker whose process is gone (a zombie counts as gone) is dead without waiting."""
     pid = _zombie()

@@ -125,7 +125,8 @@ class RunRecorder:
         if not repo.heartbeat(self.store, self.run_id, step, own=True):
             try:
                 run = repo.get_run(self.store, self.run_id)
-                holder = f"{run.host}:{run.pid}, {run.status}"
+                holder = (f"{run.host}:{run.pid}, {run.status}" if run.pid is not None
+                          else f"released, {run.status}: {run.error}")
             except UserError:  # get_run's answer for a run that is not in the database
                 holder = "the run is gone"
             raise RunTakenOver(f"run {self.run_id} is held by another process now ({holder}), so "

@@ -83,7 +83,7 @@ def adopt(store: Store, job_id: int, worker: str) -> Job | None:
     prev = job.worker
     proc = repo.parse_process(prev)
     if proc is not None and prev != worker:
-        repo.mark_process_runs_stale(store, *proc, f"its job {job_id} was taken over by {worker}")
+        repo.mark_process_runs_stale(store, *proc, f"worker {prev}: its job {job_id} was taken over by {worker}")
     return jobs.set_worker(store, job_id, worker)
 
 

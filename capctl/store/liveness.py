@@ -90,12 +90,16 @@ def mark_stale_runs(store: Store, stale_after_s: float = STALE_AFTER_S) -> list[
 
 
 def mark_process_runs_stale(store: Store, host: str, pid: int, why: str) -> list[int]:
-    """The running runs of a process that is dead (its job was handed back): stale, so that the
-    job's next attempt resumes them instead of starting another run of their config."""
+    """The running runs of a process taken for dead (its job was handed back): stale, so that the
+    job's next attempt resumes them instead of starting another run of their config, and released:
+    the row names no process (``pid`` cleared; ``why`` names the worker), so that if the process was
+    only paused, its next own heartbeat finds the run no longer its own and it stops
+    (:class:`~capctl.errors.RunTakenOver`) instead of training beside the next attempt."""
     with store.session() as s:
         ids = list(s.scalars(select(Run.id).where(Run.status == "running", Run.host == host, Run.pid == pid)))
         if ids:
-            s.execute(update(Run).where(Run.id.in_(ids), Run.status == "running").values(status="stale", error=why))
+            s.execute(update(Run).where(Run.id.in_(ids), Run.status == "running").values(
+                status="stale", error=why, pid=None))
         return ids
 
 

@@ -12,7 +12,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import case, delete, func, select, update
 
 from capctl.errors import CapctlError, UserError
 from capctl.store.db import Store, utcnow
@@ -106,10 +106,19 @@ def _run_row(run_id: int, own: bool) -> tuple:
 
 
 def heartbeat(store: Store, run_id: int, timesteps_done: int | None = None, *, own: bool = False) -> bool:
-    """The run's heartbeat (and steps done); ``own``: see :func:`_run_row`. Whether a row was written."""
+    """The run's heartbeat (and steps done); ``own``: see :func:`_run_row`. Whether a row was written.
+
+    An own heartbeat also sets a run that was marked stale for its silence (its process paused, a
+    slow database) running again: the row still names this process, so nobody else holds it. A run
+    whose job was handed back names no process (:func:`~capctl.store.liveness.mark_process_runs_stale`),
+    so its old process's heartbeat writes nothing."""
     values: dict[str, Any] = {"heartbeat_at": utcnow()}
     if timesteps_done is not None:
         values["timesteps_done"] = timesteps_done
+    if own:
+        stale = Run.status == "stale"
+        values["status"] = case((stale, "running"), else_=Run.status)
+        values["error"] = case((stale, None), else_=Run.error)
     with store.session() as s:
         return s.execute(update(Run).where(*_run_row(run_id, own)).values(**values)).rowcount == 1
 
