@@ -32,6 +32,8 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
+from long_run_rate import kept_intervals
+
 from capctl.runs.specs import spec_of
 from capctl.store import repo
 from capctl.store.db import Store, default_db_url
@@ -92,11 +94,9 @@ def identity(run, by_id) -> str:
 def training_cost(run, lst, sizes) -> tuple[float, float, float | None]:
     """(training seconds, core seconds, median steps/s) of an expert or learner run; ``sizes``:
     checkpoint step -> runs of its lockstep process."""
-    iv = [(a[0], b[0] - a[0], b[1] - a[1]) for a, b in zip(lst, lst[1:]) if b[1] > a[1] and b[0] > a[0]]
-    if not iv:
+    kept = kept_intervals(lst)
+    if not kept:
         return 0.0, 0.0, None
-    typical = statistics.median(dt for _, _, dt in iv)
-    kept = [(s, n, dt) for s, n, dt in iv if dt <= 3 * typical]
     rate = statistics.median(n / dt for _, n, dt in kept)
     wall = sum(dt for _, _, dt in kept)
     core = sum(dt / sizes.get(s + n, 1) for s, n, dt in kept)

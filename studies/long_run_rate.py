@@ -22,18 +22,22 @@ from capctl.store import repo
 from capctl.store.db import Store, default_db_url
 
 
-def intervals(store: Store, run_id: int) -> list[tuple[int, float]]:
-    """(start step, steps/s) of each interval between consecutive checkpoints of a run."""
-    cks = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step or 0)
-    out = []
-    for a, b in zip(cks, cks[1:]):
-        dt = (b.created_at - a.created_at).total_seconds()
-        if dt > 0 and b.step > a.step:
-            out.append((a.step, (b.step - a.step) / dt, dt))
+def kept_intervals(points: list[tuple[int, float]]) -> list[tuple[int, int, float]]:
+    """(start step, steps, seconds) between consecutive ``(step, time in s)`` points (sorted by
+    step) that trained: those longer than 3 x the median interval span a stop and a resume and are
+    left out. ``campaign_cost.py`` counts its training time with the same rule."""
+    out = [(a[0], b[0] - a[0], b[1] - a[1]) for a, b in zip(points, points[1:]) if b[0] > a[0] and b[1] > a[1]]
     if not out:
         return []
     typical = statistics.median(dt for _, _, dt in out)
-    return [(s, r) for s, r, dt in out if dt <= 3 * typical]
+    return [(s, n, dt) for s, n, dt in out if dt <= 3 * typical]
+
+
+def intervals(store: Store, run_id: int) -> list[tuple[int, float]]:
+    """(start step, steps/s) of each interval between consecutive checkpoints of a run."""
+    cks = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step or 0)
+    points = [(a.step or 0, a.created_at.timestamp()) for a in cks]
+    return [(s, n / dt) for s, n, dt in kept_intervals(points)]
 
 
 def main() -> None:
