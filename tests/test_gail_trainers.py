@@ -132,6 +132,43 @@ def test_lean_generator_update_equals_sb3s_with_the_current_rewards(matrix, demo
             torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=1e-5, atol=1e-12)
 
 
+@pytest.mark.parametrize("trainer", ["lean", "sb3"])
+def test_sac_learner_trains_the_same_without_the_collection_time_reward(matrix, demos, tmp_path, trainer):
+    """The reward GAIL gives at collection time is not computed for a SAC generator (its buffer holds
+    NaN), since every sampled batch is relabeled: two rounds train generator and discriminator
+    exactly as with that reward computed and stored (imitation's own wiring, restored here)."""
+    torch.set_num_threads(1)
+    runs = {}
+    for computed in (False, True):
+        g = _gail(matrix, demos, tmp_path / str(computed), trainer=trainer)
+        if computed:
+            g.trainer.venv_wrapped.reward_fn = imitate.ProcessedReward(g.trainer.reward_train)
+        for _ in range(3):
+            g.round()
+        runs[computed] = g
+    stored = {c: g.gen.replay_buffer.replay_buffer.rewards[:g.gen.replay_buffer.replay_buffer.pos]
+              for c, g in runs.items()}
+    assert stored[False].size == 300 and np.isnan(stored[False]).all()
+    assert np.isfinite(stored[True]).all() and np.ptp(stored[True]) > 0
+    pa, pb = _params(runs[True].gen), _params(runs[False].gen)
+    assert runs[True].gen.num_timesteps == 300 and not torch.equal(pa["log_ent_coef"], torch.zeros(1))
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    da, db = (g.trainer._reward_net.state_dict() for g in (runs[True], runs[False]))
+    for k in da:
+        assert torch.equal(da[k], db[k]), k
+
+
+def test_ppo_learner_still_collects_gails_reward(matrix, demos, tmp_path):
+    """PPO learns from the rewards its rollouts collect: for it the collection-time reward is GAIL's."""
+    cfg = dataclasses.replace(matrix.imitation_for("smoke"), gen_train_timesteps=100)
+    g = imitate.build_gail(matrix.algorithm("ppo"), "ppo", matrix.env_spec("1", profile="smoke"), demos, cfg,
+                           seed=0, total_timesteps=400, log_dir=tmp_path / "log", trainer="sb3")
+    obs, acts, nxt, dones = demos.obs[:5], demos.acts[:5], demos.next_obs[:5], demos.dones[:5]
+    got = g.trainer.venv_wrapped.reward_fn(obs, acts, nxt, dones)
+    np.testing.assert_array_equal(got, g.trainer.reward_train.predict_processed(obs, acts, nxt, dones))
+
+
 def test_lean_generator_batches_follow_the_discriminator(matrix, demos, tmp_path):
     """The batch the lean update gathers carries the processed reward of the discriminator of now:
     equal to it (bit for bit), and changed when the discriminator changes."""
@@ -178,7 +215,7 @@ def test_a_round_is_imitations_train_gen_then_the_discriminator(matrix, demos, t
     for _ in range(2):
         cb = imitate._TrueRewardCallback(lambda step, vals: seen["by hand"].append(step))
         b.gen.learn(total_timesteps=b.trainer.gen_train_timesteps, reset_num_timesteps=False,
-                    callback=[b.trainer.gen_callback, cb])
+                    callback=[c for c in (b.trainer.gen_callback, cb) if c is not None])
         stats_b.append(b.train_discriminator())
     assert stats_a == stats_b and seen["round"] == seen["by hand"] and seen["round"]
     pa, pb = _params(a.gen), _params(b.gen)

@@ -116,7 +116,7 @@ def test_relabeling_changes_the_rewards_sac_trains_on(results):
     assert isinstance(buf, imitate.ReplayBufferRewardWrapper)
     inner = buf.replay_buffer
     n = inner.pos
-    stored = inner.rewards[:n, 0].copy()  # what the reward wrapper gave at collection time
+    stored = inner.rewards[:n, 0].copy()  # not computed at collection time (gail.not_computed): NaN
     torch.manual_seed(0)
     np.random.seed(0)
     before = buf.sample(256).rewards.numpy().ravel()
@@ -133,7 +133,7 @@ def test_relabeling_changes_the_rewards_sac_trains_on(results):
     expect = g.reward(s.observations.numpy(), s.actions.numpy(), s.next_observations.numpy(),
                       s.dones.numpy().ravel())
     np.testing.assert_allclose(after, expect, rtol=1e-5, atol=1e-6)
-    assert np.isfinite(stored).all()
+    assert n > 0 and np.isnan(stored).all() and np.isfinite(before).all() and np.isfinite(after).all()
     # the lean reward function is imitation's predict_processed, bit for bit
     fast = g.reward_fn_holder["fn"](s.observations.numpy(), s.actions.numpy(), s.next_observations.numpy(),
                                     s.dones.numpy().ravel())

@@ -8,7 +8,8 @@ purpose (see ``docs/imitation.md``):
   draw from the last ``gen_replay_buffer_capacity`` generator samples.
 * SAC's replay buffer keeps the reward that the discriminator gave at collection time; we wrap it
   in ``ReplayBufferRewardWrapper`` so every sampled batch is relabeled with GAIL's *current*
-  processed reward (``gail.reward_train.predict_processed``, via :class:`ProcessedReward`).
+  processed reward (``gail.reward_train.predict_processed``, via :class:`ProcessedReward`); the
+  reward at collection time is then never read, so it is not computed (:func:`not_computed`).
 
 The generators (SB3's SAC, LeanSAC's update, PPO, each with the schedule of the whole budget) are
 :mod:`capctl.agents.generators`; ``build_gail`` picks one (``trainer``). Several GAIL-SAC learners
@@ -231,5 +232,18 @@ def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, 
     trainer.reward_train.eval()  # eval between discriminator updates (see ProcessedReward)
     fast = ProcessedReward(trainer.reward_train)
     holder["fn"] = fast  # relabels every SAC batch
-    trainer.venv_wrapped.reward_fn = fast  # the reward at collection time: the same function
+    if learner == "sac":  # every batch SAC samples is relabeled: the reward at collection time is never read
+        trainer.venv_wrapped.reward_fn = not_computed
+        trainer.gen_callback = None  # imitation's log of those rewards' episode means (NaN)
+    else:  # PPO learns from the rewards its rollouts collect
+        trainer.venv_wrapped.reward_fn = fast
     return GailLearner(trainer, gen, venv, cfg, holder)
+
+
+def not_computed(state, action, next_state, done) -> np.ndarray:
+    """The collection-time reward of a SAC generator: NaN, not GAIL's reward. SAC relabels every batch
+    it samples with the discriminator of the moment (``ReplayBufferRewardWrapper.sample``, or
+    ``LearnerSAC.batch_rewards``), so the reward its buffer stores is never used; computing it cost a
+    reward-net pass per environment step, about 5 % of a lockstep learner's time
+    (``docs/benchmarks.md``). NaN, not 0, so that a read of it could not go unnoticed."""
+    return np.full(len(state), np.nan, dtype=np.float32)
