@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -260,6 +261,52 @@ def test_run_piped_prints_the_workers_lines_and_the_status_as_before(results, st
     assert "idle, 1 job(s) done" in r.stderr
     assert "queue" in r.stdout and "evaluate" in r.stdout and "jobs 1/1 done" not in r.stdout + r.stderr
     assert "\x1b[" not in r.stdout + r.stderr  # no cursor movement: plain lines
+
+
+def test_status_shows_a_running_jobs_steps_rate_and_eta_from_its_checkpoints(results, store):
+    """``capctl status`` (one look, no second heartbeat to measure between): a running job's run, its
+    steps of its total, its rate over the window from its second-newest checkpoint to its heartbeat,
+    never reaching back across a stop (the window starts no earlier than its job's claim), and
+    when it will be done."""
+    from datetime import timedelta
+
+    from sqlalchemy import update
+
+    from capctl.store.db import utcnow
+    from capctl.store.models import Artifact, Job, Run
+
+    exp = repo.ensure_experiment(store, "1", 1, "", "baseline", [])
+    jid, _ = queue.add_job(store, "expert", "1", "expert sac exp 1 seed 0", {"exp": "1", "seed": 0})
+    rid = repo.create_run(store, name="r", kind="expert", experiment_id=exp, config={"seed": 0}, versions={},
+                          git_commit=None, seed=0, total_timesteps=100_000)
+    now = utcnow()
+    results.mkdir(exist_ok=True)
+    for step, age_s in ((10_000, 4000), (20_000, 200), (30_000, 100)):  # a long stop, then 100 steps/s
+        f = results / f"ck{step}.zip"
+        f.write_bytes(b"x")
+        aid = repo.add_artifact(store, rid, "checkpoint", f, step=step)
+        with store.session() as s:
+            s.execute(update(Artifact).where(Artifact.id == aid).values(created_at=now - timedelta(seconds=age_s)))
+
+    def status(claimed_s_ago: float) -> tuple[int, int]:
+        with store.session() as s:
+            s.execute(update(Run).where(Run.id == rid).values(timesteps_done=35_000,
+                                                              heartbeat_at=now - timedelta(seconds=50)))
+            s.execute(update(Job).where(Job.id == jid).values(
+                status="running", worker=repo.process_name(), heartbeat_at=utcnow(),
+                claimed_at=now - timedelta(seconds=claimed_s_ago)))
+        r = CliRunner().invoke(app, ["--results", str(results), "status"])
+        assert r.exit_code == 0, r.output
+        out = " ".join(r.output.split())
+        m = re.search(rf"running job {jid} .*; run {rid}: 35,000/100,000 steps, (\d+) steps/s, "
+                      r"done in (\d+):(\d\d):(\d\d)", out)
+        assert m, out
+        return int(m[1]), 3600 * int(m[2]) + 60 * int(m[3]) + int(m[4])
+
+    # claimed before both newest checkpoints: 15,000 steps in the 150 s from the one at 20,000
+    assert status(300) == (100, 650)
+    # claimed (resumed from 30,000) after the newest checkpoint: 5,000 steps in the 40 s since the claim
+    assert status(90) == (125, 520)
 
 
 def test_the_live_display_shows_each_running_job_from_the_database(store):

@@ -367,6 +367,29 @@ def test_sigterm_hands_the_job_back_at_once(results, store):
     assert repo.list_runs(store)[0].status == "interrupted"
 
 
+def test_sigterm_of_capctl_run_stops_its_workers_and_hands_their_jobs_back(results, store):
+    """``kill`` of the pool (``capctl run``), not of its workers: it stops every worker with SIGTERM,
+    so each hands its job back and marks its run interrupted, and no worker is left training."""
+    p = capctl(results, "run", "--exp", "1", "--profile", "smoke", "--workers", "2", "--no-table")
+    try:
+        st = wait_for(lambda: (results / "capctl.db").exists()
+                      and Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results), "the database", procs=[p])
+        job = wait_for(lambda: next((j for j in queue.jobs(st) if j.stage == "expert" and j.status == "running"
+                                     and any(r.status == "running" for r in repo.list_runs(st, kind="expert"))),
+                                    None), "the expert job to start", procs=[p])
+        pids = {int(repo.parse_process(j.worker)[1]) for j in queue.jobs(st) if j.worker}
+        p.send_signal(signal.SIGTERM)
+        out = p.communicate(timeout=60)[0].decode()
+    finally:
+        stop(p)
+    assert p.returncode == 130 and "stopped: every worker handed its job back" in " ".join(out.split()), out
+    for pid in pids:  # every worker has exited (and been reaped by the pool)
+        wait_for(lambda pid=pid: not os.path.exists(f"/proc/{pid}"), f"worker {pid} to exit", timeout=30)
+    job = next(j for j in queue.jobs(st) if j.id == job.id)
+    assert job.status == "queued" and job.attempts == 0, (job.status, job.attempts, job.error)
+    assert [r.status for r in repo.list_runs(st, kind="expert")] == ["interrupted"]
+
+
 # ------------------------------------------------------------------------------------ 6: numbers on the CLI
 @pytest.mark.parametrize("value", ["inf", "nan", "-inf"])
 def test_cli_float_options_refuse_inf_and_nan(results, value):

@@ -6,6 +6,7 @@ import os
 import sys
 import threading
 import time
+from datetime import timedelta
 from typing import Annotated
 
 import typer
@@ -198,7 +199,12 @@ def run_cmd(
         console.print(f"ray: {n} job(s) done")
     else:
         n = workers or os.cpu_count() or 1
-        _drain(st, n, stale_after, lockstep, heartbeat)
+        try:
+            _drain(st, n, stale_after, lockstep, heartbeat)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the workers have handed their jobs back
+            err_console.print(f"stopped: every worker handed its job back to the queue "
+                              f"({with_globals('capctl run')} again continues it)", highlight=False)
+            raise typer.Exit(code=130) from None
     _print_status(st, stale_after)
     if exp is not None and table:
         _paper_table_for(m, st, exp, profile)
@@ -305,6 +311,18 @@ def _status_table(counts) -> Table:
     return t
 
 
+def _run_progress(p, now) -> str:
+    """``; run R: S/T steps, X steps/s, done in H:MM:SS (at HH:MM UTC)``, as far as it is known."""
+    if p is None or p.run_id is None:
+        return ""
+    out = f"; run {p.run_id}: {p.steps or 0:,}" + (f"/{p.total:,}" if p.total else "") + " steps"
+    if p.steps_per_s:
+        out += f", {p.steps_per_s:,.0f} steps/s"
+    if p.eta_s is not None:
+        out += f", done in {_clock(p.eta_s)} (at {(now + timedelta(seconds=p.eta_s)):%H:%M} UTC)"
+    return out
+
+
 def _print_status(st, stale_after: float = 120.0) -> None:
     from capctl import queue
     from capctl.store.db import utcnow
@@ -312,6 +330,7 @@ def _print_status(st, stale_after: float = 120.0) -> None:
     console.print(_status_table(queue.status_counts(st)))
     blocked = queue.blocked(st)
     dead = {j.id: why for j, why in queue.dead_jobs(st, stale_after)}
+    progress = {p.job_id: p for p in queue.ProgressMeter().sample(st).running}
     now = utcnow()
     for j in queue.jobs(st):
         if j.status != "running":
@@ -323,7 +342,7 @@ def _print_status(st, stale_after: float = 120.0) -> None:
         else:
             console.print(f"[yellow]running[/] job {j.id} ({j.label}) in worker {j.worker}, attempt {j.attempts}: "
                           f"heartbeat {age:.0f} s ago; handed back if it stays silent for {stale_after - age:.0f} s "
-                          "more", highlight=False)
+                          f"more{_run_progress(progress.get(j.id), now)}", highlight=False)
     failed = [j for j in queue.jobs(st) if j.status == "failed"]
     for j in failed:
         console.print(f"[red]failed[/] job {j.id} ({j.label}) after {j.attempts} attempt(s): {j.error}",

@@ -22,13 +22,18 @@ def start_workers(argv: Sequence[str], n: int, capture_stderr: bool = False) -> 
 def wait_workers(procs: Sequence[subprocess.Popen], on_tick: Callable[[], None] | None = None,
                  poll_s: float = 0.5) -> None:
     """Until every worker has exited (each is reaped as it ends, so a dead one is never taken for
-    alive), ``on_tick()`` every ``poll_s``. Ctrl-C (or SIGTERM, as KeyboardInterrupt) stops them all
-    with SIGTERM, so that each hands its job back, waits for them, and re-raises."""
+    alive), ``on_tick()`` every ``poll_s``. Ctrl-C, or SIGTERM of this process (``kill`` of
+    ``capctl run``, a batch system's stop: unwound as Ctrl-C by ``sigterm_as_interrupt``), stops
+    them all with SIGTERM, so that each hands its job back, waits for them, and re-raises. Until
+    session 14 a SIGTERM of the pool alone ended it and left its workers training, orphaned."""
+    from capctl.pipeline import sigterm_as_interrupt
+
     try:
-        while [p for p in procs if p.poll() is None]:  # poll() every one: it reaps those that ended
-            if on_tick is not None:
-                on_tick()
-            time.sleep(poll_s)
+        with sigterm_as_interrupt():
+            while [p for p in procs if p.poll() is None]:  # poll() every one: it reaps those that ended
+                if on_tick is not None:
+                    on_tick()
+                time.sleep(poll_s)
     except KeyboardInterrupt:
         for p in procs:
             p.terminate()  # SIGTERM: each worker hands its job back
