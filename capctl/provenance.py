@@ -1,4 +1,4 @@
-"""What a run records about where it ran: package versions, git commit, host."""
+"""What a run records about where it ran: package versions, the CPU, git commit, host."""
 
 from __future__ import annotations
 
@@ -12,15 +12,42 @@ from capctl.config import REPO_ROOT
 PACKAGES = ("capctl", "torch", "stable-baselines3", "imitation", "gymnasium", "mujoco", "numpy", "sqlalchemy")
 
 
+#: the widest vector extension, of these, that the CPU reports: numpy's and MuJoCo's kernels pick theirs by it
+SIMD_LEVELS = ("avx512f", "avx2", "avx", "sse4_2", "neon", "asimd")
+
+
 @cache
 def package_versions() -> dict[str, str]:
+    """The packages' versions, and the ``cpu`` (:func:`cpu`): the same versions on another CPU may
+    differ in a result's last digits (docs/reproducibility.md)."""
     out = {"python": platform.python_version()}
     for name in PACKAGES:
         try:
             out[name] = version(name)
         except PackageNotFoundError:
             out[name] = "not installed"
+    out["cpu"] = cpu()
     return out
+
+
+@cache
+def cpu() -> str:
+    """The CPU a run ran on: model name, architecture and its widest vector extension (from
+    ``/proc/cpuinfo`` where there is one), e.g. ``AMD EPYC, x86_64, avx512f``."""
+    model, flags = "", set()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip().lower()
+                if key in ("model name", "hardware", "cpu model") and not model:
+                    model = value.strip()
+                elif key in ("flags", "features") and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    simd = next((s for s in SIMD_LEVELS if s in flags), None)
+    return ", ".join(x for x in (model or platform.processor() or "unknown", platform.machine(), simd) if x)
 
 
 @cache

@@ -179,6 +179,45 @@ def test_import_then_reevaluation_recomputes_the_stored_metrics(full, tmp_path):
         assert len(new) == 6 and new == old  # recomputed from the shipped weights, bit for bit
 
 
+def test_imported_rollouts_are_remade_into_their_own_run_for_a_learner(full, source, tmp_path):
+    """A bundle ships no trajectories: a learner of imported rollouts remakes them into that run
+    (checked against its recorded statistics), and `capctl rollout` does the same, not a second run."""
+    dest = tmp_path / "learn"
+    _ok(_cli(dest, "import", str(full)))
+    (ro,) = [i for (i,) in _q(dest, "select id from runs where kind='rollout'")]
+    assert _q(dest, "select count(*) from artifacts where run_id=? and kind='rollouts'", ro) == [(0,)]
+    r = _ok(_cli(dest, "imitate", "--exp", "1", "--profile", "smoke", "--seed", "1", "--no-evaluate"))
+    assert _q(dest, "select id from runs where kind='rollout'") == [(ro,)]
+    (path, sha), = _q(dest, "select path, sha256 from artifacts where run_id=? and kind='rollouts'", ro)
+    assert (dest / path).exists()
+    # the very trajectories the source made (deterministic rollouts of the shipped weights)
+    assert _q(source, "select sha256 from artifacts where kind='rollouts'") == [(sha,)]
+    (cfg,), = _q(dest, "select config from runs where kind='learner' and seed=1")
+    assert json.loads(cfg)["rollout_run"] == ro
+    r = _ok(_cli(dest, "rollout", "--exp", "1"))
+    assert f"stored rollout run {ro}" in r.output
+
+    # remade means that differ (another CPU's last digits, through the reward's "worse" term) are
+    # kept with a warning; a different count of transitions is refused, and nothing is added
+    for name, refused in (("rollout/mean_return", False), ("rollout/transitions", True)):
+        other = tmp_path / name.replace("/", "-")
+        _ok(_cli(other, "import", str(full)))
+        con = _db(other)
+        with con:
+            con.execute("update metrics set value = value + 1 where name=?", (name,))
+        con.close()
+        r = _cli(other, "rollout", "--exp", "1")
+        short = name.removeprefix("rollout/")
+        if refused:
+            assert r.exit_code == 1 and "are not the ones it recorded: transitions" in r.output, r.output
+            assert _q(other, "select count(*) from artifacts where kind='rollouts'") == [(0,)]
+        else:
+            assert r.exit_code == 0 and f"differ from what it recorded beyond 1e-06: {short}" in r.output, r.output
+            (meta,), = _q(other, "select meta from artifacts where kind='rollouts'")
+            assert json.loads(meta)["differs_from_recorded"] == [short]
+        assert _q(other, "select count(*) from runs where kind='rollout'") == [(1,)]
+
+
 def test_an_export_that_adds_nothing_changes_no_byte(source, tmp_path):
     """Exporting again before a new run finished leaves the bundle as it was (git sees no change)."""
     out = tmp_path / "again"
@@ -251,6 +290,8 @@ def test_a_conflicting_run_is_refused_and_nothing_written(full, tmp_path, what):
     if what == "per-state results":  # the same evaluation with another duty cycle
         ev = con.execute("select id from runs where kind='evaluation' and parent_run_id is null").fetchone()[0]
         con.execute("update eval_results set duty_cycle = duty_cycle + 0.01 where run_id=? and state_index=2", (ev,))
+        con.execute("update runs set versions = json_set(versions, '$.cpu', 'Other CPU, x86_64, avx2') where id=?",
+                    (ev,))
     else:  # the same expert config with other weights
         row = con.execute("select a.id, a.meta from artifacts a join runs r on a.run_id=r.id "
                           "where r.kind='expert'").fetchone()
@@ -265,6 +306,10 @@ def test_a_conflicting_run_is_refused_and_nothing_written(full, tmp_path, what):
     con.close()
     line = _one_line_error(_cli(dest, "import", str(other)))
     assert "conflicts with run" in line and f"different {what}" in line and "nothing imported" in line
+    if what == "per-state results":  # and where each was made, when the CPUs differ
+        from capctl.provenance import cpu
+
+        assert "made on Other CPU, x86_64, avx2, run" in line and f" on {cpu()} (docs/bundles.md" in line
     assert [_q(dest, f"select count(*) from {t}")[0][0] for t in ("runs", "metrics", "eval_results",
                                                                    "artifacts")] == counts
     assert sorted(p.name for p in dest.rglob("*") if p.is_file()) == files

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sqlite3
@@ -150,6 +151,9 @@ def test_same_seed_same_result(tmp_path):
     assert curves[0] == curves[1] and curves[0]
     cfg = con.execute("select config_hash, git_commit, versions from runs").fetchall()
     assert cfg[0][0] == cfg[1][0] and "torch" in cfg[0][2]
+    from capctl.provenance import cpu  # and where it ran: the same code may differ in the last digits elsewhere
+
+    assert json.loads(cfg[0][2])["cpu"] == cpu()
 
 
 def test_corrupt_checkpoint_is_refused_and_the_previous_one_used(tmp_path):

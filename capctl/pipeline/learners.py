@@ -13,6 +13,7 @@ from typing import Any
 from capctl.config import Matrix, env_spec_from_dict
 from capctl.errors import UserError
 from capctl.pipeline.gail import _gail_run, _GailRun
+from capctl.pipeline.rollouts import restore_rollout_files
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run
 from capctl.runs import ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
@@ -125,6 +126,8 @@ def _open_learner(store: Store, matrix: Matrix, cfg: dict[str, Any], ro, *, resu
         resume = repo.find_run(store, h, "learner", ["interrupted", "failed", "stale"]) is not None
     spec = env_spec_from_dict(cfg["env"], matrix.env.model_path.parent)
     icfg = LearnerSpec.from_record(cfg).imitation
+    if repo.latest_artifact(store, ro.id, "rollouts") is None:  # imported from a bundle, which ships none
+        restore_rollout_files(store, matrix, ro)
     demos = load_transitions(repo.verified_artifact_path(store, repo.latest_artifact(store, ro.id, "rollouts")),
                              cfg["expert_buffer"], seed)
     tag = f"{method}-{cfg['learner']}" if method == "gail" else "bc"

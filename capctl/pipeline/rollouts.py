@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict
 from typing import Any
 
 from capctl.config import Matrix, env_spec_from_dict, env_spec_to_dict
-from capctl.errors import UserError
+from capctl.errors import CapctlError, UserError
 from capctl.evaluation.runner import make_controller
-from capctl.pipeline.runs import RunRecorder, run_dir, start_run
+from capctl.pipeline.runs import RunRecorder, run_dir, start_run, warn
 from capctl.pipeline.weights import _load_policy
+from capctl.provenance import cpu
 from capctl.runs import EnvRecord, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
@@ -52,7 +54,7 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
         raise UserError("episodes and timesteps must be > 0")
     cfg = rollout_config(e.key, expert.id, expert.config["env"], episodes=episodes, timesteps=timesteps, seed=seed,
                          checkpoint=checkpoint)
-    stored = None if force else _stored_rollout(store, cfg)
+    stored = None if force else _stored_rollout(store, cfg, matrix)
     if stored is not None:
         return stored
     spec = env_spec_from_dict(expert.config["env"], matrix.env.model_path.parent)
@@ -72,11 +74,73 @@ def rollout_config(exp_key: str, expert_run: int, env: dict[str, Any], *, episod
                        expert_step=None if checkpoint is None else int(checkpoint)).to_record()
 
 
-def _stored_rollout(store: Store, cfg: dict[str, Any]) -> tuple[int, dict[str, Any], bool] | None:
-    """(run id, stats, True) of a finished rollout of exactly ``cfg`` that kept its artifact, else None."""
+def _stored_rollout(store: Store, cfg: dict[str, Any], matrix: Matrix | None = None
+                   ) -> tuple[int, dict[str, Any], bool] | None:
+    """(run id, stats, True) of a finished rollout of exactly ``cfg``, else None.
+
+    A stored run without its trajectories (imported from a bundle, which ships none) gets them
+    remade into it (:func:`restore_rollout_files`) when ``matrix`` is given, so one identity stays
+    one run.
+    """
     done = repo.find_run(store, repo.config_hash(cfg), "rollout", ["finished"])
-    art = repo.latest_artifact(store, done.id, "rollouts") if done is not None else None
-    return (done.id, dict(art.meta or {}), True) if art is not None else None
+    if done is None:
+        return None
+    art = repo.latest_artifact(store, done.id, "rollouts")
+    if art is None:
+        if matrix is None:
+            return None
+        return done.id, restore_rollout_files(store, matrix, done), True
+    return done.id, dict(art.meta or {}), True
+
+
+def restore_rollout_files(store: Store, matrix: Matrix, ro) -> dict[str, Any]:
+    """Remake the trajectories of finished rollout run ``ro`` that has none here, into the same run.
+
+    A bundle ships no trajectories (docs/bundles.md): rollouts are deterministic, so they are made
+    again from the shipped expert (or the controller) and the run's recorded config, and checked
+    against the statistics the run recorded. A different count of episodes or transitions is an
+    error, and nothing is added. Means that differ beyond the bundle's tolerance are a warning
+    naming them and both CPUs: on another CPU the same code and packages differ in the last
+    digits, and the paper's reward, whose "worse" term flips with them at a steady hold, turns
+    those into whole units of return (docs/bundles.md). The files are kept, the artifact
+    recording what was remade where. Returns the remade statistics.
+    """
+    from capctl.agents.rollouts import generate_rollouts, save_rollouts
+    from capctl.store.bundle import RESULT_TOLERANCE
+
+    art = repo.latest_artifact(store, ro.id, "rollouts")
+    if art is not None:
+        return dict(art.meta or {})
+    spec_r = RolloutSpec.from_record(ro.config)
+    spec = env_spec_from_dict(ro.config["env"], matrix.env.model_path.parent)
+    if spec_r.controller is not None:
+        policy = make_controller(spec, spec_r.controller).act
+    else:
+        expert = repo.get_run(store, spec_r.expert_run)
+        if spec_r.expert_step is not None and not repo.artifacts_of(store, expert.id, "checkpoint"):
+            raise UserError(f"rollout run {ro.id} has no trajectories here, and they cannot be remade: it rolled "
+                            f"out expert run {expert.id}'s checkpoint at step {spec_r.expert_step}, and this "
+                            "database has none of its checkpoints (a bundle ships none)")
+        policy = _load_policy(store, expert, matrix.env.model_path.parent, spec_r.expert_step)
+    trajs, stats = generate_rollouts(policy, spec, seed=spec_r.seed, episodes=spec_r.episodes,
+                                     timesteps=spec_r.timesteps)
+    meta = asdict(stats)
+    recorded = {n.removeprefix("rollout/"): v for _, n, v in repo.metrics_of(store, ro.id) if n.startswith("rollout/")}
+    off = {k: f"{k} {float(meta[k]):.9g} (recorded {recorded[k]:.9g})" for k in sorted(recorded) if k in meta
+           and not math.isclose(float(meta[k]), recorded[k], rel_tol=RESULT_TOLERANCE, abs_tol=RESULT_TOLERANCE)}
+    where = f"made on {(ro.versions or {}).get('cpu', 'a CPU it did not record')}, remade on {cpu()}"
+    if off.keys() & {"episodes", "transitions"}:
+        raise CapctlError(f"rollout run {ro.id}'s trajectories, made again, are not the ones it recorded: "
+                          f"{', '.join(off.values())}; nothing added ({where}; `capctl runs show {ro.id}` "
+                          "lists the code and packages it recorded)")
+    if off:
+        warn(f"rollout run {ro.id}'s trajectories, made again, differ from what it recorded beyond "
+             f"{RESULT_TOLERANCE:g}: {', '.join(off.values())} ({where}); kept")
+    path = run_dir(store, ro.id, f"{matrix.experiment(spec_r.experiment).label}-rollout") / "trajectories"
+    save_rollouts(trajs, path)
+    repo.add_artifact(store, ro.id, "rollouts", path, meta={**meta, "remade_on": cpu(),
+                                                            "differs_from_recorded": sorted(off)})
+    return meta
 
 
 def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profile: str, episodes: int | None,
@@ -89,7 +153,7 @@ def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profil
         raise UserError("episodes and timesteps must be > 0")
     cfg = RolloutSpec(experiment=e.key, expert_run=None, controller=controller, episodes=episodes,
                       timesteps=timesteps, seed=seed, env=EnvRecord.from_record(env_spec_to_dict(spec))).to_record()
-    stored = None if force else _stored_rollout(store, cfg)
+    stored = None if force else _stored_rollout(store, cfg, matrix)
     if stored is not None:
         return stored
     rid = start_run(store, e, name=f"{e.label}__rollout__{controller}__seed{seed}", kind="rollout", config=cfg,

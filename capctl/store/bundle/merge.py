@@ -70,6 +70,15 @@ def _put(root: Path, rel: str, data: bytes | Path, sha: str, written: list[Path]
     return dest.stat().st_size
 
 
+def _cpus(mine: dict[str, Any], theirs: Run) -> str:
+    """``, run A made on CPU X, run B on CPU Y`` when the two runs recorded different CPUs: the same
+    code and packages differ in the last digits across CPUs (docs/bundles.md, "Another CPU")."""
+    a, b = (mine.get("versions") or {}).get("cpu"), (theirs.versions or {}).get("cpu")
+    if not (a and b and a != b):
+        return ""
+    return f", run {mine['id']} made on {a}, run {theirs.id} on {b} (docs/bundles.md, 'Another CPU')"
+
+
 def _merge(src: Store, run_ids: Iterable[int], target: Store, files: dict[int, list[_File]], *,
            where: str, max_file_bytes: int | None = None) -> MergeReport:
     """Merge ``run_ids`` of ``src`` (rows, curves, per-state results) and their ``files`` into
@@ -105,7 +114,7 @@ def _merge(src: Store, run_ids: Iterable[int], target: Store, files: dict[int, l
                     raise BundleError(
                         f"run {r['id']} of {where} ({r['kind']} {r['name']}) conflicts with run {other} of "
                         f"{target.url}: the same run (config {h[:12]}, seed {r['seed']}) with "
-                        f"{_difference(what, mine, theirs[other])}; nothing imported")
+                        f"{_difference(what, mine, theirs[other])}{_cpus(r, s.get(Run, other))}; nothing imported")
                 e = r["experiment"]
                 if e["key"] not in exp_ids:
                     row = s.scalar(select(Experiment).where(Experiment.key == e["key"]))
