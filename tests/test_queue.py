@@ -71,7 +71,7 @@ def test_two_workers_run_every_job_exactly_once(store, results):
     assert all(p.returncode == 0 for p in procs), outs
     jobs = queue.jobs(store)
     assert [j.status for j in jobs] == ["done"] * n
-    assert all(j.attempts == 1 for j in jobs)
+    assert all(j.attempts == 1 for j in jobs), outs
     assert len({j.run_id for j in jobs}) == n  # one evaluation run per job, none twice
     assert len(repo.list_runs(store, kind="evaluation")) == n
     workers = {j.worker for j in jobs}
