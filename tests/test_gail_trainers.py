@@ -132,6 +132,43 @@ def test_lean_generator_update_equals_sb3s_with_the_current_rewards(matrix, demo
             torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=1e-5, atol=1e-12)
 
 
+def test_lean_learner_with_sb3s_adam_is_sb3s_learner_bit_for_bit(matrix, demos, tmp_path):
+    """The lean GAIL-SAC learner is SB3's learner computed faster: with SB3's per-tensor Adam instead
+    of the fused kernel, four rounds (collection, 300 generator updates on relabeled batches,
+    discriminator updates) give the same transitions, generator and discriminator, bit for bit. With
+    the fused kernel (the default) they differ only by its rounding, which grows from there: the
+    two are the same algorithm, and a learner of one seed is another draw of the other's
+    (docs/imitation.md, session 15)."""
+    torch.set_num_threads(1)
+    runs = {}
+    for trainer in ("sb3", "lean", "lean-fused"):
+        g = _gail(matrix, demos, tmp_path / trainer, trainer=trainer.removesuffix("-fused"))
+        if trainer == "lean":
+            for opt in (g.gen.actor.optimizer, g.gen.critic.optimizer, g.gen.ent_coef_optimizer):
+                for group in opt.param_groups:
+                    assert group["fused"] is True
+                    group["fused"], group["foreach"] = False, False  # SB3's Adam: per tensor
+        for _ in range(4):
+            g.round()
+        runs[trainer] = g
+    buf = {k: g.gen.replay_buffer.replay_buffer for k, g in runs.items()}
+    assert buf["sb3"].pos == 400 and runs["sb3"].gen._n_updates == runs["lean"].gen._n_updates == 300
+    for name in ("observations", "actions"):
+        np.testing.assert_array_equal(getattr(buf["lean"], name)[:400], getattr(buf["sb3"], name)[:400], err_msg=name)
+        np.testing.assert_allclose(getattr(buf["lean-fused"], name)[:400], getattr(buf["sb3"], name)[:400],
+                                   rtol=0, atol=1e-4, err_msg=name)
+    pa, pb = _params(runs["sb3"].gen), _params(runs["lean"].gen)
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    pf = _params(runs["lean-fused"].gen)
+    assert any(not torch.equal(pa[k], pf[k]) for k in pa)  # the fused kernel's rounding
+    for k in pa:
+        torch.testing.assert_close(pf[k], pa[k], rtol=1e-3, atol=1e-4, msg=k)
+    da, db = (runs[k].trainer._reward_net.state_dict() for k in ("sb3", "lean"))
+    for k in da:
+        assert torch.equal(da[k], db[k]), k
+
+
 @pytest.mark.parametrize("trainer", ["lean", "sb3"])
 def test_sac_learner_trains_the_same_without_the_collection_time_reward(matrix, demos, tmp_path, trainer):
     """The reward GAIL gives at collection time is not computed for a SAC generator (its buffer holds
