@@ -7,6 +7,7 @@ import hashlib
 import json
 import shutil
 import sqlite3
+import threading
 from pathlib import Path
 
 import pytest
@@ -216,6 +217,43 @@ def test_imported_rollouts_are_remade_into_their_own_run_for_a_learner(full, sou
             (meta,), = _q(other, "select meta from artifacts where kind='rollouts'")
             assert json.loads(meta)["differs_from_recorded"] == [short]
         assert _q(other, "select count(*) from runs where kind='rollout'") == [(1,)]
+
+
+def test_a_remake_under_way_is_waited_for_and_used_not_repeated(full, tmp_path, matrix):
+    """Two learners of one imported rollout run may start at once (two queue workers): the second
+    waits for the first one's remake and uses its trajectories (before: both wrote the same files
+    and recorded two artifacts, and the one reading them could die of SIGBUS)."""
+    from filelock import FileLock
+
+    from capctl.pipeline import rollouts
+    from capctl.runs import RolloutSpec
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    dest = tmp_path / "race"
+    _ok(_cli(dest, "import", str(full)))
+    (ro_id,) = [i for (i,) in _q(dest, "select id from runs where kind='rollout'")]
+    stores = [Store(f"sqlite:///{dest / 'capctl.db'}", results_dir=dest) for _ in range(2)]
+    try:
+        ro = repo.get_run(stores[0], ro_id)
+        path = dest / "runs" / f"{ro_id:05d}-{matrix.experiment('1').label}-rollout" / "trajectories"
+        path.parent.mkdir(parents=True)
+        got: list = []
+        second = threading.Thread(target=lambda: got.append(rollouts.restore_rollout_files(stores[1], matrix, ro)))
+        with FileLock(path.with_name("trajectories.lock")):  # the first learner, remaking
+            second.start()
+            second.join(timeout=3.0)
+            assert second.is_alive()  # waiting, having written nothing
+            assert _q(dest, "select count(*) from artifacts where kind='rollouts'") == [(0,)]
+            assert not path.exists()
+            first = rollouts._remake_rollout(stores[0], matrix, ro, RolloutSpec.from_record(ro.config), path)
+        second.join(timeout=60)
+        assert not second.is_alive() and got == [first]
+        assert _q(dest, "select count(*) from artifacts where kind='rollouts'") == [(1,)]
+        assert sorted(p.name for p in path.parent.iterdir()) == ["trajectories", "trajectories.lock"]
+    finally:
+        for s in stores:
+            s.dispose()
 
 
 def test_an_export_that_adds_nothing_changes_no_byte(source, tmp_path):

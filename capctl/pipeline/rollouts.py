@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 from dataclasses import asdict
 from typing import Any
 
@@ -103,15 +104,30 @@ def restore_rollout_files(store: Store, matrix: Matrix, ro) -> dict[str, Any]:
     naming them and both CPUs: on another CPU the same code and packages differ in the last
     digits, and the paper's reward, whose "worse" term flips with them at a steady hold, turns
     those into whole units of return (docs/bundles.md). The files are kept, the artifact
-    recording what was remade where. Returns the remade statistics.
+    recording what was remade where. Returns the artifact's meta: the statistics, where they
+    were remade, and which differ.
     """
-    from capctl.agents.rollouts import generate_rollouts, save_rollouts
-    from capctl.store.bundle import RESULT_TOLERANCE
+    from filelock import FileLock
 
     art = repo.latest_artifact(store, ro.id, "rollouts")
     if art is not None:
         return dict(art.meta or {})
     spec_r = RolloutSpec.from_record(ro.config)
+    path = run_dir(store, ro.id, f"{matrix.experiment(spec_r.experiment).label}-rollout") / "trajectories"
+    # Two learners of this run (two queue workers, or two `capctl imitate`) may start at once: one
+    # remakes while the other waits, then finds the artifact (before: both wrote the same files, and
+    # the one reading them died of SIGBUS)
+    with FileLock(path.with_name("trajectories.lock")):
+        art = repo.latest_artifact(store, ro.id, "rollouts")
+        if art is not None:
+            return dict(art.meta or {})
+        return _remake_rollout(store, matrix, ro, spec_r, path)
+
+
+def _remake_rollout(store: Store, matrix: Matrix, ro, spec_r: RolloutSpec, path) -> dict[str, Any]:
+    from capctl.agents.rollouts import generate_rollouts, save_rollouts
+    from capctl.store.bundle import RESULT_TOLERANCE
+
     spec = env_spec_from_dict(ro.config["env"], matrix.env.model_path.parent)
     if spec_r.controller is not None:
         policy = make_controller(spec, spec_r.controller).act
@@ -136,11 +152,14 @@ def restore_rollout_files(store: Store, matrix: Matrix, ro) -> dict[str, Any]:
     if off:
         warn(f"rollout run {ro.id}'s trajectories, made again, differ from what it recorded beyond "
              f"{RESULT_TOLERANCE:g}: {', '.join(off.values())} ({where}); kept")
-    path = run_dir(store, ro.id, f"{matrix.experiment(spec_r.experiment).label}-rollout") / "trajectories"
-    save_rollouts(trajs, path)
-    repo.add_artifact(store, ro.id, "rollouts", path, meta={**meta, "remade_on": cpu(),
-                                                            "differs_from_recorded": sorted(off)})
-    return meta
+    tmp = path.with_name("trajectories.partial")
+    shutil.rmtree(tmp, ignore_errors=True)  # left by a remake that was killed
+    save_rollouts(trajs, tmp)
+    shutil.rmtree(path, ignore_errors=True)
+    tmp.rename(path)  # whole or absent: a reader never sees half a dataset
+    meta = {**meta, "remade_on": cpu(), "differs_from_recorded": sorted(off)}
+    repo.add_artifact(store, ro.id, "rollouts", path, meta=meta)
+    return meta  # the artifact's, as a stored run's (remade or not) always is
 
 
 def _controller_rollout(store: Store, matrix: Matrix, e, controller: str, profile: str, episodes: int | None,
