@@ -7,7 +7,9 @@ authentication on. Skipped, with the reason, where ray is not installed or no na
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import secrets
 import shutil
 import sqlite3
@@ -23,6 +25,7 @@ pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[test]
 ROOT = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).with_name("ray"))
 PORT = 6391
+ID_FIELDS = {"policy_run", "expert_run", "rollout_run"}  # config fields that hold a run id
 
 SCRIPT = r"""
 set -e
@@ -41,10 +44,29 @@ def _namespace_ok() -> bool:
 
 
 def _rows(results: Path):
+    """The database's runs, evaluations and jobs, with every run id replaced by what the run is.
+
+    Two workers (local or Ray) create runs in whichever order their jobs reach that point, so a
+    run's integer id, and the names and configs of the runs made from it (``eval__run4``,
+    ``"policy_run": 4``), depend on timing. Each id is replaced by the referenced run's own
+    canonical name, built the same way from its parents, so two backends compare equal exactly when
+    they made the same runs from the same parents with the same configs."""
     con = sqlite3.connect(results / "capctl.db")
-    runs = con.execute("select kind, name, status, config_hash from runs order by kind, name").fetchall()
-    evals = con.execute("select r.name, e.state_index, e.rms_deg, e.duty_cycle, e.max_deg, e.min_deg "
-                        "from eval_results e join runs r on r.id = e.run_id order by r.name, e.state_index").fetchall()
+    by_id = {i: (kind, name, status, json.loads(config))
+             for i, kind, name, status, config in con.execute("select id, kind, name, status, config from runs")}
+    canon: dict[int, str] = {}
+
+    def name_of(i: int) -> str:
+        if i not in canon:
+            canon[i] = re.sub(r"(run|expert)(\d+)", lambda m: f"{m[1]}<{name_of(int(m[2]))}>", by_id[i][1])
+        return canon[i]
+
+    def config_of(i: int) -> dict:
+        return {k: (f"<{name_of(v)}>" if k in ID_FIELDS and v is not None else v) for k, v in by_id[i][3].items()}
+
+    runs = sorted((kind, name_of(i), status, config_of(i)) for i, (kind, _, status, _) in by_id.items())
+    evals = sorted((name_of(i), *row) for i, *row in con.execute(
+        "select run_id, state_index, rms_deg, duty_cycle, max_deg, min_deg from eval_results"))
     jobs = con.execute("select stage, label, status from jobs order by label").fetchall()
     con.close()
     return runs, evals, jobs
@@ -70,6 +92,6 @@ def test_smoke_pipeline_through_ray_matches_local_backend(tmp_path):
                         "--workers", "2"], cwd=ROOT, env=env_local, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     ray_rows, local_rows = _rows(ray_res), _rows(local_res)
-    assert ray_rows[0] == local_rows[0]  # the same runs with the same configs
+    assert ray_rows[0] == local_rows[0]  # the same runs, from the same parents, with the same configs
     assert ray_rows[1] == local_rows[1]  # the same evaluation numbers, exactly
     assert ray_rows[2] == local_rows[2] and {s for *_, s in ray_rows[2]} == {"done"}
