@@ -226,6 +226,7 @@ def test_a_remake_under_way_is_waited_for_and_used_not_repeated(full, tmp_path, 
     from filelock import FileLock
 
     from capctl.pipeline import rollouts
+    from capctl.pipeline.runs import run_dir
     from capctl.runs import RolloutSpec
     from capctl.store import repo
     from capctl.store.db import Store
@@ -236,8 +237,7 @@ def test_a_remake_under_way_is_waited_for_and_used_not_repeated(full, tmp_path, 
     stores = [Store(f"sqlite:///{dest / 'capctl.db'}", results_dir=dest) for _ in range(2)]
     try:
         ro = repo.get_run(stores[0], ro_id)
-        path = dest / "runs" / f"{ro_id:05d}-{matrix.experiment('1').label}-rollout" / "trajectories"
-        path.parent.mkdir(parents=True)
+        path = run_dir(stores[0], ro_id, f"{matrix.experiment('1').label}-rollout") / "trajectories"
         got: list = []
         second = threading.Thread(target=lambda: got.append(rollouts.restore_rollout_files(stores[1], matrix, ro)))
         with FileLock(path.with_name("trajectories.lock")):  # the first learner, remaking

@@ -238,3 +238,36 @@ def test_evaluate_a_learners_checkpoint_by_step(results):
         bc = con.execute("select id from runs where kind='learner' and algo='bc'").fetchone()
     b = _cli(results, "evaluate", "--run", str(bc[0]), "--step", "1", "--horizon", "5", "--no-plot")
     assert b.exit_code == 2 and "BC learner" in b.output
+
+
+
+def test_a_rollout_write_that_dies_leaves_the_dataset_before_it_whole(tmp_path, monkeypatch):
+    """``save_rollouts`` writes beside the target and renames: a write that dies on the way (here:
+    imitation's writer has written its files and then fails, as a kill between two files would)
+    leaves the earlier dataset as it was, not a half-new one, and the next write replaces both."""
+    from imitation.data import serialize
+    from imitation.data.types import TrajectoryWithRew
+
+    from capctl.agents import rollouts
+
+    def traj(n, v):
+        return TrajectoryWithRew(obs=np.full((n + 1, 3), v, np.float32), acts=np.full((n, 2), v, np.float32),
+                                 infos=None, terminal=True, rews=np.full(n, v, np.float32))
+
+    path = tmp_path / "trajectories"
+    rollouts.save_rollouts([traj(4, 1.0)], path)
+    real_save = serialize.save
+
+    def dies_after_writing(where, trajs):
+        real_save(where, trajs)
+        raise OSError("killed mid-write")
+
+    monkeypatch.setattr(rollouts.serialize, "save", dies_after_writing)
+    with pytest.raises(OSError, match="killed"):
+        rollouts.save_rollouts([traj(6, 2.0)], path)
+    monkeypatch.setattr(rollouts.serialize, "save", real_save)
+    kept = serialize.load(path)
+    assert [len(t.acts) for t in kept] == [4] and float(kept[0].rews[0]) == 1.0
+    rollouts.save_rollouts([traj(3, 3.0), traj(5, 3.0)], path)  # the next write clears what the dead one left
+    assert [len(t.acts) for t in serialize.load(path)] == [3, 5]
+    assert not (tmp_path / "trajectories.partial").exists()

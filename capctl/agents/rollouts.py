@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,8 +74,15 @@ def generate_rollouts(policy: Callable[[np.ndarray], np.ndarray], spec: SimSpec,
 
 
 def save_rollouts(trajs: Sequence[TrajectoryWithRew], path: Path) -> None:
-    """imitation's own format (``imitation.data.serialize``: a HuggingFace dataset directory)."""
-    serialize.save(path, trajs)
+    """imitation's own format (``imitation.data.serialize``: a HuggingFace dataset directory),
+    written beside ``path`` and renamed into place: ``path`` holds the whole dataset or nothing,
+    so a reader never sees half of one (a killed write leaves only ``<name>.partial``)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)  # left by a write that was killed
+    serialize.save(tmp, trajs)
+    shutil.rmtree(path, ignore_errors=True)
+    tmp.rename(path)
 
 
 def load_transitions(path: Path, expert_buffer: int | None = None, seed: int = 0) -> Transitions:

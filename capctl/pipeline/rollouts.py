@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import shutil
 from dataclasses import asdict
 from typing import Any
 
@@ -152,11 +151,7 @@ def _remake_rollout(store: Store, matrix: Matrix, ro, spec_r: RolloutSpec, path)
     if off:
         warn(f"rollout run {ro.id}'s trajectories, made again, differ from what it recorded beyond "
              f"{RESULT_TOLERANCE:g}: {', '.join(off.values())} ({where}); kept")
-    tmp = path.with_name("trajectories.partial")
-    shutil.rmtree(tmp, ignore_errors=True)  # left by a remake that was killed
-    save_rollouts(trajs, tmp)
-    shutil.rmtree(path, ignore_errors=True)
-    tmp.rename(path)  # whole or absent: a reader never sees half a dataset
+    save_rollouts(trajs, path)  # whole or absent: a waiting learner never reads half a dataset
     meta = {**meta, "remade_on": cpu(), "differs_from_recorded": sorted(off)}
     repo.add_artifact(store, ro.id, "rollouts", path, meta=meta)
     return meta  # the artifact's, as a stored run's (remade or not) always is
