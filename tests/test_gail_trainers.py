@@ -134,23 +134,24 @@ def test_lean_generator_update_equals_sb3s_with_the_current_rewards(matrix, demo
 
 def test_lean_learner_with_sb3s_adam_is_sb3s_learner_bit_for_bit(matrix, demos, tmp_path):
     """The lean GAIL-SAC learner is SB3's learner computed faster: with SB3's per-tensor Adam instead
-    of the fused kernel, four rounds (collection, 300 generator updates on relabeled batches,
-    discriminator updates) give the same transitions, generator and discriminator, bit for bit. With
-    the fused kernel (the default) they differ only by its rounding, which grows from there: the
-    two are the same algorithm, and a learner of one seed is another draw of the other's
-    (docs/imitation.md, session 15)."""
+    of the fused kernel (``trainer="lean-sb3adam"``), four rounds (collection, 300 generator
+    updates on relabeled batches, discriminator updates) give the same transitions, generator and
+    discriminator, bit for bit. With the fused kernel (the default) they differ only by its
+    rounding, which grows from there: the two are the same algorithm, and a learner of one seed is
+    another draw of the other's (docs/imitation.md, session 15)."""
     torch.set_num_threads(1)
     runs = {}
-    for trainer in ("sb3", "lean", "lean-fused"):
-        g = _gail(matrix, demos, tmp_path / trainer, trainer=trainer.removesuffix("-fused"))
-        if trainer == "lean":
-            for opt in (g.gen.actor.optimizer, g.gen.critic.optimizer, g.gen.ent_coef_optimizer):
-                for group in opt.param_groups:
-                    assert group["fused"] is True
-                    group["fused"], group["foreach"] = False, False  # SB3's Adam: per tensor
+    for trainer in ("sb3", "lean-sb3adam", "lean"):
+        g = _gail(matrix, demos, tmp_path / trainer, trainer=trainer)
+        assert type(g.gen) is (imitate.LearnerSB3SAC if trainer == "sb3" else imitate.LearnerSAC)
+        for opt in (g.gen.actor.optimizer, g.gen.critic.optimizer, g.gen.ent_coef_optimizer):
+            for group in opt.param_groups:
+                assert bool(group["fused"]) is (trainer == "lean")  # lean-sb3adam: SB3's Adam, per tensor
         for _ in range(4):
             g.round()
         runs[trainer] = g
+    runs["lean-fused"] = runs.pop("lean")
+    runs["lean"] = runs.pop("lean-sb3adam")
     buf = {k: g.gen.replay_buffer.replay_buffer for k, g in runs.items()}
     assert buf["sb3"].pos == 400 and runs["sb3"].gen._n_updates == runs["lean"].gen._n_updates == 300
     for name in ("observations", "actions"):
@@ -263,7 +264,7 @@ def test_a_round_is_imitations_train_gen_then_the_discriminator(matrix, demos, t
 
 
 def test_trainer_is_checked(matrix, demos, tmp_path):
-    with pytest.raises(ValueError, match="lean or sb3"):
+    with pytest.raises(ValueError, match="trains with lean, lean-sb3adam, sb3, not 'lockstep'"):
         _gail(matrix, demos, tmp_path, trainer="lockstep")
 
 
@@ -396,6 +397,32 @@ def test_cli_default_is_the_lean_generator_sb3_keeps_its_identity(results, matri
         c, _ = pipeline.learner_config(store, matrix, **{**kw, "method": method, "learner": learner})
         assert "trainer" not in c
     store.dispose()
+
+
+def test_cli_lean_sb3adam_is_its_own_identity_with_sb3s_adam_kept_on_resume(results, matrix, demos, tmp_path):
+    """``--trainer lean-sb3adam``: the lean update with SB3's per-tensor Adam, recorded as its own
+    trainer (lean's config but for it), its zip an ordinary SB3 SAC whose optimizers are SB3's, and a
+    generator loaded from it (as a resume does) keeps SB3's Adam where the lean one is fused again."""
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--trainer", "lean-sb3adam", "--no-evaluate")
+    assert r.exit_code == 0 and "finished" in r.output, r.output
+    con = _db(results)
+    run = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
+    cfg = json.loads(run["config"])
+    assert cfg["trainer"] == "lean-sb3adam"
+    store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    kw = dict(exp="1", method="gail", learner="sac", expert_buffer=None, seed=0, profile="smoke", timesteps=None,
+              rollout_run=None)
+    lean_cfg = pipeline.learner_config(store, matrix, **kw, trainer="lean")[0]
+    store.dispose()
+    assert {**lean_cfg, "trainer": "lean-sb3adam"} == cfg and repo.config_hash(lean_cfg) != run["config_hash"]
+    (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (run["id"],)).fetchone()
+    loaded = SAC.load(results / path, device="cpu")
+    assert loaded.actor.optimizer.param_groups[0]["fused"] is False and loaded.num_timesteps == cfg["total_timesteps"]
+    for trainer, fused in (("lean-sb3adam", False), ("lean", True)):
+        g = _gail(matrix, demos, tmp_path, trainer=trainer)
+        g.load_generator(results / path, 200)
+        for opt in (g.gen.actor.optimizer, g.gen.critic.optimizer, g.gen.ent_coef_optimizer):
+            assert bool(opt.param_groups[0]["fused"]) is fused, trainer
 
 
 @pytest.mark.parametrize(("args", "msg"), [

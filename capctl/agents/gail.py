@@ -181,7 +181,7 @@ class GailLearner:
         self.gen.replay_buffer.replay_buffer = load_from_pkl(path)
 
 
-GAIL_TRAINERS = {"sac": ("lean", "sb3"), "ppo": ("sb3",)}
+GAIL_TRAINERS = {"sac": ("lean", "lean-sb3adam", "sb3"), "ppo": ("sb3",)}
 
 
 def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, cfg: ImitationSpec, *,
@@ -189,16 +189,19 @@ def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, 
                learning_starts: int | None = None, trainer: str = "lean") -> GailLearner:
     """imitation's GAIL around an SB3 generator with the expert's hyperparameters.
 
-    ``trainer`` is the SAC generator's update: ``"lean"`` (:class:`LearnerSAC`, LeanSAC's) or
-    ``"sb3"`` (:class:`LearnerSB3SAC`, SB3's own ``SAC.train``); PPO has SB3's only.
+    ``trainer`` is the SAC generator's update: ``"lean"`` (:class:`LearnerSAC`, LeanSAC's, with
+    PyTorch's fused Adam), ``"lean-sb3adam"`` (LeanSAC's with SB3's own per-tensor Adam: SB3's
+    learner bit for bit, ``tests/test_gail_trainers.py``) or ``"sb3"`` (:class:`LearnerSB3SAC`,
+    SB3's own ``SAC.train``); PPO has SB3's only.
     """
     if learner in GAIL_TRAINERS and trainer not in GAIL_TRAINERS[learner]:
-        raise ValueError(f"the GAIL-{learner} generator trains with {' or '.join(GAIL_TRAINERS[learner])}, "
+        raise ValueError(f"the GAIL-{learner} generator trains with {', '.join(GAIL_TRAINERS[learner])}, "
                          f"not {trainer!r}")
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     np.random.seed(seed)  # imitation's buffers draw from numpy's global generator
-    venv = make_venv(spec, seed, fresh_infos=learner == "sac" and trainer == "lean")
+    lean = trainer in ("lean", "lean-sb3adam")
+    venv = make_venv(spec, seed, fresh_infos=learner == "sac" and lean)
     sched = linear_schedule(algo.learning_rate_start, algo.learning_rate_end)
     holder: dict[str, Any] = {}
 
@@ -208,7 +211,9 @@ def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, 
     common = dict(learning_rate=sched, batch_size=algo.batch_size, gamma=algo.gamma, seed=seed, device="cpu",
                   verbose=0, policy_kwargs={"net_arch": list(algo.net_arch)})
     if learner == "sac":
-        gen: SAC | PPO = (LearnerSAC if trainer == "lean" else LearnerSB3SAC)(
+        if trainer == "lean-sb3adam":  # Adam as SB3 makes it (LeanSAC's default is the fused kernel)
+            common["policy_kwargs"] = {**common["policy_kwargs"], "optimizer_kwargs": {"fused": False}}
+        gen: SAC | PPO = (LearnerSAC if lean else LearnerSB3SAC)(
             "MlpPolicy", venv, buffer_size=buffer_size or algo.buffer_size,
             learning_starts=algo.learning_starts if learning_starts is None else learning_starts,
             train_freq=algo.train_freq, gradient_steps=algo.gradient_steps, tau=algo.tau,

@@ -19,7 +19,7 @@ from capctl.runs import ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
-LEARNER_TRAINERS = {"sac": ("lean", "sb3", "lockstep"), "ppo": ("sb3",)}
+LEARNER_TRAINERS = {"sac": ("lean", "sb3", "lockstep", "lean-sb3adam"), "ppo": ("sb3",)}
 
 
 def default_learner_trainer(method: str, learner: str) -> str | None:
@@ -48,8 +48,8 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         raise UserError("a trainer is for GAIL learners' generators; BC trains with imitation's BC")
     if method == "gail":
         trainer = trainer or default_learner_trainer(method, learner)
-        if trainer not in ("sb3", "lean", "lockstep"):
-            raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
+        if trainer not in LEARNER_TRAINERS["sac"]:
+            raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(LEARNER_TRAINERS['sac'])}")
         if trainer not in LEARNER_TRAINERS[learner]:
             raise UserError(f"the {trainer} trainer is for GAIL-SAC learners; GAIL-PPO trains with SB3's own PPO")
     if expert_buffer is not None and expert_buffer <= 0:
@@ -152,7 +152,8 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
             progress: Progress | None = None, trainer: str | None = None) -> TrainOutcome:
     """Train a GAIL (SAC or PPO generator) or BC learner from an experiment's expert rollouts.
 
-    ``trainer``: the GAIL-SAC generator's update, ``"lean"`` (the default) or ``"sb3"``; ``"lockstep"``
+    ``trainer``: the GAIL-SAC generator's update, ``"lean"`` (the default), ``"lean-sb3adam"`` (the lean
+    update with SB3's per-tensor Adam: SB3's learner bit for bit) or ``"sb3"``; ``"lockstep"``
     trains it as a lockstep group of one (:func:`imitate_lockstep`).
     """
     from capctl.agents.bc import save_bc_policy, train_bc
