@@ -425,6 +425,28 @@ def test_cli_lean_sb3adam_is_its_own_identity_with_sb3s_adam_kept_on_resume(resu
             assert bool(opt.param_groups[0]["fused"]) is fused, trainer
 
 
+def test_lean_sb3adam_and_sb3_learners_save_identical_checkpoints(results):
+    """Through the whole pipeline (CLI, checkpoints, zips): a ``lean-sb3adam`` learner and an SB3
+    learner of one seed save the same weights at every checkpoint (``studies/same_computation.py``,
+    the check behind docs/imitation.md's session 17), and the fused lean learner does not."""
+    ids = {}
+    for trainer in ("sb3", "lean-sb3adam", "lean"):
+        r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--seed", "5", "--timesteps", "800",
+                 "--trainer", trainer, "--no-evaluate")
+        assert r.exit_code == 0, r.output
+        ids[trainer] = _db(results).execute("select max(id) from runs where kind='learner'").fetchone()[0]
+
+    def study(a, b):
+        out = subprocess.run([sys.executable, str(ROOT / "studies" / "same_computation.py"), "--results", str(results),
+                              str(ids[a]), str(ids[b])], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stdout + out.stderr
+        return [line for line in out.stdout.splitlines() if line.startswith("| ") and line[2].isdigit()]
+
+    same = study("sb3", "lean-sb3adam")
+    assert len(same) >= 2 and all(line.endswith("| identical |") for line in same), same
+    assert all(line.endswith("| differ |") for line in study("sb3", "lean")), "the fused kernel rounds otherwise"
+
+
 @pytest.mark.parametrize(("args", "msg"), [
     (["--trainer", "fast"], "unknown trainer 'fast'"),
     (["--learner", "ppo", "--trainer", "lean", "--timesteps", "2048"], "GAIL-PPO trains with SB3's own PPO"),
