@@ -60,6 +60,31 @@ def test_finished_expert_is_not_queued_again(store, results):
     assert job.status == "done" and job.run_id == 1
 
 
+def test_stored_evaluations_are_queued_as_done_and_missing_ones_as_work(store, results):
+    """An evaluation job whose evaluation is stored (PD's, a finished expert's) is added as done with
+    that run, as a finished expert's job is: ``capctl status`` counts only the work left. An
+    evaluation not stored yet (here at another T) is queued as work."""
+    for args in (("train", "expert", "--exp", "1", "--profile", "smoke"),
+                 ("evaluate", "--run", "1", "--profile", "smoke"),
+                 ("evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke")):
+        r = CliRunner().invoke(app, ["--results", str(results), *args])
+        assert r.exit_code == 0, r.output
+    evals = {r.parent_run_id: r.id for r in repo.list_runs(store, kind="evaluation")}
+    out = queue.expand(store, load_matrix(), experiments=["1"], stages=["expert", "evaluate"], profile="smoke")
+    jobs = {j.label: j for j in queue.jobs(store)}
+    assert out.created == 3 and set(jobs) == {"evaluate pd exp 1", "expert sac exp 1 seed 0",
+                                              "evaluate expert sac exp 1 seed 0"}
+    assert {k: (j.status, j.run_id) for k, j in jobs.items()} == {
+        "evaluate pd exp 1": ("done", evals[None]), "expert sac exp 1 seed 0": ("done", 1),
+        "evaluate expert sac exp 1 seed 0": ("done", evals[1])}
+    r = CliRunner().invoke(app, ["--results", str(results), "status"])
+    assert r.exit_code == 0 and re.search(r"evaluate\s*│\s*0\s*│\s*0\s*│\s*2\s*│", r.output), r.output
+    # quick's T is another horizon: its PD evaluation is not stored, so that job is work to do
+    queue.expand(store, load_matrix(), experiments=["1"], stages=["evaluate"], profile="quick")
+    pd_quick = [j for j in queue.jobs(store) if j.label == "evaluate pd exp 1" and j.spec["profile"] == "quick"]
+    assert [(j.status, j.run_id) for j in pd_quick] == [("queued", None)]
+
+
 def test_two_workers_run_every_job_exactly_once(store, results):
     m = load_matrix()
     n = 16

@@ -25,20 +25,14 @@ def evaluation_config(exp_key: str, spec, *, controller: str | None = None, run_
                           policy_step=None if step is None else int(step)).to_record()
 
 
-def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
-             run_id: int | None = None, profile: str | None = None, horizon_s: float | None = None,
-             force: bool = False, progress: Progress | None = None, step: int | None = None,
-             figure: bool = True) -> EvalOutcome:
-    """Evaluate a baseline controller (``exp`` + ``controller``) or a trained run (``run_id``).
-
-    ``step``: evaluate the run's weights at that step (a checkpoint, or the final weights at the
-    run's last step, :func:`model_candidates`) instead of the model it hands on. Such an evaluation
-    records ``policy_step`` in its config; the reports never take it for the run's own.
-    ``figure``: write the trace figure (capctl.report.traces.write_evaluation_figure) once it is stored."""
+def _resolve(store: Store, matrix: Matrix, *, exp: str | None, controller: str | None, run_id: int | None,
+             profile: str | None, horizon_s: float | None, step: int | None):
+    """(experiment, env spec, label, the evaluated run or None, config) of an evaluation, checked."""
     if (run_id is None) == (controller is None):
         raise UserError("give a run id or a controller name (one of them)")
     if step is not None and run_id is None:
         raise UserError("a step needs a run id: it picks one of that run's checkpoints")
+    src = None
     if run_id is not None:
         src = repo.get_run(store, run_id)
         if src.kind not in ("expert", "learner"):
@@ -60,7 +54,35 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
         if not (np.isfinite(horizon_s) and horizon_s > 0):
             raise UserError(f"the horizon must be a finite number of seconds > 0, got {horizon_s}")
         spec = spec.with_overrides(eval_horizon_s=float(horizon_s))
-    cfg = evaluation_config(e.key, spec, controller=controller, run_id=run_id, step=step)
+    return e, spec, label, src, evaluation_config(e.key, spec, controller=controller, run_id=run_id, step=step)
+
+
+def stored_evaluation(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
+                      run_id: int | None = None, profile: str | None = None,
+                      horizon_s: float | None = None) -> int | None:
+    """The id of the finished evaluation :func:`evaluate` would find stored for these arguments (and
+    return without evaluating), or None: none is stored, or the run is not finished yet."""
+    try:
+        *_, cfg = _resolve(store, matrix, exp=exp, controller=controller, run_id=run_id, profile=profile,
+                           horizon_s=horizon_s, step=None)
+    except UserError:
+        return None
+    done = repo.find_run(store, repo.config_hash(cfg), "evaluation", ["finished"])
+    return done.id if done is not None else None
+
+
+def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
+             run_id: int | None = None, profile: str | None = None, horizon_s: float | None = None,
+             force: bool = False, progress: Progress | None = None, step: int | None = None,
+             figure: bool = True) -> EvalOutcome:
+    """Evaluate a baseline controller (``exp`` + ``controller``) or a trained run (``run_id``).
+
+    ``step``: evaluate the run's weights at that step (a checkpoint, or the final weights at the
+    run's last step, :func:`model_candidates`) instead of the model it hands on. Such an evaluation
+    records ``policy_step`` in its config; the reports never take it for the run's own.
+    ``figure``: write the trace figure (capctl.report.traces.write_evaluation_figure) once it is stored."""
+    e, spec, label, src, cfg = _resolve(store, matrix, exp=exp, controller=controller, run_id=run_id,
+                                        profile=profile, horizon_s=horizon_s, step=step)
     h = repo.config_hash(cfg)
     if not force:
         done = repo.find_run(store, h, "evaluation", ["finished"])

@@ -81,12 +81,12 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
 
     def evaluate(target: int, key: str, label: str) -> None:
         if "evaluate" in stages:
-            _evaluate_job(add, key, label, profile, target)
+            _evaluate_job(add, store, matrix, key, label, profile, target)
 
     for key in experiments:
         e = matrix.experiment(key)
         if baseline and "evaluate" in stages:
-            _pd_job(add, e.key, profile)
+            _pd_job(add, store, matrix, e.key, profile)
         for seed in seeds:
             variants = [("sac", None)]  # the paper's rules (capctl.paper) say which experiment gets which run
             if "algo" in ablations and e.key in PAPER_ABLATIONS["algo"].experiments:
@@ -140,13 +140,24 @@ class _Adder:
 
 
 # the jobs of one run each, as expand and queue_missing queue them (``add``: add_job less its store)
-def _pd_job(add, exp: str, profile: str) -> int:
-    return add("evaluate", exp, f"evaluate pd exp {exp}", {"exp": exp, "profile": profile, "controller": "pd"})
+# an evaluation job whose evaluation is stored is added as done (the run a worker would return at
+# once), so that ``capctl status`` counts only the work left, as it does for a finished expert
+def _pd_job(add, store: Store, matrix: Matrix, exp: str, profile: str) -> int:
+    from capctl import pipeline
+
+    done = pipeline.stored_evaluation(store, matrix, exp=exp, controller="pd", profile=profile)
+    return add("evaluate", exp, f"evaluate pd exp {exp}", {"exp": exp, "profile": profile, "controller": "pd"},
+               done_run=done)
 
 
-def _evaluate_job(add, exp: str, label: str, profile: str, target: int) -> int:
+def _evaluate_job(add, store: Store, matrix: Matrix, exp: str, label: str, profile: str, target: int) -> int:
+    from capctl import pipeline
+
+    dep = jobs.get_job(store, target)
+    done = (pipeline.stored_evaluation(store, matrix, run_id=dep.run_id, profile=profile)
+            if dep is not None and dep.status == "done" and dep.run_id is not None else None)
     return add("evaluate", exp, f"evaluate {label}", {"exp": exp, "profile": profile, "of": "dependency"},
-               deps=[target])
+               deps=[target], done_run=done)
 
 
 def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
@@ -204,7 +215,7 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                 {"exp": m.exp, "profile": run.profile, "run": run.id})
             continue
         if role.kind == "pd":
-            _pd_job(add, m.exp, profile)
+            _pd_job(add, store, matrix, m.exp, profile)
             continue
         # a broken run is resumed by the job of its own config (its seed and trainer: SB3's own, which
         # a run records as no trainer, is named in the job, since the queue's default is lean)
@@ -214,12 +225,12 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                 algo = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
                 reward = None if role.reward == matrix.env.reward_name else role.reward
                 ex, label = _expert_job(add, store, matrix, m.exp, algo, reward, seed, profile, t)
-                _evaluate_job(add, m.exp, label, profile, ex)
+                _evaluate_job(add, store, matrix, m.exp, label, profile, ex)
             else:
                 ex, _ = _expert_job(add, store, matrix, m.exp, "sac", None, seed, profile, trainer)
                 lj, label = _learner_job(add, m.exp, role.learner, role.expert_buffer, seed, profile, t,
                                          _rollout_job(add, m.exp, seed, ex))
-                _evaluate_job(add, m.exp, label, profile, lj)
+                _evaluate_job(add, store, matrix, m.exp, label, profile, lj)
     return add.expansion()
 
 
