@@ -9,11 +9,14 @@ the 1000 learning-start steps every step is a gradient update. ``lean``: ``train
 (:class:`LearnerSB3SAC`, SB3's own ``SAC.train``, what every learner trained with before issue 19).
 Timed in ABBA order in the same run. Issue 19's target: >= 1.5 x.
 
-    python bench/bench_gail_lean.py [--timesteps 3000] [--repeats 2] [--round 1000] [--ftz-baseline]
+    python bench/bench_gail_lean.py [--timesteps 3000] [--repeats 2] [--round 1000] [--ftz-baseline] [--sb3adam]
 
 ``--ftz-baseline`` also times the SB3 learner with denormals flushed to zero for its whole run (the
 lean update flushes them, ``capctl.agents.lean_sac.denormals_flushed``): the ratio against it is the
-part of the speed-up that is not the flush (reported, no target). The three then run in rotated order.
+part of the speed-up that is not the flush (reported, no target). ``--sb3adam`` also times
+``trainer="lean-sb3adam"`` (the lean update with SB3's per-tensor Adam: SB3's learner bit for bit),
+against the SB3 learner (the same target: it is SB3's learner made faster) and against the fused
+lean learner (no target: what the fused kernel itself buys). Three or more run in rotated order.
 
 Every repeat is timed twice: wall clock (the house style, ``_util``) and the process's CPU time
 (``time.process_time``: with one torch thread, the work the process did, whatever share of the cores
@@ -101,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--round", type=int, default=1000, help="gen_train_timesteps per GAIL round")
     ap.add_argument("--buffer", type=int, default=100_000)
     ap.add_argument("--ftz-baseline", action="store_true", help="also time the SB3 learner with denormals flushed")
+    ap.add_argument("--sb3adam", action="store_true", help="also time the lean learner with SB3's per-tensor Adam")
     args = ap.parse_args(argv)
     print(_util.machine_line())
     spec, algo, cfg, demos, tmp = setup(args.round)
@@ -119,11 +123,19 @@ def main(argv: list[str] | None = None) -> int:
         with denormals_flushed():
             sb3()
 
-    fns = {"sb3": sb3, "lean": lean, **({"sb3_ftz": sb3_ftz} if args.ftz_baseline else {})}
+    def sb3adam() -> None:
+        run("lean-sb3adam")
+
+    fns = {"sb3": sb3, "lean": lean, **({"sb3_ftz": sb3_ftz} if args.ftz_baseline else {}),
+           **({"sb3adam": sb3adam} if args.sb3adam else {})}
     times = (_util.abba if len(fns) == 2 else _util.rotated)(fns, args.repeats, timer=timed)
     report("GAIL-SAC learner on LeanSAC vs SB3 learner", times, "sb3", "lean", steps, 1, TARGET)
     if args.ftz_baseline:
         report("lean learner vs SB3 learner with denormals flushed", times, "sb3_ftz", "lean", steps, 1, None)
+    if args.sb3adam:
+        report("lean learner with SB3's Adam (lean-sb3adam) vs SB3 learner", times, "sb3", "sb3adam", steps, 1,
+               TARGET)
+        report("fused lean learner vs lean-sb3adam", times, "sb3adam", "lean", steps, 1, None)
     return 0
 
 
