@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 import sqlite3
 import threading
@@ -94,6 +95,17 @@ def _identities(d: Path) -> set[tuple]:
         return (kind, seed, json.dumps(cfg, sort_keys=True))
 
     return {ident(i) for i in rows}
+
+
+def _misnamed(d: Path) -> list[tuple]:
+    """Evaluations and rollouts whose name gives another id than the run they were made from."""
+    out = []
+    for i, kind, name, cfg in _q(d, "select id, kind, name, config from runs where kind in ('evaluation', 'rollout')"):
+        ref = json.loads(cfg).get("policy_run" if kind == "evaluation" else "expert_run")
+        token = "__eval__run" if kind == "evaluation" else "__rollout__expert"
+        if ref is not None and re.search(re.escape(token) + rf"{ref}(?!\d)", name) is None:
+            out.append((i, name, ref))
+    return out
 
 
 # ------------------------------------------------------------------------------------ export
@@ -285,6 +297,10 @@ def test_overlapping_bundles_merge(source, full, ids, tmp_path):
     _ok(_cli(source, "export", "--out", str(b), "--run", str(ids["learner"])))  # the learner, its rollouts, expert
     assert _q(a, "select kind from runs order by id") == [("expert",), ("evaluation",)]
     assert sorted(_q(b, "select kind from runs")) == [("evaluation",), ("expert",), ("learner",), ("rollout",)]
+    # b's ids are not the source's (its learner is run 3 there, 4 here): a name gives the id the run it
+    # was made from has where the name is read, never another run's (before session 17 it kept the source's)
+    assert _q(b, "select id from runs where kind='learner'") != [(ids["learner"],)]
+    assert _misnamed(source) == [] and _misnamed(a) == [] and _misnamed(b) == []
     dest = tmp_path / "merged"
     _ok(_cli(dest, "import", str(a)))
     r = _ok(_cli(dest, "import", str(b)))
@@ -292,7 +308,7 @@ def test_overlapping_bundles_merge(source, full, ids, tmp_path):
     assert _q(dest, "select count(*) from runs where kind='expert'") == [(1,)]
     r = _ok(_cli(dest, "import", str(full)))
     assert "1 run(s) added (1 evaluation)" in r.output  # only the PD evaluation was new
-    assert _identities(dest) == _identities(full)
+    assert _identities(dest) == _identities(full) and _misnamed(dest) == []
     # exporting into a bundle extends it; a model file is written once and never rewritten
     model = next((a / "models").iterdir())
     stat = model.stat()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import os
+import re
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
@@ -30,6 +31,20 @@ from capctl.store.bundle.rows import (
 from capctl.store.db import Store, utcnow
 from capctl.store.models import Artifact, EvalResult, Experiment, Metric, Run
 from capctl.store.repo import config_hash, sha256_file
+
+# the part of a run's name that capctl makes from the id of the run it was made from (the config key
+# that holds that id, the text before the id in the name)
+_NAME_REFS = {"evaluation": ("policy_run", "__eval__run"), "rollout": ("expert_run", "__rollout__expert")}
+
+
+def _renamed(run: dict[str, Any], cfg: dict[str, Any]) -> str:
+    """The run's name with the id in it (``exp01__eval__run7``, ``exp01__rollout__expert3__seed0``)
+    that of the run it was made from *in the target* (``cfg``: the config remapped there), so that
+    a name never names another run; a name of any other form is kept as it is."""
+    key, token = _NAME_REFS.get(run["kind"], (None, None))
+    if key is None or cfg.get(key) is None:
+        return run["name"]
+    return re.sub(re.escape(token) + r"\d+", f"{token}{cfg[key]}", run["name"], count=1)
 
 
 def _remapped(run: dict[str, Any], id_map: dict[int, int], where: str) -> tuple[dict[str, Any], int | None]:
@@ -123,7 +138,8 @@ def _merge(src: Store, run_ids: Iterable[int], target: Store, files: dict[int, l
                         s.add(row)
                         s.flush()
                     exp_ids[e["key"]] = row.id
-                run = Run(**{c: r[c] for c in _RUN_COLUMNS}, experiment_id=exp_ids[e["key"]],
+                cols = {**{c: r[c] for c in _RUN_COLUMNS}, "name": _renamed(r, cfg)}
+                run = Run(**cols, experiment_id=exp_ids[e["key"]],
                           parent_run_id=parent, config=cfg, config_hash=h)
                 s.add(run)
                 s.flush()
