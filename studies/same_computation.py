@@ -44,7 +44,7 @@ def discriminator(path: Path) -> dict[str, torch.Tensor]:
 def compare(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> tuple[int, float, int]:
     """(tensors that differ, their largest absolute difference, tensors compared)."""
     if a.keys() != b.keys():
-        raise SystemExit(f"the two zips hold different tensors: {sorted(a.keys() ^ b.keys())}")
+        raise SystemExit(f"the two checkpoints hold different tensors: {sorted(a.keys() ^ b.keys())}")
     diffs = [float((a[k].detach().double() - b[k].detach().double()).abs().max())
              for k in a if not torch.equal(a[k], b[k])]
     return len(diffs), max(diffs, default=0.0), len(a)

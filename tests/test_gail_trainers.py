@@ -150,22 +150,21 @@ def test_lean_learner_with_sb3s_adam_is_sb3s_learner_bit_for_bit(matrix, demos, 
         for _ in range(4):
             g.round()
         runs[trainer] = g
-    runs["lean-fused"] = runs.pop("lean")
-    runs["lean"] = runs.pop("lean-sb3adam")
     buf = {k: g.gen.replay_buffer.replay_buffer for k, g in runs.items()}
-    assert buf["sb3"].pos == 400 and runs["sb3"].gen._n_updates == runs["lean"].gen._n_updates == 300
+    assert buf["sb3"].pos == 400 and runs["sb3"].gen._n_updates == runs["lean-sb3adam"].gen._n_updates == 300
     for name in ("observations", "actions"):
-        np.testing.assert_array_equal(getattr(buf["lean"], name)[:400], getattr(buf["sb3"], name)[:400], err_msg=name)
-        np.testing.assert_allclose(getattr(buf["lean-fused"], name)[:400], getattr(buf["sb3"], name)[:400],
+        np.testing.assert_array_equal(getattr(buf["lean-sb3adam"], name)[:400], getattr(buf["sb3"], name)[:400],
+                                      err_msg=name)
+        np.testing.assert_allclose(getattr(buf["lean"], name)[:400], getattr(buf["sb3"], name)[:400],
                                    rtol=0, atol=1e-4, err_msg=name)
-    pa, pb = _params(runs["sb3"].gen), _params(runs["lean"].gen)
+    pa, pb = _params(runs["sb3"].gen), _params(runs["lean-sb3adam"].gen)
     for k in pa:
         assert torch.equal(pa[k], pb[k]), k
-    pf = _params(runs["lean-fused"].gen)
+    pf = _params(runs["lean"].gen)
     assert any(not torch.equal(pa[k], pf[k]) for k in pa)  # the fused kernel's rounding
     for k in pa:
         torch.testing.assert_close(pf[k], pa[k], rtol=1e-3, atol=1e-4, msg=k)
-    da, db = (runs[k].trainer._reward_net.state_dict() for k in ("sb3", "lean"))
+    da, db = (runs[k].trainer._reward_net.state_dict() for k in ("sb3", "lean-sb3adam"))
     for k in da:
         assert torch.equal(da[k], db[k]), k
 
