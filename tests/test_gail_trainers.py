@@ -516,6 +516,31 @@ def test_queue_groups_ready_learner_jobs_in_lockstep(results):
     store.dispose()
 
 
+def test_queued_lean_sb3adam_learner_trains_with_sb3s_adam(results, matrix):
+    """A learner job queued with ``--learner-trainer lean-sb3adam`` (the spec ``queue.expand`` writes,
+    tests/test_queue.py) is trained by a worker as ``capctl imitate --trainer lean-sb3adam`` trains it:
+    that trainer's identity, its zip's optimizers SB3's per-tensor Adam, never grouped in lockstep."""
+    store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    (rid,) = _db(results).execute("select id from runs where kind='rollout'").fetchone()
+    ro, _ = queue.add_job(store, "rollout", "1", "rollout exp 1", {"exp": "1", "seed": 91}, done_run=rid)
+    spec = {"exp": "1", "method": "gail", "learner": "sac", "expert_buffer": None, "seed": 12, "profile": "smoke",
+            "trainer": "lean-sb3adam"}
+    jid, _ = queue.add_job(store, "imitate", "1", "gail-sac exp 1 seed 12 (lean-sb3adam)", spec, deps=[ro])
+    assert queue._lockstep_key(next(j for j in queue.jobs(store) if j.id == jid)) is None
+    queue.work(store, matrix, worker="t", poll_s=0.05, lockstep=3)
+    job = next(j for j in queue.jobs(store) if j.id == jid)
+    run = repo.get_run(store, job.run_id)
+    assert job.status == "done" and run.status == "finished" and run.config["trainer"] == "lean-sb3adam"
+    cfg, _ = pipeline.learner_config(store, matrix, exp="1", method="gail", learner="sac", expert_buffer=None,
+                                     seed=12, profile="smoke", timesteps=None, rollout_run=rid, trainer="lean-sb3adam")
+    assert repo.config_hash(cfg) == run.config_hash
+    (model,) = repo.artifacts_of(store, run.id, "model")
+    gen = SAC.load(repo.verified_artifact_path(store, model), device="cpu")
+    assert all(opt.param_groups[0]["fused"] is False
+               for opt in (gen.actor.optimizer, gen.critic.optimizer, gen.ent_coef_optimizer))
+    store.dispose()
+
+
 @pytest.mark.slow  # ~35 s on the 2-core machine with a training on the other core
 def test_killed_learner_resumes_with_the_lean_generator(results):
     """SIGKILL a lean learner after a checkpoint; ``--resume`` goes on from it (same run, unbroken curve)."""

@@ -96,7 +96,9 @@ def test_two_workers_run_every_job_exactly_once(store, results):
     assert all(p.returncode == 0 for p in procs), outs
     jobs = queue.jobs(store)
     assert [j.status for j in jobs] == ["done"] * n
-    assert all(j.attempts == 1 for j in jobs), outs
+    # a job tried twice: the workers' lines that say why (a failure, a dead worker, a hand-back) first
+    why = [ln for o in outs for ln in o.splitlines() if any(w in ln for w in ("fail", "dead", "hand", "Error"))]
+    assert all(j.attempts == 1 for j in jobs), ([(j.id, j.attempts) for j in jobs if j.attempts != 1], why, outs)
     assert len({j.run_id for j in jobs}) == n  # one evaluation run per job, none twice
     assert len(repo.list_runs(store, kind="evaluation")) == n
     workers = {j.worker for j in jobs}
@@ -249,6 +251,39 @@ def test_queue_trainer_is_checked_and_named_in_the_job(store, results):
     assert r.exit_code == 2 and "--trainer goes with --exp" in r.output
 
 
+
+
+def test_learner_trainer_is_the_learners_alone(store, results):
+    """``--learner-trainer`` sets the GAIL-SAC learners' trainer apart from the experts', and may be
+    ``lean-sb3adam`` (which experts do not have: naming it as --trainer says where it goes)."""
+    m = load_matrix()
+    for bad, msg in (({"trainer": "lean-sb3adam"}, "--learner-trainer lean-sb3adam"),
+                     ({"learner_trainer": "fast"}, "unknown learner trainer 'fast'")):
+        with pytest.raises(UserError, match=msg):
+            queue.expand(store, m, experiments=["1"], profile="smoke", **bad)
+    assert queue.jobs(store) == []
+    queue.expand(store, m, experiments=["1"], stages=["expert", "rollout", "imitate"], profile="smoke",
+                 seeds=[3], learner_trainer="lean-sb3adam", ablations=["learner"])
+    by_stage = {(j.stage, j.spec.get("learner")): j for j in queue.jobs(store)}
+    sac, ppo = by_stage["imitate", "sac"], by_stage["imitate", "ppo"]
+    assert sac.spec == {"exp": "1", "method": "gail", "learner": "sac", "expert_buffer": None, "seed": 3,
+                        "profile": "smoke", "trainer": "lean-sb3adam"} and "(lean-sb3adam)" in sac.label
+    assert "trainer" not in by_stage["expert", None].spec  # the expert keeps its default (lean)
+    assert "trainer" not in ppo.spec  # GAIL-PPO has one trainer
+    # with --trainer lockstep, --learner-trainer lean gives lockstep experts and default (lean) learners
+    queue.expand(store, m, experiments=["2"], stages=["expert", "rollout", "imitate"], profile="smoke",
+                 trainer="lockstep", learner_trainer="lean")
+    two = {j.stage: j for j in queue.jobs(store) if j.experiment == "2"}
+    assert two["expert"].spec["trainer"] == "lockstep" and "trainer" not in two["imitate"].spec
+    n = len(queue.jobs(store))
+    r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--learner-trainer", "fast",
+                                 "--profile", "smoke"])
+    assert r.exit_code == 2 and "unknown learner trainer 'fast'" in r.output
+    r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--trainer", "lean-sb3adam"])
+    assert r.exit_code == 2 and "--learner-trainer lean-sb3adam" in r.output
+    r = CliRunner().invoke(app, ["--results", str(results), "run", "--learner-trainer", "lean"])
+    assert r.exit_code == 2 and "--learner-trainer goes with --exp" in r.output
+    assert len(queue.jobs(store)) == n  # nothing queued by the refused commands
 
 
 def test_local_pool_reaps_every_worker_and_says_how_each_died(store):

@@ -23,17 +23,19 @@ def _list(text: str | None, default: tuple[str, ...] = ()) -> list[str]:
 
 
 def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: str, profile: str,
-           max_attempts: int, trainer: str | None = None):
+           max_attempts: int, trainer: str | None = None, learner_trainer: str | None = None):
     from capctl import queue
 
     keys = queue.parse_experiments(m, exp)
     return queue.expand(st, m, experiments=keys, stages=_list(stages, queue.STAGES),
                         ablations=_list(ablations), seeds=int_list(seeds, "--seeds"), profile=profile,
-                        max_attempts=max_attempts, trainer=trainer)
+                        max_attempts=max_attempts, trainer=trainer, learner_trainer=learner_trainer)
 
 
 _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean (the default), lockstep (what run "
                  "--lockstep N groups), sb3; part of each job (docs/queue.md)")
+_LEARNER_TRAINER_HELP = ("the GAIL-SAC learners' trainer, if not --trainer's: lean, lockstep, sb3, or lean-sb3adam "
+                         "(the lean update with SB3's Adam: SB3's learner bit for bit, docs/imitation.md)")
 
 
 @app.command("queue")
@@ -50,6 +52,7 @@ def queue_cmd(
                                                                         "report's default")] = None,
     max_attempts: Annotated[int, typer.Option("--max-attempts", help="tries per job before it fails")] = 3,
     trainer: Annotated[str | None, typer.Option("--trainer", help=_TRAINER_HELP)] = None,
+    learner_trainer: Annotated[str | None, typer.Option("--learner-trainer", help=_LEARNER_TRAINER_HELP)] = None,
     missing: Annotated[bool, typer.Option("--missing", help="queue exactly the runs a report lacks (capctl report "
                                                             "... --missing lists them): the report of --table N, "
                                                             "--baseline or --ablation K, else of all of them")
@@ -68,13 +71,14 @@ def queue_cmd(
         raise UserError("--max-attempts must be >= 1")
     if missing:
         out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
-                                   baseline, ablation)
+                                   baseline, ablation, learner_trainer)
     else:
         if table is not None or baseline or ablation is not None:
             raise UserError("--table, --baseline and --ablation go with --missing (the report whose runs to "
                             "queue); --ablations adds ablations to the matrix's jobs")
         st = store()
-        out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer)
+        out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer,
+                     learner_trainer)
         what = ""
     if missing and not out.jobs:
         console.print(f"{what}nothing to queue", highlight=False)
@@ -83,7 +87,8 @@ def queue_cmd(
                   f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
 
 
-def _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table, baseline, ablation):
+def _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table, baseline, ablation,
+                   learner_trainer=None):
     """``queue --missing``: the jobs of the runs the selected report lacks; (expansion, what it says first)."""
     from capctl import queue
     from capctl.report import tables
@@ -106,7 +111,7 @@ def _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trai
     prof, lacking = tables.report_missing(st, m, table=table, baseline=baseline, ablation=ablation, exps=exps,
                                           profile=profile)
     out = queue.queue_missing(st, m, lacking, profile=prof, seeds=seed_list, max_attempts=max_attempts,
-                              trainer=trainer)
+                              trainer=trainer, learner_trainer=learner_trainer)
     return out, f"{len(lacking)} run(s) missing (profile {prof}): "
 
 
@@ -163,6 +168,8 @@ def run_cmd(
                                                              "lockstep together in one process (docs/lockstep.md)")
                         ] = 1,
     trainer: Annotated[str | None, typer.Option("--trainer", help="for --exp: " + _TRAINER_HELP)] = None,
+    learner_trainer: Annotated[str | None, typer.Option("--learner-trainer",
+                                                        help="for --exp: " + _LEARNER_TRAINER_HELP)] = None,
 ) -> None:
     """Run ready jobs until none is left; with --exp, queue that experiment's whole pipeline first.
 
@@ -178,15 +185,16 @@ def run_cmd(
         raise UserError(f"--workers must be >= 0 (0: one per core), got {workers}")
     if lockstep < 1:
         raise UserError("--lockstep must be >= 1")
-    if trainer is not None and exp is None:
-        raise UserError("--trainer goes with --exp: it is part of the jobs it queues (queued jobs keep theirs)")
+    for opt, given in (("--trainer", trainer), ("--learner-trainer", learner_trainer)):
+        if given is not None and exp is None:
+            raise UserError(f"{opt} goes with --exp: it is part of the jobs it queues (queued jobs keep theirs)")
     if lockstep > 1 and backend == "ray":
         raise UserError("--lockstep is for local workers; Ray tasks train one run each")
     check_timing(stale_after, heartbeat)
     _refuse_memory_db()
     st = store()
     if exp is not None:
-        out = _queue(m, st, exp, None, None, seeds, profile, 3, trainer)
+        out = _queue(m, st, exp, None, None, seeds, profile, 3, trainer, learner_trainer)
         console.print(f"queued {out.created} new job(s) for experiment {exp} ({profile})")
     if backend == "ray":
         from capctl.config import default_matrix_path

@@ -34,6 +34,7 @@ from capctl.queue.claiming import (
 )
 from capctl.queue.expand import (
     ABLATIONS,
+    LEARNER_TRAINERS,
     STAGES,
     TRAINERS,
     Expansion,
@@ -49,7 +50,8 @@ from capctl.queue.worker import _lockstep_key as _lockstep_key
 from capctl.queue.worker import claim_lockstep, execute, execute_lockstep, run_job, work
 
 __all__ = [
-    "ABLATIONS", "Expansion", "HEARTBEAT_S", "JOB_STALE_AFTER_S", "JobProgress", "ProgressMeter", "QueueProgress",
+    "ABLATIONS", "Expansion", "HEARTBEAT_S", "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter",
+    "QueueProgress",
     "RUN_KIND", "STAGES", "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked",
     "check_timing", "claim", "claim_lockstep", "dead_jobs", "drained", "execute", "execute_lockstep", "expand",
     "fail", "finish", "hand_back", "job_heartbeat", "jobs", "parse_experiments", "queue_missing", "queued_ids",

@@ -19,6 +19,9 @@ from capctl.store.db import Store
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 TRAINERS = ("lean", "lockstep", "sb3")
+#: a GAIL-SAC learner's trainers in a job: the experts' and ``lean-sb3adam`` (the lean update with SB3's
+#: per-tensor Adam: SB3's learner bit for bit, docs/imitation.md), which experts do not have
+LEARNER_TRAINERS = (*TRAINERS, "lean-sb3adam")
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
 
 
@@ -59,16 +62,18 @@ class Expansion:
 
 def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
            ablations: Sequence[str] = (), seeds: Sequence[int] = (0,), profile: str = "quick",
-           baseline: bool = True, max_attempts: int = 3, trainer: str | None = None) -> Expansion:
+           baseline: bool = True, max_attempts: int = 3, trainer: str | None = None,
+           learner_trainer: str | None = None) -> Expansion:
     """Queue the pipeline for these experiments (idempotent: queuing twice adds nothing).
 
     ``trainer`` fixes how the SAC experts and GAIL-SAC learners train (``lean``, ``lockstep``,
     ``sb3``; None: each one's default, :func:`capctl.pipeline.default_trainer`). It is part of the
     job, so the run a job makes never depends on the worker that claims it: only ``lockstep`` jobs
     train together under ``capctl run --lockstep N``, and one of them alone is a lockstep group of one.
-    DDPG experts and GAIL-PPO learners have one trainer each and ignore it.
+    DDPG experts and GAIL-PPO learners have one trainer each and ignore it. ``learner_trainer``
+    (default: ``trainer``) is the GAIL-SAC learners' alone, and may also be ``lean-sb3adam``.
     """
-    _check_trainer(trainer)
+    lt = _check_trainer(trainer, learner_trainer)
 
     bad = [s for s in stages if s not in STAGES]
     if bad:
@@ -111,14 +116,20 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
                     learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
                 for learner, buf in learners:
-                    lj, llabel = _learner_job(add, e.key, learner, buf, seed, profile, trainer, ro)
+                    lj, llabel = _learner_job(add, e.key, learner, buf, seed, profile, lt, ro)
                     evaluate(lj, e.key, llabel)
     return add.expansion()
 
 
-def _check_trainer(trainer: str | None) -> None:
+def _check_trainer(trainer: str | None, learner_trainer: str | None = None) -> str | None:
+    """Refuse an unknown trainer (before anything is queued); the learners' trainer."""
     if trainer is not None and trainer not in TRAINERS:
-        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
+        hint = (f"; {trainer} is a GAIL-SAC learner's trainer (experts have none): --learner-trainer {trainer}"
+                if trainer in LEARNER_TRAINERS else "")
+        raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}{hint}")
+    if learner_trainer is not None and learner_trainer not in LEARNER_TRAINERS:
+        raise UserError(f"unknown learner trainer {learner_trainer!r}; known: {', '.join(LEARNER_TRAINERS)}")
+    return learner_trainer if learner_trainer is not None else trainer
 
 
 class _Adder:
@@ -194,14 +205,16 @@ def _learner_job(add, exp: str, learner: str, buf: int | None, seed: int, profil
 
 
 def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),
-                  max_attempts: int = 3, trainer: str | None = None) -> Expansion:
+                  max_attempts: int = 3, trainer: str | None = None,
+                  learner_trainer: str | None = None) -> Expansion:
     """Queue exactly the runs a report lacks (its ``Missing`` entries, :mod:`capctl.report.tables`).
 
     A finished run that lacks only its evaluation at T gets an evaluation job of that run; a row with
     no finished run, the jobs that make one (for each of ``seeds``: a learner's expert and rollouts
     are reused where they exist); an interrupted, failed or stale run, the job that resumes it (its
-    seed). A row whose run is still running, or that is no run of a role, queues nothing. Idempotent."""
-    _check_trainer(trainer)
+    seed). A row whose run is still running, or that is no run of a role, queues nothing. Idempotent.
+    ``trainer`` and ``learner_trainer`` as for :func:`expand`."""
+    lt = _check_trainer(trainer, learner_trainer)
     matrix.profile(profile)
     add = _Adder(store, max_attempts)
 
@@ -219,7 +232,7 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
             continue
         # a broken run is resumed by the job of its own config (its seed and trainer: SB3's own, which
         # a run records as no trainer, is named in the job, since the queue's default is lean)
-        t = spec_of(run.kind, run.config).trainer if run is not None else trainer
+        t = spec_of(run.kind, run.config).trainer if run is not None else (trainer if role.kind == "expert" else lt)
         for seed in ([run.seed or 0] if run is not None else seeds):
             if role.kind == "expert":
                 algo = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
