@@ -256,6 +256,9 @@ def test_queue_trainer_is_checked_and_named_in_the_job(store, results):
 def test_learner_trainer_is_the_learners_alone(store, results):
     """``--learner-trainer`` sets the GAIL-SAC learners' trainer apart from the experts', and may be
     ``lean-sb3adam`` (which experts do not have: naming it as --trainer says where it goes)."""
+    from capctl import pipeline
+
+    assert set(queue.LEARNER_TRAINERS) == set(pipeline.LEARNER_TRAINERS["sac"])  # the queue offers what imitate has
     m = load_matrix()
     for bad, msg in (({"trainer": "lean-sb3adam"}, "--learner-trainer lean-sb3adam"),
                      ({"learner_trainer": "fast"}, "unknown learner trainer 'fast'")):
