@@ -289,6 +289,40 @@ def test_learner_trainer_is_the_learners_alone(store, results):
     assert len(queue.jobs(store)) == n  # nothing queued by the refused commands
 
 
+def test_dequeue_takes_queued_jobs_and_their_dependents_off_and_queue_adds_them_back(store, results):
+    """``capctl dequeue``: the queued jobs that match every option, with the queued jobs that depend on
+    them (a learner's evaluation); nothing else. Bad input and non-queued jobs are refused with
+    nothing removed; queuing the same jobs again adds them back, with their old keys."""
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1", "2"], profile="smoke", trainer="lockstep")
+    before = {j.id: j for j in queue.jobs(store)}
+    expert = next(j for j in before.values() if j.stage == "expert" and j.experiment == "1")
+    queue.finish(store, expert.id, None)  # a done job: never removed
+    cli = CliRunner()
+    for args, msg in ((["--job", str(expert.id)], f"job {expert.id} (expert sac exp 1 seed 0 (lockstep)) is done"),
+                      (["--job", "999"], "no job 999"), ([], "say which queued jobs"),
+                      (["--stages", "imitate,train"], "unknown stage(s) train"), (["--exp", "99"], "99"),
+                      (["--job", "x"], "--job must be comma-separated integers")):
+        r = cli.invoke(app, ["--results", str(results), "dequeue", *args])
+        assert r.exit_code == 2 and msg in r.output, (args, r.output)
+    r = cli.invoke(app, ["--results", str(results), "dequeue", "--exp", "2", "--stages", "imitate", "--dry-run"])
+    assert r.exit_code == 0 and "would remove" in r.output and len(queue.jobs(store)) == len(before)
+    r = cli.invoke(app, ["--results", str(results), "dequeue", "--exp", "2", "--stages", "imitate"])
+    assert r.exit_code == 0, r.output
+    gone = set(before) - {j.id for j in queue.jobs(store)}
+    # exp 2's learner and exactly its evaluation; exp 1's learner, exp 2's expert and rollout stay
+    assert sorted(before[i].label for i in gone) == ["evaluate gail-sac exp 2 seed 0 (lockstep)",
+                                                     "gail-sac exp 2 seed 0 (lockstep)"]
+    assert f"{len(gone)} job(s) removed" in r.output
+    con = sqlite3.connect(store.results_dir / "capctl.db")
+    assert not [d for d in con.execute("select job_id, depends_on from job_deps") if set(d) & gone]
+    r = cli.invoke(app, ["--results", str(results), "dequeue", "--exp", "2", "--stages", "imitate"])
+    assert r.exit_code == 0 and "nothing to remove" in r.output
+    again = queue.expand(store, m, experiments=["1", "2"], profile="smoke", trainer="lockstep")
+    assert again.created == len(gone)
+    assert {j.key for j in queue.jobs(store)} == {j.key for j in before.values()}
+
+
 def test_local_pool_reaps_every_worker_and_says_how_each_died(store):
     procs = queue.start_workers([sys.executable, "-c", "import sys; sys.exit(3)"], 2)
     ticks: list[int] = []

@@ -87,6 +87,32 @@ def queue_cmd(
                   f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
 
 
+@app.command("dequeue")
+def dequeue_cmd(
+    job: Annotated[str | None, typer.Option("--job", help="job ids, e.g. 23,29 (--dry-run with --exp or --stages "
+                                                          "lists them)")] = None,
+    exp: Annotated[str | None, typer.Option("--exp", "-e", help="experiments: 1-14, or 1,3,11:1e-2")] = None,
+    stages: Annotated[str | None, typer.Option("--stages", help="expert,rollout,imitate,evaluate")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="list what would be removed, remove nothing")] = False,
+) -> None:
+    """Take queued jobs off the queue: those matching every option given, with the queued jobs that
+    depend on them. Running and finished jobs, runs and files stay; queuing again adds them back."""
+    from capctl import queue
+
+    m = matrix()
+    keys = queue.parse_experiments(m, exp) if exp is not None else None
+    st = store()
+    gone = queue.dequeue(st, m, job_ids=int_list(job, "--job") if job is not None else None, experiments=keys,
+                         stages=_list(stages) if stages is not None else None, dry_run=dry_run)
+    for j in gone:
+        console.print(f"{'would remove' if dry_run else 'removed'} job {j.id} ({j.label})", highlight=False)
+    if not gone:
+        console.print("no queued job matches: nothing to remove", highlight=False)
+    elif not dry_run:
+        console.print(f"{len(gone)} job(s) removed; queuing them again adds them back "
+                      f"({with_globals('capctl queue ...')})", highlight=False, soft_wrap=True)
+
+
 def _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table, baseline, ablation,
                    learner_trainer=None):
     """``queue --missing``: the jobs of the runs the selected report lacks; (expansion, what it says first)."""

@@ -39,6 +39,7 @@ from capctl.queue.expand import (
     TRAINERS,
     Expansion,
     add_job,
+    dequeue,
     expand,
     parse_experiments,
     queue_missing,
@@ -53,7 +54,8 @@ __all__ = [
     "ABLATIONS", "Expansion", "HEARTBEAT_S", "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter",
     "QueueProgress",
     "RUN_KIND", "STAGES", "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked",
-    "check_timing", "claim", "claim_lockstep", "dead_jobs", "drained", "execute", "execute_lockstep", "expand",
+    "check_timing", "claim", "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep",
+    "expand",
     "fail", "finish", "hand_back", "job_heartbeat", "jobs", "parse_experiments", "queue_missing", "queued_ids",
     "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts", "wait_workers", "work",
 ]

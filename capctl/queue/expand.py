@@ -253,3 +253,42 @@ def _job_trainer(asked: str | None, default: str | None) -> str | None:
     if asked is None or default is None or asked == default:
         return None
     return asked
+
+
+def dequeue(store: Store, matrix: Matrix, *, job_ids: Sequence[int] | None = None,
+            experiments: Sequence[str] | None = None, stages: Sequence[str] | None = None,
+            dry_run: bool = False) -> list[Any]:
+    """Take queued jobs off the queue: those that match every filter given (job ids, experiment keys,
+    stages), and every queued job that depends on one of them, since it could never run. The jobs
+    removed (or, with ``dry_run``, those that would be), by id.
+
+    Only queued jobs go: a running, done or failed job named by id is refused (nothing removed), and
+    no run or file is touched: a job handed back with its run interrupted leaves that run as it is,
+    so queuing the same job again (the same key) resumes it. Removing is all or nothing."""
+    if job_ids is None and experiments is None and stages is None:
+        raise UserError("say which queued jobs to remove: --job, --exp and/or --stages")
+    bad = [s for s in stages or () if s not in STAGES]
+    if bad:
+        raise UserError(f"unknown stage(s) {', '.join(bad)}; known: {', '.join(STAGES)}")
+    every = {j.id: j for j in jobs.all_jobs(store)}
+    for jid in job_ids or ():
+        job = every.get(jid)
+        if job is None:
+            raise UserError(f"no job {jid} in the queue")
+        if job.status != "queued":
+            hint = "stop its worker first (it hands the job back)" if job.status == "running" else "only queued jobs go"
+            raise UserError(f"job {jid} ({job.label}) is {job.status}: {hint}; nothing removed")
+    keys = None if experiments is None else {matrix.experiment(k).key for k in experiments}
+    chosen = [j for j in every.values() if j.status == "queued"
+              and (job_ids is None or j.id in job_ids) and (keys is None or j.experiment in keys)
+              and (stages is None or j.stage in stages)]
+    after = jobs.dependents(store, [j.id for j in chosen])
+    held = {jid: st for jid, st in after.items() if st != "queued"}
+    if held:  # a job runs only when its dependencies are done, so this means the queue was changed by hand
+        raise UserError(f"job(s) {', '.join(map(str, sorted(held)))} depend on the jobs named but are not queued; "
+                        "nothing removed")
+    ids = sorted({j.id for j in chosen} | set(after))
+    if ids and not dry_run and not jobs.remove_queued(store, ids):
+        raise UserError("the queue changed meanwhile (a worker claimed one of these jobs); nothing removed: "
+                        "look again (capctl status) and repeat")
+    return [every[i] for i in ids]

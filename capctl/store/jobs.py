@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-from sqlalchemy import and_, case, exists, func, select, update
+from sqlalchemy import and_, case, delete, exists, func, select, update
 from sqlalchemy.orm import aliased
 
 from capctl.store.db import Store, utcnow
@@ -21,7 +21,7 @@ from capctl.store.models import Job, JobDep
 __all__ = [
     "add_job", "get_job", "all_jobs", "running_jobs", "queued_ids", "ready_ids", "take", "requeue", "set_worker",
     "heartbeat", "finish", "fail", "hand_back", "status_counts", "failed_dependencies", "queued_dependencies",
-    "dependency_run_ids",
+    "dependency_run_ids", "dependents", "remove_queued",
 ]
 
 
@@ -157,6 +157,35 @@ def hand_back(store: Store, job_id: int, worker: str | None, why: str) -> None:
         job = s.get(Job, job_id)
         if job is not None and job.status == "running" and (worker is None or job.worker == worker):
             job.status, job.worker, job.error, job.attempts = "queued", None, why, max(job.attempts - 1, 0)
+
+
+def dependents(store: Store, job_ids: Iterable[int]) -> dict[int, str]:
+    """{job id: status} of the jobs that depend on any of ``job_ids``, directly or through others."""
+    out: dict[int, str] = {}
+    frontier = set(job_ids)
+    with store.session() as s:
+        while frontier:
+            rows = s.execute(select(Job.id, Job.status).join(JobDep, JobDep.job_id == Job.id)
+                             .where(JobDep.depends_on.in_(sorted(frontier)))).all()
+            frontier = {jid for jid, _ in rows if jid not in out}
+            out.update({jid: st for jid, st in rows})
+    return out
+
+
+def remove_queued(store: Store, job_ids: Iterable[int]) -> list[int]:
+    """Delete these jobs and their dependency rows in one transaction, only if every one of them is
+    still queued; the ids removed (none when one was claimed or changed meanwhile). The first
+    statement writes, so that SQLite takes its write lock at once (waiting for a worker's write)."""
+    ids = sorted(set(job_ids))
+    if not ids:
+        return []
+    with store.session() as s:  # the dependency rows first: they reference the jobs
+        s.execute(delete(JobDep).where(JobDep.job_id.in_(ids) | JobDep.depends_on.in_(ids)))
+        got = s.execute(delete(Job).where(Job.id.in_(ids), Job.status == "queued"))
+        if got.rowcount != len(ids):
+            s.rollback()
+            return []
+        return ids
 
 
 # ------------------------------------------------------------------------------------ the queue's state
