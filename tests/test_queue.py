@@ -298,6 +298,8 @@ def test_dequeue_takes_queued_jobs_and_their_dependents_off_and_queue_adds_them_
     before = {j.id: j for j in queue.jobs(store)}
     expert = next(j for j in before.values() if j.stage == "expert" and j.experiment == "1")
     queue.finish(store, expert.id, None)  # a done job: never removed
+    with pytest.raises(UserError, match="say which queued jobs to remove: job ids"):
+        queue.dequeue(store, m)
     cli = CliRunner()
     for args, msg in ((["--job", str(expert.id)], f"job {expert.id} (expert sac exp 1 seed 0 (lockstep)) is done"),
                       (["--job", "999"], "no job 999"), ([], "say which queued jobs"),

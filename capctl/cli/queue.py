@@ -99,6 +99,8 @@ def dequeue_cmd(
     depend on them. Running and finished jobs, runs and files stay; queuing again adds them back."""
     from capctl import queue
 
+    if job is None and exp is None and stages is None:
+        raise UserError("say which queued jobs to remove: --job, --exp and/or --stages (--dry-run lists them)")
     m = matrix()
     keys = queue.parse_experiments(m, exp) if exp is not None else None
     st = store()

@@ -124,8 +124,8 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
 def _check_trainer(trainer: str | None, learner_trainer: str | None = None) -> str | None:
     """Refuse an unknown trainer (before anything is queued); the learners' trainer."""
     if trainer is not None and trainer not in TRAINERS:
-        hint = (f"; {trainer} is a GAIL-SAC learner's trainer (experts have none): --learner-trainer {trainer}"
-                if trainer in LEARNER_TRAINERS else "")
+        hint = (f"; {trainer} is a GAIL-SAC learner's trainer (experts have none): make it the learners' "
+                f"(`capctl queue --learner-trainer {trainer}`)" if trainer in LEARNER_TRAINERS else "")
         raise UserError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}{hint}")
     if learner_trainer is not None and learner_trainer not in LEARNER_TRAINERS:
         raise UserError(f"unknown learner trainer {learner_trainer!r}; known: {', '.join(LEARNER_TRAINERS)}")
@@ -266,7 +266,7 @@ def dequeue(store: Store, matrix: Matrix, *, job_ids: Sequence[int] | None = Non
     no run or file is touched: a job handed back with its run interrupted leaves that run as it is,
     so queuing the same job again (the same key) resumes it. Removing is all or nothing."""
     if job_ids is None and experiments is None and stages is None:
-        raise UserError("say which queued jobs to remove: --job, --exp and/or --stages")
+        raise UserError("say which queued jobs to remove: job ids, experiments and/or stages")
     bad = [s for s in stages or () if s not in STAGES]
     if bad:
         raise UserError(f"unknown stage(s) {', '.join(bad)}; known: {', '.join(STAGES)}")
