@@ -12,7 +12,7 @@ against ``target_entropy``, Polyak-averaged targets) with the per-operation over
   train before every update); a policy with dropout or normalisation layers still switches, and
   only when the mode really changes;
 * parameter lists built once; Adam's fused kernel called on the optimizers' own state without the
-  ``Optimizer.step`` / ``zero_grad`` wrappers (``_FusedAdam``), ReLU in place;
+  ``Optimizer.step`` / ``zero_grad`` wrappers (``_LeanAdam``), ReLU in place;
 * the replay batch gathered straight from the buffer's arrays (SB3's own index draws);
 * the actor loss's pass through the critics with their parameters detached (SB3 computes the
   critic-weight gradients of the actor loss and then throws them away);
@@ -43,6 +43,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 from torch.nn import functional as F
+from torch.optim.adam import adam as functional_adam
 
 
 @contextlib.contextmanager
@@ -107,24 +108,32 @@ def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[
                     found_inf=None)
 
 
-class _FusedAdam:
-    """``zero_grad`` and ``step`` of a fused, single-group torch Adam without the ``Optimizer``
-    wrapper's per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.5
-    ms of a 4.6 ms profiled update on one core): the kernel ``torch.optim.adam._fused_adam`` calls, on the
-    optimizer's own state tensors, with its step counters advanced as it advances them. The first
-    step (which creates the state), a gradient missing, or any option other than plain fused Adam
-    goes through ``opt.step()`` itself. Made afresh at each ``train`` call, so a loaded optimizer
-    state is always the one updated."""
+class _LeanAdam:
+    """``zero_grad`` and ``step`` of a single-group torch Adam without the ``Optimizer`` wrapper's
+    per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.5 ms of a 4.6
+    ms profiled update on one core), on the optimizer's own state tensors:
+
+    * fused (``fused=True``, LeanSAC's): the kernel ``torch.optim.adam._fused_adam`` calls, with its
+      step counters advanced as it advances them;
+    * SB3's per-tensor Adam (``fused`` unset or False, ``lean-sb3adam``): torch's public functional
+      ``torch.optim.adam.adam``, the very function ``Adam.step`` calls, with the same arguments
+      (``foreach`` and ``fused`` as the group has them, so torch picks the same kernel), so the
+      update is SB3's bit for bit (``tests/test_gail_trainers.py``).
+
+    The first step (which creates the state), a gradient missing, or any other option (amsgrad,
+    hooks, several groups, ...) goes through ``opt.step()`` itself. Made afresh at each ``train``
+    call, so a loaded optimizer state is always the one updated."""
 
     def __init__(self, opt: th.optim.Optimizer) -> None:
         self.opt = opt
         self.group = opt.param_groups[0]
         self.params: list[th.Tensor] = list(self.group["params"])
         g = self.group
-        self.plain = (len(opt.param_groups) == 1 and g.get("fused") is True and not g.get("amsgrad")
-                      and not g.get("maximize") and not g.get("capturable") and not g.get("differentiable")
-                      and not g.get("decoupled_weight_decay") and not opt._optimizer_step_pre_hooks
-                      and not opt._optimizer_step_post_hooks)
+        plain = (len(opt.param_groups) == 1 and not g.get("amsgrad") and not g.get("maximize")
+                 and not g.get("capturable") and not g.get("differentiable") and not g.get("decoupled_weight_decay")
+                 and not opt._optimizer_step_pre_hooks and not opt._optimizer_step_post_hooks)
+        self.fused = plain and g.get("fused") is True
+        self.plain = plain and (self.fused or not g.get("fused"))
         self.state: tuple[list, list, list] | None = None
         self._bind()
 
@@ -147,9 +156,17 @@ class _FusedAdam:
             return
         g = self.group
         exp_avgs, exp_avg_sqs, steps = self.state
-        th._foreach_add_(steps, 1)
-        fused_adam_(self.params, grads, exp_avgs, exp_avg_sqs, steps, lr=g["lr"], betas=g["betas"], eps=g["eps"],
-                    weight_decay=g["weight_decay"])
+        if self.fused:
+            th._foreach_add_(steps, 1)
+            fused_adam_(self.params, grads, exp_avgs, exp_avg_sqs, steps, lr=g["lr"], betas=g["betas"], eps=g["eps"],
+                        weight_decay=g["weight_decay"])
+            return
+        beta1, beta2 = g["betas"]
+        with th.no_grad():  # as Adam.step runs it (not differentiable); the function advances the steps
+            functional_adam(self.params, grads, exp_avgs, exp_avg_sqs, [], steps, foreach=g["foreach"],
+                            capturable=False, differentiable=False, fused=g["fused"], grad_scale=None, found_inf=None,
+                            has_complex=False, decoupled_weight_decay=False, amsgrad=False, beta1=beta1, beta2=beta2,
+                            lr=g["lr"], weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
 
 __all__ = ["LeanSAC"]
 
@@ -330,8 +347,8 @@ class LeanSAC(SAC):
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
-        actor_opt, critic_opt = _FusedAdam(self.actor.optimizer), _FusedAdam(self.critic.optimizer)
-        ent_opt = _FusedAdam(self.ent_coef_optimizer) if self.ent_coef_optimizer is not None else None
+        actor_opt, critic_opt = _LeanAdam(self.actor.optimizer), _LeanAdam(self.critic.optimizer)
+        ent_opt = _LeanAdam(self.ent_coef_optimizer) if self.ent_coef_optimizer is not None else None
         params, targets = self._param_lists()
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
 
