@@ -242,6 +242,33 @@ def test_bad_seed_is_one_line_and_writes_no_run(results, store):
     assert repo.list_runs(store) == []
 
 
+def test_a_config_training_in_another_live_process_is_refused(results, store):
+    """Two trainings of one config at once would be two runs of one identity racing for its rows:
+    while a live process trains it (a running run with a fresh heartbeat, its pid alive), a second
+    ``train`` is refused in one line with nothing written; once that process is gone the run is
+    stale, and a fresh ``train`` is not blocked by it."""
+    from capctl import pipeline
+
+    m = load_matrix()
+    cfg = pipeline.expert_config(m, "1", "sac", None, 41, "smoke", 200, None)  # what the command below trains
+    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        rid = repo.create_run(store, name="elsewhere", kind="expert", experiment_id=eid, config=cfg, versions={},
+                              git_commit=None, seed=41, total_timesteps=10)
+        _set(store, Run, rid, pid=sleeper.pid)  # this host, a live process, a fresh heartbeat
+        args = ("train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "41", "--timesteps", "200")
+        line = _one_line_error(_cli(results, *args))
+        assert f"run {rid} (elsewhere) of this config is already training, in process {sleeper.pid}" in line
+        assert [r.id for r in repo.list_runs(store)] == [rid]
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    r = _cli(results, *args)  # the owner is gone: its run is marked stale, a fresh run may start
+    assert r.exit_code == 0, r.output
+    assert repo.get_run(store, rid).status == "stale" and len(repo.list_runs(store, kind="expert")) == 2
+
+
 # ------------------------------------------------------------------------------------ 3 and 4: learners
 @pytest.fixture(scope="module")
 def rollouts(tmp_path_factory) -> Path:

@@ -71,7 +71,18 @@ def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], 
     """The id of a new run row of experiment ``e`` (a ``capctl.config`` experiment; its row is made or
     refreshed first) with ``config`` as its identity, the package versions and git commit it runs
     with, and ``columns`` (seed, algo, reward, profile, total_timesteps, parent_run_id). Every stage
-    opens its runs here."""
+    opens its runs here.
+
+    A training (an expert or a learner) is refused while a live run of the same kind and config is
+    running (another process training it: two runs of one identity would race for its checkpoints
+    and rows); a dead one was marked stale first, and is what a resume continues."""
+    if kind in ("expert", "learner"):
+        repo.mark_stale_runs(store)
+        live = repo.find_run(store, repo.config_hash(config), kind, ["running"])
+        if live is not None:
+            raise UserError(f"run {live.id} ({live.name}) of this config is already training, in process {live.pid} "
+                            f"on {live.host}: one config trains in one run; wait for it to finish, or stop it and "
+                            "resume it")
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
     return repo.create_run(store, name=name, kind=kind, experiment_id=exp_id, config=config,
                            versions=package_versions(), git_commit=git_commit(), **columns)
