@@ -129,11 +129,11 @@ class _LeanAdam:
         self.group = opt.param_groups[0]
         self.params: list[th.Tensor] = list(self.group["params"])
         g = self.group
-        plain = (len(opt.param_groups) == 1 and not g.get("amsgrad") and not g.get("maximize")
-                 and not g.get("capturable") and not g.get("differentiable") and not g.get("decoupled_weight_decay")
-                 and not opt._optimizer_step_pre_hooks and not opt._optimizer_step_post_hooks)
-        self.fused = plain and g.get("fused") is True
-        self.plain = plain and (self.fused or not g.get("fused"))
+        self.plain = (len(opt.param_groups) == 1 and not g.get("amsgrad") and not g.get("maximize")
+                      and not g.get("capturable") and not g.get("differentiable")
+                      and not g.get("decoupled_weight_decay") and not opt._optimizer_step_pre_hooks
+                      and not opt._optimizer_step_post_hooks)
+        self.fused = g.get("fused") is True  # else SB3's per-tensor Adam, through the functional
         self.state: tuple[list, list, list] | None = None
         self._bind()
 

@@ -74,10 +74,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     (default: ``trainer``) is the GAIL-SAC learners' alone, and may also be ``lean-sb3adam``.
     """
     lt = _check_trainer(trainer, learner_trainer)
-
-    bad = [s for s in stages if s not in STAGES]
-    if bad:
-        raise UserError(f"unknown stage(s) {', '.join(bad)}; known: {', '.join(STAGES)}")
+    _check_stages(stages)
     bad = [a for a in ablations if a not in ABLATIONS]
     if bad:
         raise UserError(f"unknown ablation(s) {', '.join(bad)}; known: {', '.join(ABLATIONS)}")
@@ -119,6 +116,12 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                     lj, llabel = _learner_job(add, e.key, learner, buf, seed, profile, lt, ro)
                     evaluate(lj, e.key, llabel)
     return add.expansion()
+
+
+def _check_stages(stages: Iterable[str]) -> None:
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise UserError(f"unknown stage(s) {', '.join(bad)}; known: {', '.join(STAGES)}")
 
 
 def _check_trainer(trainer: str | None, learner_trainer: str | None = None) -> str | None:
@@ -267,9 +270,7 @@ def dequeue(store: Store, matrix: Matrix, *, job_ids: Sequence[int] | None = Non
     so queuing the same job again (the same key) resumes it. Removing is all or nothing."""
     if job_ids is None and experiments is None and stages is None:
         raise UserError("say which queued jobs to remove: job ids, experiments and/or stages")
-    bad = [s for s in stages or () if s not in STAGES]
-    if bad:
-        raise UserError(f"unknown stage(s) {', '.join(bad)}; known: {', '.join(STAGES)}")
+    _check_stages(stages or ())
     every = {j.id: j for j in jobs.all_jobs(store)}
     for jid in job_ids or ():
         job = every.get(jid)
