@@ -10,6 +10,7 @@ the 1000 learning-start steps every step is a gradient update. ``lean``: ``train
 Timed in ABBA order in the same run. Issue 19's target: >= 1.5 x.
 
     python bench/bench_gail_lean.py [--timesteps 3000] [--repeats 2] [--round 1000] [--ftz-baseline] [--sb3adam]
+    python bench/bench_gail_lean.py --interleave [--timesteps 9000] [--round 1000] [--sb3adam]
 
 ``--ftz-baseline`` also times the SB3 learner with denormals flushed to zero for its whole run (the
 lean update flushes them, ``capctl.agents.lean_sac.denormals_flushed``): the ratio against it is the
@@ -23,6 +24,16 @@ Every repeat is timed twice: wall clock (the house style, ``_util``) and the pro
 the scheduler gave it). On an idle core the two agree; on a machine whose cores are busy with other
 trainings the wall clock measures the scheduler as much as the code, and the CPU-time ratio is the
 one to read. Both ratios are printed against the target.
+
+``--interleave``: the learners are built once and trained side by side in the one process, one
+GAIL round each in turn (the order rotated every cycle: A B C, B C A, ...), each round's CPU time
+added to its learner's. Where the machine's speed drifts over tens of seconds (a shared VM: the
+same 3000-step SB3 learner took 12.6-17.7 s in one run with nothing else of ours running), whole
+trainings timed one after the other compare different speeds of the machine; rounds of a few
+seconds, interleaved, see the same drift. Printed: each learner's steps/s over its rounds after
+the first (the 1000 learning-start steps without updates), the ratio of those totals against the
+target, and the spread of the per-cycle ratios. (The learners share torch's global generator
+in turn, so their draws are not those of a learner trained alone: only their times are read.)
 """
 
 from __future__ import annotations
@@ -87,6 +98,41 @@ def report(label: str, times: dict[str, list[tuple[float, float]]], base: str, c
             _util.result_line(f"{label} ({clock})", rc, rb, target)
 
 
+def interleaved(gs: dict, steps: int) -> dict[str, list[float]]:
+    """CPU s of each GAIL round of each learner, rounds taken in turn (order rotated each cycle)."""
+    names = list(gs)
+    out: dict[str, list[float]] = {n: [] for n in names}
+
+    def left(n: str) -> bool:
+        g = gs[n]
+        return g.gen.num_timesteps + g.trainer.gen_train_timesteps <= steps
+
+    k = 0
+    while any(left(n) for n in names):
+        for n in names[k % len(names):] + names[:k % len(names)]:
+            if left(n):
+                out[n].append(timed(gs[n].round)[1])
+        k += 1
+    return out
+
+
+def report_interleaved(label: str, rounds: dict[str, list[float]], base: str, cand: str, round_steps: int,
+                       target: float | None) -> None:
+    """``cand``'s steps/s against ``base``'s over the rounds after the first, and the per-cycle ratios."""
+    for name in (base, cand):
+        print(f"  {name:8s} CPU s per round: " + " ".join(f"{t:.2f}" for t in rounds[name]))
+    tb, tc = rounds[base][1:], rounds[cand][1:]
+    rb, rc = round_steps * len(tb) / sum(tb), round_steps * len(tc) / sum(tc)
+    per = sorted(b / c for b, c in zip(tb, tc, strict=True))
+    spread = f"per-cycle ratios median {statistics.median(per):.3f}, {per[0]:.3f}-{per[-1]:.3f} over {len(per)}"
+    if target is None:
+        print(f"{label} (CPU time, interleaved, no target): {rc:,.0f} steps/s vs {rb:,.0f} steps/s, "
+              f"ratio {rc / rb:.3f}; {spread}", flush=True)
+    else:
+        _util.result_line(f"{label} (CPU time, interleaved)", rc, rb, target)
+        print(f"  {spread}", flush=True)
+
+
 def setup(round_steps: int):
     m = load_matrix(_util.REPO_ROOT / "experiments.toml")
     spec, algo = m.env_spec("1"), m.algorithm("sac")
@@ -105,10 +151,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--buffer", type=int, default=100_000)
     ap.add_argument("--ftz-baseline", action="store_true", help="also time the SB3 learner with denormals flushed")
     ap.add_argument("--sb3adam", action="store_true", help="also time the lean learner with SB3's per-tensor Adam")
+    ap.add_argument("--interleave", action="store_true", help="train the learners side by side, a round each in turn")
     args = ap.parse_args(argv)
+    if args.interleave and args.ftz_baseline:
+        ap.error("--interleave times the learners as they are: leave --ftz-baseline out")
     print(_util.machine_line())
     spec, algo, cfg, demos, tmp = setup(args.round)
     steps = args.timesteps - args.timesteps % args.round  # whole rounds
+
+    if args.interleave:
+        trainers = {"sb3": "sb3", "lean": "lean", **({"sb3adam": "lean-sb3adam"} if args.sb3adam else {})}
+        gs = {n: learner(spec, algo, cfg, demos, tmp, seed=0, steps=steps, trainer=t, buffer=args.buffer)
+              for n, t in trainers.items()}
+        rounds = interleaved(gs, steps)
+        report_interleaved("GAIL-SAC learner on LeanSAC vs SB3 learner", rounds, "sb3", "lean", args.round, TARGET)
+        if args.sb3adam:
+            report_interleaved("lean learner with SB3's Adam (lean-sb3adam) vs SB3 learner", rounds, "sb3", "sb3adam",
+                               args.round, TARGET)
+            report_interleaved("fused lean learner vs lean-sb3adam", rounds, "sb3adam", "lean", args.round, None)
+        return 0
 
     def run(trainer: str) -> None:
         train(learner(spec, algo, cfg, demos, tmp, seed=0, steps=steps, trainer=trainer, buffer=args.buffer), steps)

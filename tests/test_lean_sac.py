@@ -168,3 +168,62 @@ def test_cli_trains_with_the_lean_trainer_and_records_it(tmp_path):
     m = load_matrix()
     assert "trainer" not in pipeline.expert_config(m, "1", "ddpg", None, 0, "smoke", None)  # DDPG: SB3's own
     assert pipeline.expert_config(m, "1", "sac", None, 0, "smoke", None)["trainer"] == "lean"
+
+
+def _one_storage(tensors) -> bool:
+    return len({t.untyped_storage().data_ptr() for t in tensors}) == 1
+
+
+def test_sb3_adam_on_flat_buffers_is_sb3s_bit_for_bit_through_save_and_load(spec, tmp_path):
+    """SB3's per-tensor Adam laid out flat (``lean_sac._Flat``, what ``lean-sb3adam`` trains with),
+    the critic targets' Polyak update too: the parameters, targets, moments and step counts after
+    400 steps are SB3's bit for bit, the optimizers really ran on the flat buffers, and a saved and
+    reloaded model (new optimizer state, flattened afresh) goes on as SB3's reloaded model does, bit
+    for bit."""
+    torch.set_num_threads(1)
+    kw = dict(seed=3, device="cpu", batch_size=64, learning_starts=100, buffer_size=2000, learning_rate=1e-3)
+    ref = SAC("MlpPolicy", experts.make_env(spec), **kw)
+    ref.learn(400)
+    lean = LeanSAC("MlpPolicy", experts._vec(experts.make_env(spec), "lean"),
+                   policy_kwargs={"optimizer_kwargs": {"fused": False}}, **kw)
+    lean.learn(400)
+
+    def same(a, b):
+        sa, sb = _state(a), _state(b)
+        assert sa.keys() == sb.keys()
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), k
+        for name in ("actor", "critic"):
+            oa, ob = (getattr(m, name).optimizer.state_dict()["state"] for m in (a, b))
+            for i in oa:
+                for key in ("exp_avg", "exp_avg_sq", "step"):
+                    assert torch.equal(oa[i][key], ob[i][key]), (name, i, key)
+
+    def flat(model):
+        for name in ("actor", "critic"):
+            opt = getattr(model, name).optimizer
+            params = list(opt.param_groups[0]["params"])
+            assert _one_storage(params), name
+            assert _one_storage(opt.state[p]["exp_avg"] for p in params)
+            assert _one_storage(opt.state[p]["step"] for p in params)
+            assert not opt.param_groups[0]["fused"]
+        assert _one_storage(model.critic_target.parameters())  # the Polyak update on flat buffers too
+        ent = model.ent_coef_optimizer
+        assert ent.state[model.log_ent_coef]["exp_avg"]._base is not None  # the entropy coefficient's too
+
+    same(ref, lean)
+    flat(lean)
+    assert not _one_storage(ref.critic.parameters())  # SB3's own: one tensor each
+    for name, m in (("ref", ref), ("lean", lean)):
+        m.save(tmp_path / f"{name}.zip")
+        m.save_replay_buffer(tmp_path / f"{name}-buffer.pkl")
+    again = {}
+    for name, cls, env in (("ref", SAC, experts.make_env(spec)),
+                           ("lean", LeanSAC, experts._vec(experts.make_env(spec), "lean"))):
+        m = cls.load(tmp_path / f"{name}.zip", env=env, device="cpu")
+        m.load_replay_buffer(tmp_path / f"{name}-buffer.pkl")
+        m.set_random_seed(11)
+        m.learn(200, reset_num_timesteps=False)
+        again[name] = m
+    same(again["ref"], again["lean"])
+    flat(again["lean"])

@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import math
 import types
+import weakref
 from collections.abc import Iterator
 
 import numpy as np
@@ -108,6 +109,97 @@ def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[
                     found_inf=None)
 
 
+class _Flat:
+    """One optimizer's parameters and Adam moments as views of three flat buffers (SB3's per-tensor
+    Adam, ``lean-sb3adam``): the per-tensor update's six element-wise operations then run once over
+    each buffer instead of once per tensor (12 tensors in the paper's SAC critics, 8 in its actor:
+    ~1.5 ms of a ~5 ms learner step on one core went to their Python and dispatch overhead).
+
+    Each element goes through the same operations with the same scalars as in
+    ``torch.optim.adam._single_tensor_adam`` (``lerp_``, ``mul_``/``addcmul_``, ``sqrt``, ``div``,
+    ``add_``, ``addcdiv_``, each element-wise and correctly rounded or computed the same way in a
+    kernel's vectorised body and its scalar tail), so the result is the per-tensor update's bit for
+    bit: ``tests/test_gail_trainers.py`` checks it against SB3's learner, on whatever CPU runs the
+    suite. The parameters stay the same ``nn.Parameter`` objects (their ``.data`` becomes a view),
+    the optimizer's state keeps one ``exp_avg`` / ``exp_avg_sq`` / ``step`` per parameter (the views),
+    so ``state_dict``, saving and loading are SB3's. Checked before each use (:meth:`valid`): a
+    loaded optimizer state or anything else that replaced a tensor is flattened afresh."""
+
+    __slots__ = ("params", "p", "m", "v", "t", "g", "d", "pviews", "mviews", "vviews", "steps", "__weakref__")
+
+    def __init__(self, opt: th.optim.Optimizer, params: list[th.Tensor]) -> None:
+        st = [opt.state[p] for p in params]
+        sizes = [p.numel() for p in params]
+        with th.no_grad():
+            self.p = th.cat([p.detach().reshape(-1) for p in params])
+            self.m = th.cat([s["exp_avg"].reshape(-1) for s in st])
+            self.v = th.cat([s["exp_avg_sq"].reshape(-1) for s in st])
+            self.t = th.stack([s["step"] for s in st])  # the step counts (0-dim float tensors), one buffer
+        # the gradients and the denominator, written in place each step (a fresh ~0.5 MB tensor per
+        # operation costs its page faults: the fused kernel allocates nothing)
+        self.g, self.d = th.empty_like(self.p), th.empty_like(self.p)
+        self.params = params
+        self.pviews = [v.view_as(p) for v, p in zip(self.p.split(sizes), params, strict=True)]
+        self.mviews = [v.view_as(p) for v, p in zip(self.m.split(sizes), params, strict=True)]
+        self.vviews = [v.view_as(p) for v, p in zip(self.v.split(sizes), params, strict=True)]
+        for p, pv, s, mv, vv in zip(params, self.pviews, st, self.mviews, self.vviews, strict=True):
+            p.data = pv
+            s["exp_avg"], s["exp_avg_sq"] = mv, vv
+        self.steps = list(self.t.unbind())
+        for s, t in zip(st, self.steps, strict=True):
+            s["step"] = t
+
+    @staticmethod
+    def eligible(opt: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
+        """Dense float parameters of one dtype and device, real, contiguous, with Adam's state and
+        one step count (a fallback ``Optimizer.step`` that skipped a parameter leaves them unequal).
+        One parameter too (the entropy coefficient's): the functional's per-call work is most of its
+        update."""
+        if not params:
+            return False
+        p0 = params[0]
+        if not all(p.dtype == p0.dtype and p.device == p0.device and p.layout == th.strided and p.is_contiguous()
+                   and p.is_floating_point() for p in params):
+            return False
+        st = [opt.state.get(p) for p in params]
+        if not all(s and "exp_avg" in s and s["exp_avg"].is_contiguous() and s["exp_avg_sq"].is_contiguous()
+                   and s["step"].dim() == 0 and s["step"].dtype == st[0]["step"].dtype for s in st):
+            return False
+        return len({float(s["step"]) for s in st}) == 1
+
+    def valid(self, opt: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
+        """The same parameters, still on these buffers, with these moment tensors as their state."""
+        if len(params) != len(self.params) or any(a is not b for a, b in zip(params, self.params, strict=True)):
+            return False
+        for p, pv, mv, vv, t in zip(params, self.pviews, self.mviews, self.vviews, self.steps, strict=True):
+            s = opt.state.get(p)
+            if (s is None or s.get("exp_avg") is not mv or s.get("exp_avg_sq") is not vv or s.get("step") is not t
+                    or p.data_ptr() != pv.data_ptr()):
+                return False
+        return True
+
+    def step(self, grads: list[th.Tensor], *, lr: float, beta1: float, beta2: float, eps: float,
+             weight_decay: float) -> None:
+        """``_single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable) on the buffers."""
+        self.t.add_(1)  # each parameter's ``step_t += 1``
+        g = th.cat([x.reshape(-1) for x in grads], out=self.g)
+        if weight_decay != 0:
+            g = g.add(self.p, alpha=weight_decay)
+        self.m.lerp_(g, 1 - beta1)
+        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+        step = self.t[0].item()
+        bias_correction1 = 1 - beta1**step
+        bias_correction2 = 1 - beta2**step
+        step_size = lr / bias_correction1
+        bias_correction2_sqrt = bias_correction2**0.5
+        denom = th.sqrt(self.v, out=self.d).div_(bias_correction2_sqrt).add_(eps)  # (v.sqrt() / c).add_(eps)
+        self.p.addcdiv_(self.m, denom, value=-step_size)
+
+
+#: each optimizer's flat buffers (``_Flat``), kept while the optimizer lives
+_FLAT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 class _LeanAdam:
     """``zero_grad`` and ``step`` of a single-group torch Adam without the ``Optimizer`` wrapper's
     per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.5 ms of a 4.6
@@ -115,10 +207,12 @@ class _LeanAdam:
 
     * fused (``fused=True``, LeanSAC's): the kernel ``torch.optim.adam._fused_adam`` calls, with its
       step counters advanced as it advances them;
-    * SB3's per-tensor Adam (``fused`` unset or False, ``lean-sb3adam``): torch's public functional
+    * SB3's per-tensor Adam (``fused`` unset or False, ``lean-sb3adam``): its operations run over the
+      parameters and moments laid out in flat buffers (:class:`_Flat`), bit for bit the per-tensor
+      update; where they cannot be (``foreach`` set, mixed dtypes, ...), torch's public functional
       ``torch.optim.adam.adam``, the very function ``Adam.step`` calls, with the same arguments
-      (``foreach`` and ``fused`` as the group has them, so torch picks the same kernel), so the
-      update is SB3's bit for bit (``tests/test_gail_trainers.py``).
+      (``foreach`` and ``fused`` as the group has them, so torch picks the same kernel). Either way
+      the update is SB3's bit for bit (``tests/test_gail_trainers.py``).
 
     The first step (which creates the state), a gradient missing, or any other option (amsgrad,
     hooks, several groups, ...) goes through ``opt.step()`` itself. Made afresh at each ``train``
@@ -135,12 +229,23 @@ class _LeanAdam:
                       and not opt._optimizer_step_post_hooks)
         self.fused = g.get("fused") is True  # else SB3's per-tensor Adam, through the functional
         self.state: tuple[list, list, list] | None = None
+        self.flat: _Flat | None = None
         self._bind()
 
     def _bind(self) -> None:
-        """The optimizer's state tensors, once it has them (after its first step)."""
+        """The optimizer's state tensors, once it has them (after its first step); for SB3's Adam,
+        laid out flat where they can be."""
         opt = self.opt
         if self.plain and all(p in opt.state and "exp_avg" in opt.state[p] for p in self.params):
+            if not self.fused and not self.group.get("foreach") and not self.group.get("fused"):
+                flat = _FLAT.get(opt)
+                if flat is None or not flat.valid(opt, self.params):
+                    flat = _Flat(opt, self.params) if _Flat.eligible(opt, self.params) else None
+                    if flat is None:
+                        _FLAT.pop(opt, None)
+                    else:
+                        _FLAT[opt] = flat
+                self.flat = flat
             st = [opt.state[p] for p in self.params]
             self.state = ([s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st])
 
@@ -152,6 +257,8 @@ class _LeanAdam:
         grads = [p.grad for p in self.params]
         if self.state is None or any(g is None for g in grads):
             self.opt.step()
+            _FLAT.pop(self.opt, None)  # it may have advanced some step counts only
+            self.flat = None
             self._bind()  # the state exists now
             return
         g = self.group
@@ -163,6 +270,10 @@ class _LeanAdam:
             return
         beta1, beta2 = g["betas"]
         with th.no_grad():  # as Adam.step runs it (not differentiable); the function advances the steps
+            if self.flat is not None:
+                self.flat.step(grads, lr=float(g["lr"]), beta1=float(beta1), beta2=float(beta2), eps=g["eps"],
+                               weight_decay=g["weight_decay"])
+                return
             functional_adam(self.params, grads, exp_avgs, exp_avg_sqs, [], steps, foreach=g["foreach"],
                             capturable=False, differentiable=False, fused=g["fused"], grad_scale=None, found_inf=None,
                             has_complex=False, decoupled_weight_decay=False, amsgrad=False, beta1=beta1, beta2=beta2,
@@ -236,13 +347,37 @@ class LeanSAC(SAC):
                     group["fused"], group["foreach"] = True, None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_lean_params", "_lean_mode"]
+        return [*super()._excluded_save_params(), "_lean_params", "_lean_mode", "_lean_targets"]
+
+    def _flat_targets(self, flat: _Flat | None, params: list[th.Tensor], targets: list[th.Tensor]) -> th.Tensor | None:
+        """The critic targets' values as one buffer laid out as the critics' flat Adam buffer
+        (``lean-sb3adam``: :class:`_Flat`), their parameters views of it, so that the Polyak update
+        is two operations on two buffers; None where the critics' optimizer is not flat or does not
+        hold exactly ``params``. Each element is updated as ``polyak_update`` updates it."""
+        if flat is None or len(flat.params) != len(params) or any(
+                a is not b for a, b in zip(flat.params, params, strict=True)):
+            return None
+        cache = getattr(self, "_lean_targets", None)
+        if cache is not None and cache[0] is flat and all(
+                t.data_ptr() == v.data_ptr() for t, v in zip(targets, cache[2], strict=True)):
+            return cache[1]
+        if len(targets) != len(params) or any(t.shape != p.shape or t.dtype != p.dtype or t.device != p.device
+                                              or not t.is_contiguous() for t, p in zip(targets, params, strict=True)):
+            return None
+        with th.no_grad():
+            buf = th.cat([t.detach().reshape(-1) for t in targets])
+        views = [v.view_as(t) for v, t in zip(buf.split([t.numel() for t in targets]), targets, strict=True)]
+        for t, v in zip(targets, views, strict=True):
+            t.data = v
+        self._lean_targets = (flat, buf, views)
+        return buf
 
     def _param_lists(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
         cache = getattr(self, "_lean_params", None)
         if cache is None or cache[2] is not self.critic:  # rebuilt after load / set_parameters
-            cache = ([p.data for p in self.critic.parameters()], [p.data for p in self.critic_target.parameters()],
-                     self.critic)
+            # the parameters themselves (updated under no_grad), not their ``.data``: the flat Adam of
+            # ``lean-sb3adam`` moves a parameter's data into its buffer after the first step
+            cache = (list(self.critic.parameters()), list(self.critic_target.parameters()), self.critic)
             self._lean_params = cache
         return cache[0], cache[1]
 
@@ -395,8 +530,12 @@ class LeanSAC(SAC):
 
             if gradient_step % self.target_update_interval == 0:
                 with th.no_grad():  # SB3's polyak_update, fused: t <- t * (1 - tau); t <- t + tau * p
-                    th._foreach_mul_(targets, 1 - self.tau)
-                    th._foreach_add_(targets, params, alpha=self.tau)
+                    flat_targets = self._flat_targets(critic_opt.flat, params, targets)
+                    if flat_targets is not None:  # the same per element, on the flat buffers
+                        flat_targets.mul_(1 - self.tau).add_(critic_opt.flat.p, alpha=self.tau)
+                    else:
+                        th._foreach_mul_(targets, 1 - self.tau)
+                        th._foreach_add_(targets, params, alpha=self.tau)
                     for p, t in zip(self.batch_norm_stats, self.batch_norm_stats_target, strict=True):
                         t.copy_(p)
 
