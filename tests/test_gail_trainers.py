@@ -369,29 +369,40 @@ def test_lockstep_refuses_other_generators(matrix, demos, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ recorded runs
-def test_cli_default_is_the_lean_generator_sb3_keeps_its_identity(results, matrix):
+def test_cli_default_is_lean_sb3adam_lean_and_sb3_keep_their_identities(results, matrix):
+    """``capctl imitate`` with no --trainer trains the GAIL-SAC generator as ``lean-sb3adam`` (issue 19:
+    SB3's learner bit for bit, on the lean update), and says so in its config; ``--trainer lean`` (the
+    default before, fused Adam) and ``--trainer sb3`` are other configs whose identities are the ones
+    recorded before (``tests/test_identity.py`` pins them too)."""
     r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--no-evaluate")
     assert r.exit_code == 0, r.output
     con = _db(results)
-    lean = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
-    cfg = json.loads(lean["config"])
-    assert lean["status"] == "finished" and cfg["trainer"] == "lean"
-    (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (lean["id"],)).fetchone()
-    assert SAC.load(results / path, device="cpu").actor.optimizer.param_groups[0]["fused"] is True
+    default = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
+    cfg = json.loads(default["config"])
+    assert default["status"] == "finished" and cfg["trainer"] == "lean-sb3adam"
+    (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (default["id"],)).fetchone()
+    assert SAC.load(results / path, device="cpu").actor.optimizer.param_groups[0]["fused"] is False
     r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--no-evaluate")
     assert r.exit_code == 0 and "already trained" in r.output
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--trainer", "lean", "--no-evaluate")
+    assert r.exit_code == 0 and "finished" in r.output, r.output  # the fused lean generator: another config
+    lean = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
+    assert json.loads(lean["config"])["trainer"] == "lean" and lean["id"] != default["id"]
+    (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (lean["id"],)).fetchone()
+    assert SAC.load(results / path, device="cpu").actor.optimizer.param_groups[0]["fused"] is True
     r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--trainer", "sb3", "--no-evaluate")
-    assert r.exit_code == 0 and "finished" in r.output, r.output  # SB3's own generator: another config
+    assert r.exit_code == 0 and "finished" in r.output, r.output  # SB3's own generator: a third config
     sb3 = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
     assert "trainer" not in json.loads(sb3["config"])
     # the SB3 learner's config is exactly the one recorded before the lean generator (no trainer key):
-    # the lean config is it plus "trainer", so SB3 learners recorded earlier keep their identity
+    # the lean configs are it plus "trainer", so SB3 learners recorded earlier keep their identity
     assert {k: v for k, v in cfg.items() if k != "trainer"} == json.loads(sb3["config"])
     store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
     kw = dict(exp="1", method="gail", learner="sac", expert_buffer=None, seed=0, profile="smoke", timesteps=None,
               rollout_run=None)
     assert repo.config_hash(pipeline.learner_config(store, matrix, **kw, trainer="sb3")[0]) == sb3["config_hash"]
-    assert repo.config_hash(pipeline.learner_config(store, matrix, **kw)[0]) == lean["config_hash"]
+    assert repo.config_hash(pipeline.learner_config(store, matrix, **kw, trainer="lean")[0]) == lean["config_hash"]
+    assert repo.config_hash(pipeline.learner_config(store, matrix, **kw)[0]) == default["config_hash"]
     for method, learner in (("gail", "ppo"), ("bc", "sac")):  # no generator choice: no trainer recorded
         c, _ = pipeline.learner_config(store, matrix, **{**kw, "method": method, "learner": learner})
         assert "trainer" not in c
@@ -402,14 +413,16 @@ def test_cli_lean_sb3adam_is_its_own_identity_with_sb3s_adam_kept_on_resume(resu
     """``--trainer lean-sb3adam``: the lean update with SB3's per-tensor Adam, recorded as its own
     trainer (lean's config but for it), its zip an ordinary SB3 SAC whose optimizers are SB3's, and a
     generator loaded from it (as a resume does) keeps SB3's Adam where the lean one is fused again."""
-    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--trainer", "lean-sb3adam", "--no-evaluate")
+    # seed 1: the default (lean-sb3adam) learner of seed 0 is the previous test's
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--seed", "1", "--trainer", "lean-sb3adam",
+             "--no-evaluate")
     assert r.exit_code == 0 and "finished" in r.output, r.output
     con = _db(results)
     run = con.execute("select * from runs where kind='learner' order by id desc").fetchone()
     cfg = json.loads(run["config"])
     assert cfg["trainer"] == "lean-sb3adam"
     store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
-    kw = dict(exp="1", method="gail", learner="sac", expert_buffer=None, seed=0, profile="smoke", timesteps=None,
+    kw = dict(exp="1", method="gail", learner="sac", expert_buffer=None, seed=1, profile="smoke", timesteps=None,
               rollout_run=None)
     lean_cfg = pipeline.learner_config(store, matrix, **kw, trainer="lean")[0]
     store.dispose()

@@ -85,11 +85,16 @@ def current_configs(tmp_dir: Path) -> dict[str, dict]:
         buf = m.imitation_for(profile).ablation_expert_buffer
         for method, learner, expert_buffer in (("gail", "sac", None), ("gail", "ppo", None), ("gail", "sac", buf),
                                                ("bc", "sac", None)):
-            lcfg, _ = pipeline.learner_config(store, m, exp=key, method=method, learner=learner,
-                                              expert_buffer=expert_buffer, seed=0, profile=profile, timesteps=None,
-                                              rollout_run=rid)
             name = f"learner/{profile}/{key}/{method}-{learner}/buffer{expert_buffer or 'all'}/rollout{rid}"
-            out[name] = lcfg
+            # a GAIL-SAC learner under its plain name is the lean (fused Adam) one, the default until
+            # issue 19's session 19; the default since (lean-sb3adam) and the others pinned beside it
+            trainers = ({"": "lean", "/trainer-lean-sb3adam": "lean-sb3adam", "/trainer-sb3": "sb3", "/default": None}
+                        if (method, learner) == ("gail", "sac") else {"": None})
+            for suffix, trainer in trainers.items():
+                lcfg, _ = pipeline.learner_config(store, m, exp=key, method=method, learner=learner,
+                                                  expert_buffer=expert_buffer, seed=0, profile=profile,
+                                                  timesteps=None, rollout_run=rid, trainer=trainer)
+                out[name + suffix] = lcfg
     store.engine.dispose()
     return out
 
@@ -114,6 +119,9 @@ def test_identities_tell_runs_apart(identities):
     """No two pinned configs share an identity (a hash that ignored a field would collide here)."""
     by_hash: dict[str, list[str]] = {}
     for name, h in identities.items():
+        if name.endswith("/default"):  # the GAIL-SAC learners' default trainer: lean-sb3adam's config itself
+            assert h == identities[name.removesuffix("/default") + "/trainer-lean-sb3adam"], name
+            continue
         by_hash.setdefault(h, []).append(name)
     # a PD evaluation depends on no training budget: profiles with the same env and T share it on purpose
     same = [names for names in by_hash.values() if len(names) > 1

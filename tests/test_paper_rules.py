@@ -109,8 +109,8 @@ def test_queue_missing_queues_exactly_what_the_report_lacks(tmp_path):
         jobs = queue.jobs(st)
         todo = sorted((j.stage, j.label) for j in jobs if j.status == "queued")
         assert todo == [("evaluate", f"evaluate expert run {expert.id}"),
-                        ("evaluate", "evaluate gail-sac exp 1 seed 0"),
-                        ("imitate", "gail-sac exp 1 seed 0"), ("rollout", "rollout exp 1 seed 0")], todo
+                        ("evaluate", "evaluate gail-sac exp 1 seed 0 (lean-sb3adam)"),
+                        ("imitate", "gail-sac exp 1 seed 0 (lean-sb3adam)"), ("rollout", "rollout exp 1 seed 0")], todo
         done = [(j.stage, j.run_id) for j in jobs if j.status == "done"]
         assert done == [("expert", expert.id)]  # the learner's expert: the finished run, not trained again
         assert all(j.spec.get("profile") in ("smoke", None) for j in jobs)

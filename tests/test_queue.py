@@ -45,7 +45,9 @@ def test_expansion_has_dependencies_and_is_idempotent(store):
     con = sqlite3.connect(store.results_dir / "capctl.db")
     deps = {(a, b) for a, b in con.execute("select job_id, depends_on from job_deps")}
     assert (jobs["rollout exp 1 seed 0"].id, jobs["expert sac exp 1 seed 0"].id) in deps
-    assert (jobs["gail-sac exp 1 seed 0"].id, jobs["rollout exp 1 seed 0"].id) in deps
+    learner = jobs["gail-sac exp 1 seed 0 (lean-sb3adam)"]  # the learners' default trainer, named in the job
+    assert learner.spec["trainer"] == "lean-sb3adam" and queue.job_learner_trainer(learner.spec) == "lean-sb3adam"
+    assert (learner.id, jobs["rollout exp 1 seed 0"].id) in deps
     # only the pd evaluations and the experts are ready at first
     ready = {j.label.split(" exp")[0] for j in queue.jobs(store)
              if not any(a == j.id for a, _ in deps)}
@@ -273,11 +275,15 @@ def test_learner_trainer_is_the_learners_alone(store, results):
                         "profile": "smoke", "trainer": "lean-sb3adam"} and "(lean-sb3adam)" in sac.label
     assert "trainer" not in by_stage["expert", None].spec  # the expert keeps its default (lean)
     assert "trainer" not in ppo.spec  # GAIL-PPO has one trainer
-    # with --trainer lockstep, --learner-trainer lean gives lockstep experts and default (lean) learners
+    # with --trainer lockstep, --learner-trainer lean gives lockstep experts and lean (fused Adam) learners:
+    # a learner job that names no trainer, as every default learner job queued before issue 19 made
+    # lean-sb3adam the default, so those jobs keep their keys and still train what they meant
     queue.expand(store, m, experiments=["2"], stages=["expert", "rollout", "imitate"], profile="smoke",
                  trainer="lockstep", learner_trainer="lean")
     two = {j.stage: j for j in queue.jobs(store) if j.experiment == "2"}
     assert two["expert"].spec["trainer"] == "lockstep" and "trainer" not in two["imitate"].spec
+    assert queue.job_learner_trainer(two["imitate"].spec) == queue.JOB_LEARNER_TRAINER == "lean"
+    assert queue.job_learner_trainer({"method": "gail", "learner": "ppo"}) is None  # SB3's PPO, its only one
     n = len(queue.jobs(store))
     r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--learner-trainer", "fast",
                                  "--profile", "smoke"])

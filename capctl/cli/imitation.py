@@ -75,11 +75,11 @@ def imitate_cmd(
     force: Annotated[bool, typer.Option("--force", help="train again even if an identical run finished")] = False,
     evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the learner afterwards")
                         ] = True,
-    trainer: Annotated[str | None, typer.Option("--trainer", help="GAIL-SAC generator: lean (LeanSAC: SB3's SAC "
-                                                                   "update with less overhead, fused Adam; the "
-                                                                   "default) | lean-sb3adam (LeanSAC with SB3's "
-                                                                   "per-tensor Adam: SB3's learner bit for bit, "
-                                                                   "faster) | sb3 (SB3's own SAC.train)")] = None,
+    trainer: Annotated[str | None, typer.Option("--trainer", help="GAIL-SAC generator: lean-sb3adam (LeanSAC: "
+                                                                   "SB3's SAC update with less overhead, SB3's "
+                                                                   "per-tensor Adam: SB3's learner bit for bit; "
+                                                                   "the default) | lean (LeanSAC with fused Adam) "
+                                                                   "| sb3 (SB3's own SAC.train)")] = None,
     lockstep: Annotated[bool, typer.Option("--lockstep", help="train every --exp x --seeds GAIL-SAC learner in "
                                                               "one process, generators stacked (docs/lockstep.md)")
                         ] = False,

@@ -32,10 +32,11 @@ def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: st
                         max_attempts=max_attempts, trainer=trainer, learner_trainer=learner_trainer)
 
 
-_TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean (the default), lockstep (what run "
-                 "--lockstep N groups), sb3; part of each job (docs/queue.md)")
-_LEARNER_TRAINER_HELP = ("the GAIL-SAC learners' trainer, if not --trainer's: lean, lockstep, sb3, or lean-sb3adam "
-                         "(the lean update with SB3's Adam: SB3's learner bit for bit, docs/imitation.md)")
+_TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean, lockstep (what run --lockstep N groups), "
+                 "sb3; part of each job (docs/queue.md). Default: lean for experts, lean-sb3adam for learners")
+_LEARNER_TRAINER_HELP = ("the GAIL-SAC learners' trainer, if not --trainer's: lean-sb3adam (the lean update with "
+                         "SB3's Adam: SB3's learner bit for bit, docs/imitation.md; the default), lean, lockstep, "
+                         "sb3")
 
 
 @app.command("queue")

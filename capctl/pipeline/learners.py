@@ -23,11 +23,15 @@ LEARNER_TRAINERS = {"sac": ("lean", "sb3", "lockstep", "lean-sb3adam"), "ppo": (
 
 
 def default_learner_trainer(method: str, learner: str) -> str | None:
-    """The generator's trainer of a learner that names none: ``"lean"`` for GAIL-SAC (LeanSAC's update,
-    tested equal to SB3's: ``docs/imitation.md``), ``"sb3"`` for GAIL-PPO; None for BC (imitation's)."""
+    """The generator's trainer of a learner that names none: ``"lean-sb3adam"`` for GAIL-SAC (LeanSAC's
+    update with SB3's per-tensor Adam on flat buffers: SB3's learner bit for bit, 1.5 x its speed,
+    ``docs/imitation.md``; the default since issue 19's session 19, before it ``"lean"``, whose fused
+    Adam rounds otherwise and whose learners held in 1 of 4 seeds against SB3's 4 of 4), ``"sb3"``
+    for GAIL-PPO; None for BC (imitation's). A run records its trainer, so the runs of the old
+    default keep their identity (``--trainer lean``)."""
     if method != "gail":
         return None
-    return "lean" if learner == "sac" else "sb3"
+    return "lean-sb3adam" if learner == "sac" else "sb3"
 
 
 def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learner: str, expert_buffer: int | None,
@@ -152,8 +156,8 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
             progress: Progress | None = None, trainer: str | None = None) -> TrainOutcome:
     """Train a GAIL (SAC or PPO generator) or BC learner from an experiment's expert rollouts.
 
-    ``trainer``: the GAIL-SAC generator's update, ``"lean"`` (the default), ``"lean-sb3adam"`` (the lean
-    update with SB3's per-tensor Adam: SB3's learner bit for bit) or ``"sb3"``; ``"lockstep"``
+    ``trainer``: the GAIL-SAC generator's update, ``"lean-sb3adam"`` (the default: the lean update with
+    SB3's per-tensor Adam, SB3's learner bit for bit), ``"lean"`` (fused Adam) or ``"sb3"``; ``"lockstep"``
     trains it as a lockstep group of one (:func:`imitate_lockstep`).
     """
     from capctl.agents.bc import save_bc_policy, train_bc

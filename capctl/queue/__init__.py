@@ -34,6 +34,7 @@ from capctl.queue.claiming import (
 )
 from capctl.queue.expand import (
     ABLATIONS,
+    JOB_LEARNER_TRAINER,
     LEARNER_TRAINERS,
     STAGES,
     TRAINERS,
@@ -41,6 +42,7 @@ from capctl.queue.expand import (
     add_job,
     dequeue,
     expand,
+    job_learner_trainer,
     parse_experiments,
     queue_missing,
 )
@@ -51,11 +53,10 @@ from capctl.queue.worker import _lockstep_key as _lockstep_key
 from capctl.queue.worker import claim_lockstep, execute, execute_lockstep, run_job, work
 
 __all__ = [
-    "ABLATIONS", "Expansion", "HEARTBEAT_S", "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter",
-    "QueueProgress",
-    "RUN_KIND", "STAGES", "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked",
-    "check_timing", "claim", "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep",
-    "expand",
-    "fail", "finish", "hand_back", "job_heartbeat", "jobs", "parse_experiments", "queue_missing", "queued_ids",
-    "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts", "wait_workers", "work",
+    "ABLATIONS", "Expansion", "HEARTBEAT_S", "JOB_LEARNER_TRAINER", "JOB_STALE_AFTER_S", "JobProgress",
+    "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES", "STALE_HEARTBEATS", "TRAINERS",
+    "add_job", "adopt", "any_ready_later", "blocked", "check_timing", "claim", "claim_lockstep", "dead_jobs",
+    "dequeue", "drained", "execute", "execute_lockstep", "expand", "fail", "finish", "hand_back", "job_heartbeat",
+    "job_learner_trainer", "jobs", "parse_experiments", "queue_missing", "queued_ids", "reap_workers",
+    "requeue_stale", "run_job", "start_workers", "status_counts", "wait_workers", "work",
 ]

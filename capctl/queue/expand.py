@@ -22,6 +22,10 @@ TRAINERS = ("lean", "lockstep", "sb3")
 #: a GAIL-SAC learner's trainers in a job: the experts' and ``lean-sb3adam`` (the lean update with SB3's
 #: per-tensor Adam: SB3's learner bit for bit, docs/imitation.md), which experts do not have
 LEARNER_TRAINERS = (*TRAINERS, "lean-sb3adam")
+#: what a GAIL-SAC learner job that names no trainer trains with: the learners' default when the
+#: trainer became part of a job. Jobs record any other trainer, the learners' default since issue 19
+#: (``lean-sb3adam``) included, so a job queued before that change means what it meant then.
+JOB_LEARNER_TRAINER = "lean"
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
 
 
@@ -200,7 +204,8 @@ def _learner_job(add, exp: str, learner: str, buf: int | None, seed: int, profil
 
     lspec = {"exp": exp, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
              "profile": profile}
-    lt = _job_trainer(trainer, pipeline.default_learner_trainer("gail", learner) if learner == "sac" else None)
+    lt = (_job_trainer(trainer or pipeline.default_learner_trainer("gail", learner), JOB_LEARNER_TRAINER)
+          if learner == "sac" else None)
     if lt is not None:
         lspec["trainer"] = lt
     label = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {exp} seed {seed}{f' ({lt})' if lt else ''}"
@@ -248,6 +253,14 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                                          _rollout_job(add, m.exp, seed, ex))
                 _evaluate_job(add, store, matrix, m.exp, label, profile, lj)
     return add.expansion()
+
+
+def job_learner_trainer(spec: dict[str, Any]) -> str | None:
+    """The trainer a learner job's run trains with (``spec``: the job's): the one it names, else
+    :data:`JOB_LEARNER_TRAINER` for a GAIL-SAC learner, else None (the learner's only one)."""
+    if "trainer" in spec:
+        return spec["trainer"]
+    return JOB_LEARNER_TRAINER if spec.get("method") == "gail" and spec.get("learner") == "sac" else None
 
 
 def _job_trainer(asked: str | None, default: str | None) -> str | None:

@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 
 from capctl.config import Matrix
 from capctl.queue.claiming import JOB_STALE_AFTER_S, check_timing, claim, fail, finish, hand_back, job_heartbeat
+from capctl.queue.expand import job_learner_trainer
 from capctl.queue.status import drained
 from capctl.store import jobs as _jobs
 from capctl.store import repo
@@ -38,7 +39,8 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
     if job.stage == "imitate":
         return pipeline.imitate(store, matrix, exp=sp["exp"], method=sp["method"], learner=sp["learner"],
                                 expert_buffer=sp["expert_buffer"], seed=sp["seed"], profile=sp["profile"],
-                                rollout_run=_dep_run(store, job), resume="auto", trainer=sp.get("trainer")).run_id
+                                rollout_run=_dep_run(store, job), resume="auto",
+                                trainer=job_learner_trainer(sp)).run_id
     if job.stage == "evaluate":
         if sp.get("controller"):
             return pipeline.evaluate(store, matrix, exp=sp["exp"], controller=sp["controller"],
