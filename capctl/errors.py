@@ -23,5 +23,15 @@ class UserError(CapctlError):
     exit_code = 2
 
 
+class TrainingElsewhere(UserError):
+    """A training refused because a live run of its config is training in another process (one
+    config trains in one run at a time). A queue worker leaves such a job queued, its attempt not
+    counted, and comes back to it later: the run it waits for is the run the job would make."""
+
+    def __init__(self, message: str, run_id: int) -> None:
+        super().__init__(message)
+        self.run_id = run_id
+
+
 class ConfigError(UserError):
     """``experiments.toml`` (or keyword overrides) failed validation."""

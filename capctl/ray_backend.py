@@ -72,12 +72,17 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
     task = ray.remote(num_cpus=1, max_retries=max_retries)(execute_job)
     capacity = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)))
     pending: dict[Any, int] = {}
+    deferred: dict[int, float] = {}  # job id: the time.monotonic() before which the driver leaves it
     done = 0
     try:
         while True:
+            now = time.monotonic()
+            for jid in [jid for jid, until in deferred.items() if until <= now]:
+                del deferred[jid]
             while len(pending) < capacity:
                 # the driver's claim (not a host:pid: its own liveness says nothing about the task's)
-                job = queue.claim(store, f"ray-driver/{repo.this_host()}/{os.getpid()}", stale_after_s)
+                job = queue.claim(store, f"ray-driver/{repo.this_host()}/{os.getpid()}", stale_after_s,
+                                  exclude=deferred)
                 if job is None:
                     break
                 pending[task.remote(url, results, str(experiments), job.id)] = job.id
@@ -96,6 +101,8 @@ def run_with_ray(store, experiments: Path, *, address: str | None = None, max_pa
                 except Exception as exc:  # the task itself died (out of retries): record it
                     out = {"job": jid, "status": queue.fail(store, jid, f"Ray task failed: {exc}")}
                 done += out["status"] == "done"
+                if out["status"] == "deferred":  # its config trains elsewhere: left for a while, as a worker does
+                    deferred[jid] = time.monotonic() + queue.DEFER_S
                 if out["status"] == "handed-back":
                     continue
                 if on_event:

@@ -269,6 +269,47 @@ def test_a_config_training_in_another_live_process_is_refused(results, store):
     assert repo.get_run(store, rid).status == "stale" and len(repo.list_runs(store, kind="expert")) == 2
 
 
+def test_a_queued_job_whose_config_trains_elsewhere_waits_uncounted_then_makes_its_run(results, store):
+    """A worker that claims a job whose config a live process is training (a ``capctl train`` or
+    ``imitate`` beside the queue) hands it back without counting an attempt and leaves it for
+    ``defer_s`` while it runs other jobs; once that process is gone, the job makes its run (here:
+    resumes the stale one). Before, such a job failed its three attempts within seconds."""
+    import threading
+
+    from capctl import pipeline
+
+    m = load_matrix()
+    cfg = pipeline.expert_config(m, "1", "sac", None, 43, "smoke", 200, None)  # what the job trains
+    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        rid = repo.create_run(store, name="elsewhere", kind="expert", experiment_id=eid, config=cfg, versions={},
+                              git_commit=None, seed=43, total_timesteps=200)
+        _set(store, Run, rid, pid=sleeper.pid)  # this host, a live process, a fresh heartbeat
+        job, _ = queue.add_job(store, "expert", "1", "expert sac exp 1 seed 43",
+                               {"exp": "1", "algo": "sac", "reward": None, "seed": 43, "profile": "smoke",
+                                "timesteps": 200}, max_attempts=2)
+        pd, _ = queue.add_job(store, "evaluate", "1", "evaluate pd exp 1",
+                              {"exp": "1", "profile": "smoke", "controller": "pd"})
+        events: list[tuple[str, int, float]] = []
+        t0 = time.monotonic()
+        killer = threading.Timer(4.0, sleeper.kill)  # the other process ends while the job waits
+        killer.start()
+        done = queue.work(store, m, poll_s=0.2, defer_s=1.5,
+                          on_event=lambda ev, j, msg: events.append((ev, j.id, time.monotonic() - t0)))
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    waits = [t for ev, j, t in events if ev == "wait" and j == job]
+    assert len(waits) >= 2 and all(b - a >= 1.4 for a, b in zip(waits, waits[1:])), events  # left defer_s each time
+    assert ("done", pd) in [(ev, j) for ev, j, _ in events]  # the other job ran meanwhile
+    assert ("retry", job) not in [(ev, j) for ev, j, _ in events] and done == 2, events
+    row = queue.jobs(store)
+    j = next(x for x in row if x.id == job)
+    assert j.status == "done" and j.attempts == 1 and j.run_id == rid  # no attempt spent waiting
+    assert repo.get_run(store, rid).status == "finished"
+
+
 # ------------------------------------------------------------------------------------ 3 and 4: learners
 @pytest.fixture(scope="module")
 def rollouts(tmp_path_factory) -> Path:

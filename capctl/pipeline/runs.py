@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from capctl.errors import RunTakenOver, UserError
+from capctl.errors import RunTakenOver, TrainingElsewhere, UserError
 from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
@@ -80,9 +80,9 @@ def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], 
         repo.mark_stale_runs(store)
         live = repo.find_run(store, repo.config_hash(config), kind, ["running"])
         if live is not None:
-            raise UserError(f"run {live.id} ({live.name}) of this config is already training, in process {live.pid} "
-                            f"on {live.host}: one config trains in one run; wait for it to finish, or stop it and "
-                            "resume it")
+            raise TrainingElsewhere(f"run {live.id} ({live.name}) of this config is already training, in process "
+                                    f"{live.pid} on {live.host}: one config trains in one run; wait for it to finish, "
+                                    "or stop it and resume it", live.id)
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
     return repo.create_run(store, name=name, kind=kind, experiment_id=exp_id, config=config,
                            versions=package_versions(), git_commit=git_commit(), **columns)

@@ -7,7 +7,7 @@ its atomic :func:`~capctl.store.jobs.take`).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 
 from capctl.errors import UserError
 from capctl.store import jobs, repo
@@ -88,11 +88,13 @@ def adopt(store: Store, job_id: int, worker: str) -> Job | None:
 
 
 def claim(store: Store, worker: str, stale_after_s: float = JOB_STALE_AFTER_S,
-          stages: Iterable[str] | None = None) -> Job | None:
+          stages: Iterable[str] | None = None, exclude: Collection[int] = ()) -> Job | None:
     """Atomically take a ready job, at most one worker each: the oldest of the short stages
-    (:data:`SHORT_FIRST`) if one is ready, else the oldest ready job."""
+    (:data:`SHORT_FIRST`) if one is ready, else the oldest ready job; none of ``exclude`` (the jobs
+    a worker left for now)."""
     requeue_stale(store, stale_after_s)
-    for jid in jobs.ready_ids(store, stages, limit=20, first=SHORT_FIRST):
+    ready = jobs.ready_ids(store, stages, limit=20 + len(exclude), first=SHORT_FIRST)
+    for jid in (j for j in ready if j not in exclude):
         job = jobs.take(store, jid, worker)
         if job is not None:
             return job

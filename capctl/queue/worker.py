@@ -6,16 +6,20 @@ from __future__ import annotations
 import threading
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Container, Sequence
 
 from capctl.config import Matrix
+from capctl.errors import TrainingElsewhere
 from capctl.queue.claiming import JOB_STALE_AFTER_S, check_timing, claim, fail, finish, hand_back, job_heartbeat
 from capctl.queue.expand import job_learner_trainer
-from capctl.queue.status import drained
+from capctl.queue.status import drained, queued_ids
 from capctl.store import jobs as _jobs
 from capctl.store import repo
 from capctl.store.db import Store
 from capctl.store.models import Job
+
+#: seconds a worker leaves a job whose config is training in another process before it tries again
+DEFER_S = 60.0
 
 
 def _dep_run(store: Store, job: Job) -> int:
@@ -80,8 +84,9 @@ def _lockstep_key(job: Job) -> tuple | None:
     return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
 
 
-def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Job]:
-    """``first`` plus up to ``limit - 1`` more ready jobs of its stage that can train in lockstep with it."""
+def claim_lockstep(store: Store, worker: str, first: Job, limit: int, exclude: Container[int] = ()) -> list[Job]:
+    """``first`` plus up to ``limit - 1`` more ready jobs of its stage that can train in lockstep with it
+    (none of ``exclude``)."""
     key = _lockstep_key(first)
     group = [first]
     if key is None:
@@ -89,6 +94,8 @@ def claim_lockstep(store: Store, worker: str, first: Job, limit: int) -> list[Jo
     for jid in _jobs.ready_ids(store, [first.stage], limit=200):
         if len(group) >= limit:
             break
+        if jid in exclude:
+            continue
         job = _jobs.take(store, jid, worker, want=lambda j: _lockstep_key(j) == key)
         if job is not None:
             group.append(job)
@@ -100,7 +107,10 @@ def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
     """Run ``work`` (the run id of each job) with the jobs' heartbeats and record each job's outcome:
     (new status, run or error text); an exception fails every job of the call, and any run this
     process left running (one that failed while being set up) is marked failed with the error.
-    Ctrl-C or SIGTERM hands the jobs back at once (their runs are marked interrupted) and re-raises."""
+    Ctrl-C or SIGTERM hands the jobs back at once (their runs are marked interrupted) and re-raises.
+    A config already training in another live process (:class:`~capctl.errors.TrainingElsewhere`)
+    hands the jobs back too, their attempts not counted: ``("deferred", why)`` each (the worker
+    leaves them for a while; the run they wait for is the one they would make)."""
     beats = [_Beat(store, j.id, heartbeat_s, j.worker) for j in jobs]
     for b in beats:
         b.start()
@@ -111,6 +121,11 @@ def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
         for j in jobs:
             hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C); handed back")
         raise
+    except TrainingElsewhere as exc:  # a lockstep partner's run this call opened resumes with its job
+        repo.end_own_runs(store, "interrupted", f"its lockstep group waits for run {exc.run_id}")
+        for j in jobs:
+            hand_back(store, j.id, j.worker, f"waiting: {exc}")
+        return [("deferred", str(exc)) for _ in jobs]
     except Exception as exc:
         err = "".join(traceback.format_exception_only(exc)).strip()
         repo.end_own_runs(store, "failed", err)
@@ -154,12 +169,16 @@ def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbe
 
 def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after_s: float = JOB_STALE_AFTER_S,
          heartbeat_s: float = 10.0, poll_s: float = 1.0, until_idle: bool = True,
-         on_event: Callable[[str, Job, str], None] | None = None, lockstep: int = 1) -> int:
+         on_event: Callable[[str, Job, str], None] | None = None, lockstep: int = 1,
+         defer_s: float = DEFER_S) -> int:
     """A worker: claim and run ready jobs until none is left (and none is running); jobs done.
 
     ``lockstep > 1``: a claimed SAC expert job (or GAIL-SAC learner job) takes up to ``lockstep - 1``
     more ready compatible jobs of its stage with it, and they train together in one process
-    (:func:`execute_lockstep`).
+    (:func:`execute_lockstep`). A job whose config is training in another live process (say a
+    ``capctl imitate`` beside the queue) is handed back uncounted and left for ``defer_s`` while
+    the worker takes other jobs (event ``"wait"``); once that run has finished, the job finds it
+    trained and is done with it.
     """
     check_timing(stale_after_s, heartbeat_s)
     import torch
@@ -169,31 +188,38 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
     from capctl.pipeline import sigterm_as_interrupt
 
     with sigterm_as_interrupt():  # SIGTERM unwinds the worker like Ctrl-C: its job is handed back at once
-        return _work_loop(store, matrix, worker, stale_after_s, heartbeat_s, poll_s, until_idle, on_event, lockstep)
+        return _work_loop(store, matrix, worker, stale_after_s, heartbeat_s, poll_s, until_idle, on_event, lockstep,
+                          defer_s)
 
 
 def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, heartbeat_s: float, poll_s: float,
-               until_idle: bool, on_event, lockstep: int) -> int:
+               until_idle: bool, on_event, lockstep: int, defer_s: float) -> int:
     n = 0
+    deferred: dict[int, float] = {}  # job id: the time.monotonic() before which this worker leaves it
     while True:
-        job = claim(store, worker, stale_after_s)
+        now = time.monotonic()
+        for jid in [jid for jid, until in deferred.items() if until <= now]:
+            del deferred[jid]
+        job = claim(store, worker, stale_after_s, exclude=deferred)
         if job is None:
             if not until_idle:
                 time.sleep(poll_s)
                 continue
-            if drained(store):
+            if drained(store) and not set(deferred) & set(queued_ids(store)):  # nor a job left waiting
                 return n
-            time.sleep(poll_s)  # dependencies still running in other workers
+            time.sleep(poll_s)  # dependencies still running in other workers, or a job waiting
             continue
-        group = claim_lockstep(store, worker, job, lockstep) if lockstep > 1 else [job]
+        group = claim_lockstep(store, worker, job, lockstep, exclude=deferred) if lockstep > 1 else [job]
         for j in group:
             if on_event:
                 on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
         results = execute_lockstep(store, matrix, group, heartbeat_s)
         for j, (status, detail) in zip(group, results):
             n += status == "done"
+            if status == "deferred":
+                deferred[j.id] = time.monotonic() + defer_s
             if on_event:
-                on_event("retry" if status == "queued" else status, j, detail)
+                on_event({"queued": "retry", "deferred": "wait"}.get(status, status), j, detail)
 
 
 def execute(store: Store, matrix: Matrix, job: Job, heartbeat_s: float = 10.0) -> tuple[str, str]:
