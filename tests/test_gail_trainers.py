@@ -555,8 +555,10 @@ def test_queued_lean_sb3adam_learner_trains_with_sb3s_adam(results, matrix):
 
 
 @pytest.mark.slow  # ~35 s on the 2-core machine with a training on the other core
-def test_killed_learner_resumes_with_the_lean_generator(results):
-    """SIGKILL a lean learner after a checkpoint; ``--resume`` goes on from it (same run, unbroken curve)."""
+def test_killed_learner_resumes_with_the_default_generator(results):
+    """SIGKILL a learner of the default generator (``lean-sb3adam``: SB3's Adam on flat buffers, laid
+    out afresh from the loaded optimizer state) after a checkpoint; ``--resume`` goes on from it
+    (same run, unbroken curve)."""
     args = ["imitate", "--exp", "1", "--profile", "smoke", "--seed", "11", "--timesteps", "1200", "--no-evaluate"]
     env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "capctl", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
@@ -585,7 +587,7 @@ def test_killed_learner_resumes_with_the_lean_generator(results):
             proc.wait()
     con = _db(results)
     run = con.execute("select * from runs where kind='learner' and seed=11").fetchone()
-    assert run["status"] == "running" and json.loads(run["config"])["trainer"] == "lean"
+    assert run["status"] == "running" and json.loads(run["config"])["trainer"] == "lean-sb3adam"
     ckpt = max(checkpoints())
     assert ckpt < 1200, "the learner finished before it was killed"
     r = _cli(results, *args, "--resume")
