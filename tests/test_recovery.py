@@ -242,6 +242,17 @@ def test_bad_seed_is_one_line_and_writes_no_run(results, store):
     assert repo.list_runs(store) == []
 
 
+def _training_elsewhere(store: Store, cfg: dict, seed: int) -> tuple[int, subprocess.Popen]:
+    """A running expert run of ``cfg`` held by a live process of this host (a sleeper, with a fresh
+    heartbeat): (its id, the process, which the caller kills)."""
+    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    rid = repo.create_run(store, name="elsewhere", kind="expert", experiment_id=eid, config=cfg, versions={},
+                          git_commit=None, seed=seed, total_timesteps=200)
+    _set(store, Run, rid, pid=sleeper.pid)
+    return rid, sleeper
+
+
 def test_a_config_training_in_another_live_process_is_refused(results, store):
     """Two trainings of one config at once would be two runs of one identity racing for its rows:
     while a live process trains it (a running run with a fresh heartbeat, its pid alive), a second
@@ -251,12 +262,8 @@ def test_a_config_training_in_another_live_process_is_refused(results, store):
 
     m = load_matrix()
     cfg = pipeline.expert_config(m, "1", "sac", None, 41, "smoke", 200, None)  # what the command below trains
-    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    rid, sleeper = _training_elsewhere(store, cfg, 41)
     try:
-        rid = repo.create_run(store, name="elsewhere", kind="expert", experiment_id=eid, config=cfg, versions={},
-                              git_commit=None, seed=41, total_timesteps=10)
-        _set(store, Run, rid, pid=sleeper.pid)  # this host, a live process, a fresh heartbeat
         args = ("train", "expert", "--exp", "1", "--profile", "smoke", "--seed", "41", "--timesteps", "200")
         line = _one_line_error(_cli(results, *args))
         assert f"run {rid} (elsewhere) of this config is already training, in process {sleeper.pid}" in line
@@ -280,12 +287,8 @@ def test_a_queued_job_whose_config_trains_elsewhere_waits_uncounted_then_makes_i
 
     m = load_matrix()
     cfg = pipeline.expert_config(m, "1", "sac", None, 43, "smoke", 200, None)  # what the job trains
-    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    rid, sleeper = _training_elsewhere(store, cfg, 43)
     try:
-        rid = repo.create_run(store, name="elsewhere", kind="expert", experiment_id=eid, config=cfg, versions={},
-                              git_commit=None, seed=43, total_timesteps=200)
-        _set(store, Run, rid, pid=sleeper.pid)  # this host, a live process, a fresh heartbeat
         job, _ = queue.add_job(store, "expert", "1", "expert sac exp 1 seed 43",
                                {"exp": "1", "algo": "sac", "reward": None, "seed": 43, "profile": "smoke",
                                 "timesteps": 200}, max_attempts=2)
