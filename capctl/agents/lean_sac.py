@@ -109,17 +109,25 @@ def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[
                     found_inf=None)
 
 
+def _flat_views(tensors: list[th.Tensor]) -> tuple[th.Tensor, list[th.Tensor]]:
+    """One new 1-D buffer holding the values of ``tensors`` in order, and views of it shaped as each."""
+    with th.no_grad():
+        buf = th.cat([t.detach().reshape(-1) for t in tensors])
+    return buf, [v.view_as(t) for v, t in zip(buf.split([t.numel() for t in tensors]), tensors, strict=True)]
+
+
 class _Flat:
-    """One optimizer's parameters and Adam moments as views of three flat buffers (SB3's per-tensor
-    Adam, ``lean-sb3adam``): the per-tensor update's six element-wise operations then run once over
-    each buffer instead of once per tensor (12 tensors in the paper's SAC critics, 8 in its actor:
+    """One optimizer's parameters, Adam moments and step counts as views of one buffer each (SB3's
+    per-tensor Adam, ``lean-sb3adam``): the per-tensor update's element-wise operations then run once
+    over each buffer instead of once per tensor (12 tensors in the paper's SAC critics, 8 in its actor:
     ~1.5 ms of a ~5 ms learner step on one core went to their Python and dispatch overhead).
 
     Each element goes through the same operations with the same scalars as in
     ``torch.optim.adam._single_tensor_adam`` (``lerp_``, ``mul_``/``addcmul_``, ``sqrt``, ``div``,
-    ``add_``, ``addcdiv_``, each element-wise and correctly rounded or computed the same way in a
-    kernel's vectorised body and its scalar tail), so the result is the per-tensor update's bit for
-    bit: ``tests/test_gail_trainers.py`` checks it against SB3's learner, on whatever CPU runs the
+    ``add_``, ``addcdiv_``, each element-wise, and each computing an element the same way in its
+    kernel's vectorised body and its scalar tail; torch's own ``sqrt``, which is not correctly
+    rounded on every CPU, so no other ``sqrt`` would do), so the result is the per-tensor update's bit
+    for bit: ``tests/test_gail_trainers.py`` checks it against SB3's learner, on whatever CPU runs the
     suite. The parameters stay the same ``nn.Parameter`` objects (their ``.data`` becomes a view),
     the optimizer's state keeps one ``exp_avg`` / ``exp_avg_sq`` / ``step`` per parameter (the views),
     so ``state_dict``, saving and loading are SB3's. Checked before each use (:meth:`valid`): a
@@ -129,25 +137,17 @@ class _Flat:
 
     def __init__(self, opt: th.optim.Optimizer, params: list[th.Tensor]) -> None:
         st = [opt.state[p] for p in params]
-        sizes = [p.numel() for p in params]
-        with th.no_grad():
-            self.p = th.cat([p.detach().reshape(-1) for p in params])
-            self.m = th.cat([s["exp_avg"].reshape(-1) for s in st])
-            self.v = th.cat([s["exp_avg_sq"].reshape(-1) for s in st])
-            self.t = th.stack([s["step"] for s in st])  # the step counts (0-dim float tensors), one buffer
+        self.p, self.pviews = _flat_views(params)
+        self.m, self.mviews = _flat_views([s["exp_avg"] for s in st])
+        self.v, self.vviews = _flat_views([s["exp_avg_sq"] for s in st])
+        self.t, self.steps = _flat_views([s["step"] for s in st])  # the step counts (0-dim float tensors)
         # the gradients and the denominator, written in place each step (a fresh ~0.5 MB tensor per
         # operation costs its page faults: the fused kernel allocates nothing)
         self.g, self.d = th.empty_like(self.p), th.empty_like(self.p)
         self.params = params
-        self.pviews = [v.view_as(p) for v, p in zip(self.p.split(sizes), params, strict=True)]
-        self.mviews = [v.view_as(p) for v, p in zip(self.m.split(sizes), params, strict=True)]
-        self.vviews = [v.view_as(p) for v, p in zip(self.v.split(sizes), params, strict=True)]
-        for p, pv, s, mv, vv in zip(params, self.pviews, st, self.mviews, self.vviews, strict=True):
+        for p, pv, s, mv, vv, t in zip(params, self.pviews, st, self.mviews, self.vviews, self.steps, strict=True):
             p.data = pv
-            s["exp_avg"], s["exp_avg_sq"] = mv, vv
-        self.steps = list(self.t.unbind())
-        for s, t in zip(st, self.steps, strict=True):
-            s["step"] = t
+            s["exp_avg"], s["exp_avg_sq"], s["step"] = mv, vv, t
 
     @staticmethod
     def eligible(opt: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
@@ -354,22 +354,21 @@ class LeanSAC(SAC):
         (``lean-sb3adam``: :class:`_Flat`), their parameters views of it, so that the Polyak update
         is two operations on two buffers; None where the critics' optimizer is not flat or does not
         hold exactly ``params``. Each element is updated as ``polyak_update`` updates it."""
-        if flat is None or len(flat.params) != len(params) or any(
-                a is not b for a, b in zip(flat.params, params, strict=True)):
+        if flat is None:
             return None
         cache = getattr(self, "_lean_targets", None)
-        if cache is not None and cache[0] is flat and all(
-                t.data_ptr() == v.data_ptr() for t, v in zip(targets, cache[2], strict=True)):
-            return cache[1]
+        if cache is not None and cache[0] is flat and cache[1] is params and all(  # laid out for these already
+                t.data_ptr() == v.data_ptr() for t, v in zip(targets, cache[3], strict=True)):
+            return cache[2]
+        if len(flat.params) != len(params) or any(a is not b for a, b in zip(flat.params, params, strict=True)):
+            return None
         if len(targets) != len(params) or any(t.shape != p.shape or t.dtype != p.dtype or t.device != p.device
                                               or not t.is_contiguous() for t, p in zip(targets, params, strict=True)):
             return None
-        with th.no_grad():
-            buf = th.cat([t.detach().reshape(-1) for t in targets])
-        views = [v.view_as(t) for v, t in zip(buf.split([t.numel() for t in targets]), targets, strict=True)]
+        buf, views = _flat_views(targets)
         for t, v in zip(targets, views, strict=True):
             t.data = v
-        self._lean_targets = (flat, buf, views)
+        self._lean_targets = (flat, params, buf, views)
         return buf
 
     def _param_lists(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
