@@ -48,8 +48,15 @@ def current_configs(tmp_dir: Path) -> dict[str, dict]:
     for profile in PROFILES:
         for key in keys:
             for algo, reward in EXPERT_VARIANTS:
-                cfg = pipeline.expert_config(m, key, algo, reward, 0, profile, None)
-                out[f"expert/{profile}/{key}/{algo}/{reward or 'refined'}/seed0"] = cfg
+                name = f"expert/{profile}/{key}/{algo}/{reward or 'refined'}/seed0"
+                if algo == "ddpg":
+                    # a DDPG expert under its plain name is SB3's own update, the default until session 20;
+                    # the default since (LeanDDPG, SB3's DDPG bit for bit) pinned beside it
+                    out[name] = pipeline.expert_config(m, key, algo, reward, 0, profile, None, trainer="sb3")
+                    out[name + "/trainer-lean"] = pipeline.expert_config(m, key, algo, reward, 0, profile, None,
+                                                                         trainer="lean")
+                    name += "/default"
+                out[name] = pipeline.expert_config(m, key, algo, reward, 0, profile, None)
             spec = m.env_spec(key, profile=profile)
             out[f"evaluation/{profile}/{key}/pd"] = pipeline.evaluation_config(key, spec, controller="pd")
     for key in keys:
@@ -119,8 +126,9 @@ def test_identities_tell_runs_apart(identities):
     """No two pinned configs share an identity (a hash that ignored a field would collide here)."""
     by_hash: dict[str, list[str]] = {}
     for name, h in identities.items():
-        if name.endswith("/default"):  # the GAIL-SAC learners' default trainer: lean-sb3adam's config itself
-            assert h == identities[name.removesuffix("/default") + "/trainer-lean-sb3adam"], name
+        if name.endswith("/default"):  # a default trainer's config is that trainer's config itself
+            default = {"expert": "lean", "learner": "lean-sb3adam"}[name.split("/")[0]]  # DDPG's, GAIL-SAC's
+            assert h == identities[name.removesuffix("/default") + f"/trainer-{default}"], name
             continue
         by_hash.setdefault(h, []).append(name)
     # a PD evaluation depends on no training budget: profiles with the same env and T share it on purpose

@@ -163,10 +163,9 @@ def test_cli_trains_with_the_lean_trainer_and_records_it(tmp_path):
     r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--trainer", "fast"])
     assert r.exit_code == 2 and "unknown trainer 'fast'" in r.output
     r = CliRunner().invoke(app, ["--results", str(res), "train", "expert", "--exp", "1", "--algo", "ddpg",
-                                 "--trainer", "lean"])
+                                 "--trainer", "lockstep"])
     assert r.exit_code == 2 and "for SAC experts" in r.output
     m = load_matrix()
-    assert "trainer" not in pipeline.expert_config(m, "1", "ddpg", None, 0, "smoke", None)  # DDPG: SB3's own
     assert pipeline.expert_config(m, "1", "sac", None, 0, "smoke", None)["trainer"] == "lean"
 
 

@@ -40,7 +40,8 @@ def test_expansion_has_dependencies_and_is_idempotent(store):
     assert again.created == 0 and sorted(set(again.jobs)) == sorted(set(out.jobs))
     jobs = {j.label: j for j in queue.jobs(store)}
     # exp 1: pd eval, expert, its eval, rollout, gail-sac, gail-ppo and their evals; exp 2 also has ddpg
-    assert "expert ddpg exp 2 seed 0" in jobs and "expert ddpg exp 1 seed 0" not in jobs
+    # DDPG's default trainer since session 20 (LeanDDPG), named in the job
+    assert "expert ddpg exp 2 seed 0 (lean)" in jobs and not any(k.startswith("expert ddpg exp 1") for k in jobs)
     assert "gail-ppo exp 1 seed 0" in jobs
     con = sqlite3.connect(store.results_dir / "capctl.db")
     deps = {(a, b) for a, b in con.execute("select job_id, depends_on from job_deps")}
@@ -235,15 +236,25 @@ def test_queue_trainer_is_checked_and_named_in_the_job(store, results):
     with pytest.raises(UserError, match="unknown trainer 'fast'"):
         queue.expand(store, m, experiments=["1"], stages=["expert"], profile="smoke", trainer="fast")
     assert queue.jobs(store) == []
-    # DDPG has one trainer: an ablation queued with --trainer lockstep keeps SB3's own update
+    # DDPG trains alone: an ablation queued with --trainer lockstep trains it lean (its default), and
+    # the job names it (a DDPG job that names no trainer means SB3's own, as it did when it was queued)
     queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
                  trainer="lockstep", baseline=False)
     specs = {j.spec["algo"]: j for j in queue.jobs(store)}
     assert specs["sac"].spec["trainer"] == "lockstep" and "(lockstep)" in specs["sac"].label
-    assert "trainer" not in specs["ddpg"].spec
+    assert specs["ddpg"].spec["trainer"] == "lean" and specs["ddpg"].label == "expert ddpg exp 2 seed 0 (lean)"
+    assert queue.job_expert_trainer(m, specs["ddpg"].spec) == "lean"
+    old_job = {k: v for k, v in specs["ddpg"].spec.items() if k != "trainer"}
+    assert queue.job_expert_trainer(m, old_job) == queue.JOB_DDPG_TRAINER == "sb3"
+    assert queue.job_expert_trainer(m, {k: v for k, v in specs["sac"].spec.items() if k != "trainer"}) is None
     # --trainer lean is the default: the same jobs as none
     assert queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
                         trainer="lean", baseline=False).created == 1  # the lean SAC expert; DDPG's is there
+    # --trainer sb3: SB3's own DDPG, as a job that names no trainer (the key such jobs always had)
+    assert queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
+                        trainer="sb3", baseline=False).created == 2
+    sb3_ddpg = [j for j in queue.jobs(store) if j.spec["algo"] == "ddpg" and "trainer" not in j.spec]
+    assert len(sb3_ddpg) == 1 and sb3_ddpg[0].label == "expert ddpg exp 2 seed 0"
     assert queue.expand(store, m, experiments=["2"], stages=["expert"], ablations=["algo"], profile="smoke",
                         baseline=False).created == 0
     r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--trainer", "fast",

@@ -101,8 +101,12 @@ def _cls(algo: AlgoSpec, trainer: str) -> type[BaseAlgorithm]:
     if trainer not in TRAINERS:
         raise ValueError(f"unknown trainer {trainer!r}; known: {', '.join(TRAINERS)}")
     if trainer == "lean":
+        if algo.kind == "ddpg":
+            from capctl.agents.lean_ddpg import LeanDDPG
+
+            return LeanDDPG
         if algo.kind != "sac":
-            raise ValueError("the lean trainer is SAC's: DDPG trains with SB3's own (trainer sb3)")
+            raise ValueError(f"the lean trainer is SAC's and DDPG's, not {algo.kind}'s")
         from capctl.agents.lean_sac import LeanSAC
 
         return LeanSAC
@@ -111,7 +115,8 @@ def _cls(algo: AlgoSpec, trainer: str) -> type[BaseAlgorithm]:
 
 def build_model(algo: AlgoSpec, env, seed: int, *, buffer_size: int | None = None,
                 learning_starts: int | None = None, trainer: str = "sb3") -> BaseAlgorithm:
-    """A fresh SB3 model for the preset (one torch thread, CPU); ``trainer="lean"``: LeanSAC."""
+    """A fresh SB3 model for the preset (one torch thread, CPU); ``trainer="lean"``: LeanSAC, or for
+    DDPG LeanDDPG (SB3's DDPG bit for bit, ``capctl.agents.lean_ddpg``)."""
     torch.set_num_threads(1)
     kw = _algo_kwargs(algo, buffer_size=buffer_size, learning_starts=learning_starts)
     if algo.kind == "ddpg":

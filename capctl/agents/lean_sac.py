@@ -196,6 +196,29 @@ class _Flat:
         self.p.addcdiv_(self.m, denom, value=-step_size)
 
 
+def flat_targets(cache: tuple | None, flat: _Flat | None, params: list[th.Tensor],
+                 targets: list[th.Tensor]) -> tuple[th.Tensor | None, tuple | None]:
+    """Polyak targets' values as one buffer laid out as the flat Adam buffer of their parameters
+    (``lean-sb3adam``: :class:`_Flat`), their tensors views of it, so that the Polyak update is two
+    operations on two buffers: (the buffer, the cache to pass next time); (None, cache) where the
+    optimizer is not flat or does not hold exactly ``params``. Each element is updated as SB3's
+    ``polyak_update`` updates it. ``cache`` is what the previous call returned (None at first)."""
+    if flat is None:
+        return None, cache
+    if cache is not None and cache[0] is flat and cache[1] is params and all(  # laid out for these already
+            t.data_ptr() == v.data_ptr() for t, v in zip(targets, cache[3], strict=True)):
+        return cache[2], cache
+    if len(flat.params) != len(params) or any(a is not b for a, b in zip(flat.params, params, strict=True)):
+        return None, cache
+    if len(targets) != len(params) or any(t.shape != p.shape or t.dtype != p.dtype or t.device != p.device
+                                          or not t.is_contiguous() for t, p in zip(targets, params, strict=True)):
+        return None, cache
+    buf, views = _flat_views(targets)
+    for t, v in zip(targets, views, strict=True):
+        t.data = v
+    return buf, (flat, params, buf, views)
+
+
 #: each optimizer's flat buffers (``_Flat``), kept while the optimizer lives
 _FLAT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -350,25 +373,8 @@ class LeanSAC(SAC):
         return [*super()._excluded_save_params(), "_lean_params", "_lean_mode", "_lean_targets"]
 
     def _flat_targets(self, flat: _Flat | None, params: list[th.Tensor], targets: list[th.Tensor]) -> th.Tensor | None:
-        """The critic targets' values as one buffer laid out as the critics' flat Adam buffer
-        (``lean-sb3adam``: :class:`_Flat`), their parameters views of it, so that the Polyak update
-        is two operations on two buffers; None where the critics' optimizer is not flat or does not
-        hold exactly ``params``. Each element is updated as ``polyak_update`` updates it."""
-        if flat is None:
-            return None
-        cache = getattr(self, "_lean_targets", None)
-        if cache is not None and cache[0] is flat and cache[1] is params and all(  # laid out for these already
-                t.data_ptr() == v.data_ptr() for t, v in zip(targets, cache[3], strict=True)):
-            return cache[2]
-        if len(flat.params) != len(params) or any(a is not b for a, b in zip(flat.params, params, strict=True)):
-            return None
-        if len(targets) != len(params) or any(t.shape != p.shape or t.dtype != p.dtype or t.device != p.device
-                                              or not t.is_contiguous() for t, p in zip(targets, params, strict=True)):
-            return None
-        buf, views = _flat_views(targets)
-        for t, v in zip(targets, views, strict=True):
-            t.data = v
-        self._lean_targets = (flat, params, buf, views)
+        """The critic targets as one buffer laid out as the critics' flat Adam buffer (:func:`flat_targets`)."""
+        buf, self._lean_targets = flat_targets(getattr(self, "_lean_targets", None), flat, params, targets)
         return buf
 
     def _param_lists(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
@@ -529,9 +535,9 @@ class LeanSAC(SAC):
 
             if gradient_step % self.target_update_interval == 0:
                 with th.no_grad():  # SB3's polyak_update, fused: t <- t * (1 - tau); t <- t + tau * p
-                    flat_targets = self._flat_targets(critic_opt.flat, params, targets)
-                    if flat_targets is not None:  # the same per element, on the flat buffers
-                        flat_targets.mul_(1 - self.tau).add_(critic_opt.flat.p, alpha=self.tau)
+                    flat_t = self._flat_targets(critic_opt.flat, params, targets)
+                    if flat_t is not None:  # the same per element, on the flat buffers
+                        flat_t.mul_(1 - self.tau).add_(critic_opt.flat.p, alpha=self.tau)
                     else:
                         th._foreach_mul_(targets, 1 - self.tau)
                         th._foreach_add_(targets, params, alpha=self.tau)

@@ -33,7 +33,8 @@ def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: st
 
 
 _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean, lockstep (what run --lockstep N groups), "
-                 "sb3; part of each job (docs/queue.md). Default: lean for experts, lean-sb3adam for learners")
+                 "sb3; part of each job (docs/queue.md). Default: lean for experts, lean-sb3adam for learners. "
+                 "DDPG experts train alone: sb3 under sb3, else lean (SB3's DDPG bit for bit)")
 _LEARNER_TRAINER_HELP = ("the GAIL-SAC learners' trainer, if not --trainer's: lean-sb3adam (the lean update with "
                          "SB3's Adam: SB3's learner bit for bit, docs/imitation.md; the default), lean, lockstep, "
                          "sb3")

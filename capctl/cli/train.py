@@ -26,9 +26,10 @@ def expert_cmd(
     timesteps: Annotated[int | None, typer.Option("--timesteps", help="override the profile's budget")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="continue the interrupted run of this config")] = False,
     force: Annotated[bool, typer.Option("--force", help="train again even if an identical run finished")] = False,
-    trainer: Annotated[str | None, typer.Option("--trainer", help="lean (LeanSAC: SB3's SAC update with less "
-                                                                   "overhead; the default for SAC) | sb3 (SB3's "
-                                                                   "own SAC.train; the default for DDPG)")] = None,
+    trainer: Annotated[str | None, typer.Option("--trainer", help="lean (the default: LeanSAC, SB3's SAC update "
+                                                                   "with less overhead; for DDPG LeanDDPG, SB3's "
+                                                                   "DDPG bit for bit) | sb3 (SB3's own train)")
+                       ] = None,
     lockstep: Annotated[bool, typer.Option("--lockstep", help="train every --exp x --seeds run in one process, "
                                                               "networks stacked (docs/lockstep.md)")] = False,
     seeds: Annotated[str | None, typer.Option("--seeds", help="with --lockstep: comma-separated seeds "

@@ -34,7 +34,7 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     """The resolved config of an expert run: everything that decides its result.
 
     ``trainer=None`` is the default trainer of the algorithm (:func:`default_trainer`): LeanSAC for
-    SAC, SB3's own update for DDPG.
+    SAC, LeanDDPG (SB3's DDPG bit for bit, less overhead) for DDPG.
     """
     e = matrix.experiment(exp)
     a = matrix.algorithm(algo)
@@ -57,8 +57,9 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
         trainer = default_trainer(a.kind)
     if trainer not in ("sb3", "lean", "lockstep"):
         raise UserError(f"unknown trainer {trainer!r}; known: sb3, lean, lockstep")
-    if trainer != "sb3" and a.kind != "sac":
-        raise UserError(f"the {trainer} trainer is for SAC experts; DDPG trains with SB3's own update")
+    if trainer == "lockstep" and a.kind != "sac":
+        raise UserError(f"the lockstep trainer is for SAC experts; {a.kind.upper()} trains alone: lean (the "
+                        f"default) or sb3")
     return ExpertSpec(experiment=e.key, algo=algo, reward=spec.reward_name,
                       env=EnvRecord.from_record(env_spec_to_dict(spec)), total_timesteps=steps, seed=seed,
                       profile=p.name, checkpoint_every=min(p.checkpoint_every, steps), selection=selection,
@@ -66,9 +67,11 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
 
 
 def default_trainer(algo_kind: str) -> str:
-    """The trainer of an expert run that names none: ``"lean"`` (LeanSAC, SB3's SAC update with less
-    overhead, tested equal to it: ``docs/lockstep.md``) for SAC; ``"sb3"`` for the others."""
-    return "lean" if algo_kind == "sac" else "sb3"
+    """The trainer of an expert run that names none: ``"lean"``. For SAC that is LeanSAC (SB3's SAC
+    update with less overhead, tested equal to it: ``docs/lockstep.md``); for DDPG, since session 20,
+    LeanDDPG (SB3's DDPG bit for bit: ``capctl.agents.lean_ddpg``). A DDPG run of SB3's own update
+    (the default before) records no trainer and keeps its identity (``--trainer sb3``)."""
+    return "lean"
 
 
 def _resume_expert(store: Store, run_id: int, algo_spec, env, progress_note: Callable[[str], None],

@@ -34,6 +34,7 @@ from capctl.queue.claiming import (
 )
 from capctl.queue.expand import (
     ABLATIONS,
+    JOB_DDPG_TRAINER,
     JOB_LEARNER_TRAINER,
     LEARNER_TRAINERS,
     STAGES,
@@ -42,6 +43,7 @@ from capctl.queue.expand import (
     add_job,
     dequeue,
     expand,
+    job_expert_trainer,
     job_learner_trainer,
     parse_experiments,
     queue_missing,
@@ -53,10 +55,11 @@ from capctl.queue.worker import DEFER_S, claim_lockstep, execute, execute_lockst
 from capctl.queue.worker import _lockstep_key as _lockstep_key
 
 __all__ = [
-    "ABLATIONS", "DEFER_S", "Expansion", "HEARTBEAT_S", "JOB_LEARNER_TRAINER", "JOB_STALE_AFTER_S", "JobProgress",
-    "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES", "STALE_HEARTBEATS", "TRAINERS",
-    "add_job", "adopt", "any_ready_later", "blocked", "check_timing", "claim", "claim_lockstep", "dead_jobs",
-    "dequeue", "drained", "execute", "execute_lockstep", "expand", "fail", "finish", "hand_back", "job_heartbeat",
-    "job_learner_trainer", "jobs", "parse_experiments", "queue_missing", "queued_ids", "reap_workers",
-    "requeue_stale", "run_job", "start_workers", "status_counts", "wait_workers", "work",
+    "ABLATIONS", "DEFER_S", "Expansion", "HEARTBEAT_S", "JOB_DDPG_TRAINER", "JOB_LEARNER_TRAINER",
+    "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES",
+    "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked", "check_timing", "claim",
+    "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep", "expand", "fail", "finish",
+    "hand_back", "job_heartbeat", "job_expert_trainer", "job_learner_trainer", "jobs", "parse_experiments",
+    "queue_missing", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts",
+    "wait_workers", "work",
 ]

@@ -26,6 +26,10 @@ LEARNER_TRAINERS = (*TRAINERS, "lean-sb3adam")
 #: trainer became part of a job. Jobs record any other trainer, the learners' default since issue 19
 #: (``lean-sb3adam``) included, so a job queued before that change means what it meant then.
 JOB_LEARNER_TRAINER = "lean"
+#: what a DDPG expert job that names no trainer trains with: SB3's own update, DDPG's only trainer
+#: until session 20. Jobs record the default since (``lean``: LeanDDPG, SB3's DDPG bit for bit), so a
+#: job queued before means what it meant then.
+JOB_DDPG_TRAINER = "sb3"
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
 
 
@@ -74,7 +78,8 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     ``sb3``; None: each one's default, :func:`capctl.pipeline.default_trainer`). It is part of the
     job, so the run a job makes never depends on the worker that claims it: only ``lockstep`` jobs
     train together under ``capctl run --lockstep N``, and one of them alone is a lockstep group of one.
-    DDPG experts and GAIL-PPO learners have one trainer each and ignore it. ``learner_trainer``
+    DDPG experts train alone, with SB3's own update under ``sb3`` and LeanDDPG (SB3's DDPG bit for
+    bit) under any other; GAIL-PPO learners have one trainer and ignore it. ``learner_trainer``
     (default: ``trainer``) is the GAIL-SAC learners' alone, and may also be ``lean-sb3adam``.
     """
     lt = _check_trainer(trainer, learner_trainer)
@@ -185,7 +190,10 @@ def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: 
 
     spec = {"exp": exp, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
     kind = matrix.algorithm(algo).kind
-    t = _job_trainer(trainer, pipeline.default_trainer(kind) if kind == "sac" else None)
+    if kind == "sac":
+        t = _job_trainer(trainer, pipeline.default_trainer(kind))
+    else:  # DDPG trains alone: lean (its default; also where SAC's experts train in lockstep) or sb3
+        t = _job_trainer("sb3" if trainer == "sb3" else pipeline.default_trainer(kind), JOB_DDPG_TRAINER)
     if t is not None:
         spec["trainer"] = t
     cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, None, t)
@@ -253,6 +261,14 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                                          _rollout_job(add, m.exp, seed, ex))
                 _evaluate_job(add, store, matrix, m.exp, label, profile, lj)
     return add.expansion()
+
+
+def job_expert_trainer(matrix: Matrix, spec: dict[str, Any]) -> str | None:
+    """The trainer an expert job's run trains with (``spec``: the job's): the one it names, else
+    :data:`JOB_DDPG_TRAINER` for a DDPG expert, else None (SAC's default, which has not changed)."""
+    if "trainer" in spec:
+        return spec["trainer"]
+    return None if matrix.algorithm(spec["algo"]).kind == "sac" else JOB_DDPG_TRAINER
 
 
 def job_learner_trainer(spec: dict[str, Any]) -> str | None:

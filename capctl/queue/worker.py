@@ -11,7 +11,7 @@ from collections.abc import Callable, Container, Sequence
 from capctl.config import Matrix
 from capctl.errors import TrainingElsewhere
 from capctl.queue.claiming import JOB_STALE_AFTER_S, check_timing, claim, fail, finish, hand_back, job_heartbeat
-from capctl.queue.expand import job_learner_trainer
+from capctl.queue.expand import job_expert_trainer, job_learner_trainer
 from capctl.queue.status import drained, queued_ids
 from capctl.store import jobs as _jobs
 from capctl.store import repo
@@ -37,7 +37,7 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
     if job.stage == "expert":
         return pipeline.train_expert(store, matrix, exp=sp["exp"], algo=sp["algo"], reward=sp["reward"],
                                      seed=sp["seed"], profile=sp["profile"], timesteps=sp.get("timesteps"),
-                                     resume="auto", trainer=sp.get("trainer")).run_id
+                                     resume="auto", trainer=job_expert_trainer(matrix, sp)).run_id
     if job.stage == "rollout":
         return pipeline.rollout(store, matrix, exp=sp["exp"], run_id=_dep_run(store, job), seed=sp["seed"])[0]
     if job.stage == "imitate":
