@@ -174,7 +174,7 @@ def _one_storage(tensors) -> bool:
 
 
 def test_sb3_adam_on_flat_buffers_is_sb3s_bit_for_bit_through_save_and_load(spec, tmp_path):
-    """SB3's per-tensor Adam laid out flat (``lean_sac._Flat``, what ``lean-sb3adam`` trains with),
+    """SB3's per-tensor Adam laid out flat (``lean_adam._Flat``, what ``lean-sb3adam`` trains with),
     the critic targets' Polyak update too: the parameters, targets, moments and step counts after
     400 steps are SB3's bit for bit, the optimizers really ran on the flat buffers, and a saved and
     reloaded model (new optimizer state, flattened afresh) goes on as SB3's reloaded model does, bit

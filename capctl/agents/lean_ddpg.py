@@ -10,7 +10,7 @@ backward pass were about 40 %; the rest was ``polyak_update``'s per-tensor loop,
 
 * Adam is SB3's own (per tensor, ``torch.optim.Adam`` as SB3 builds it), its operations run over the
   parameters, moments and step counts laid out in one flat buffer per optimizer
-  (:class:`~capctl.agents.lean_sac._Flat`: the same element-wise operations with the same scalars);
+  (:class:`~capctl.agents.lean_adam._Flat`: the same element-wise operations with the same scalars);
 * the Polyak update of both targets runs on flat buffers laid out as their parameters' (two
   operations per network instead of two per tensor);
 * the networks' forward passes are the same ``F.linear`` / activation calls on the same layers in
@@ -53,14 +53,8 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
 from torch.nn import functional as F
 
-from capctl.agents.lean_sac import (
-    _LazyMean,
-    _LeanAdam,
-    _mlp,
-    _mlp_frozen,
-    _set_training_mode_if_changed,
-    flat_targets,
-)
+from capctl.agents.lean_adam import _LeanAdam, flat_targets
+from capctl.agents.lean_sac import _LazyMean, _mlp, _mlp_frozen, _set_training_mode_if_changed
 
 __all__ = ["LeanDDPG"]
 

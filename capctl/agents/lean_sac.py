@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import math
 import types
-import weakref
 from collections.abc import Iterator
 
 import numpy as np
@@ -44,7 +43,8 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 from torch.nn import functional as F
-from torch.optim.adam import adam as functional_adam
+
+from capctl.agents.lean_adam import _Flat, _LeanAdam, flat_targets
 
 
 @contextlib.contextmanager
@@ -98,209 +98,6 @@ def _mlp_frozen(seq: nn.Sequential, x: th.Tensor) -> th.Tensor:
              else _act(layer, x))
     return x
 
-
-def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[th.Tensor],
-                exp_avg_sqs: list[th.Tensor], steps: list[th.Tensor], *, lr: float, betas: tuple[float, float],
-                eps: float, weight_decay: float = 0.0) -> None:
-    """PyTorch's fused CPU Adam kernel (what ``Adam(fused=True).step`` calls), in place; ``steps``
-    are the step counts the update uses (the kernel reads them, the caller advances them)."""
-    th._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr, beta1=betas[0],
-                    beta2=betas[1], weight_decay=weight_decay, eps=eps, maximize=False, grad_scale=None,
-                    found_inf=None)
-
-
-def _flat_views(tensors: list[th.Tensor]) -> tuple[th.Tensor, list[th.Tensor]]:
-    """One new 1-D buffer holding the values of ``tensors`` in order, and views of it shaped as each."""
-    with th.no_grad():
-        buf = th.cat([t.detach().reshape(-1) for t in tensors])
-    return buf, [v.view_as(t) for v, t in zip(buf.split([t.numel() for t in tensors]), tensors, strict=True)]
-
-
-class _Flat:
-    """One optimizer's parameters, Adam moments and step counts as views of one buffer each (SB3's
-    per-tensor Adam, ``lean-sb3adam``): the per-tensor update's element-wise operations then run once
-    over each buffer instead of once per tensor (12 tensors in the paper's SAC critics, 8 in its actor:
-    ~1.5 ms of a ~5 ms learner step on one core went to their Python and dispatch overhead).
-
-    Each element goes through the same operations with the same scalars as in
-    ``torch.optim.adam._single_tensor_adam`` (``lerp_``, ``mul_``/``addcmul_``, ``sqrt``, ``div``,
-    ``add_``, ``addcdiv_``, each element-wise, and each computing an element the same way in its
-    kernel's vectorised body and its scalar tail; torch's own ``sqrt``, which is not correctly
-    rounded on every CPU, so no other ``sqrt`` would do), so the result is the per-tensor update's bit
-    for bit: ``tests/test_gail_trainers.py`` checks it against SB3's learner, on whatever CPU runs the
-    suite. The parameters stay the same ``nn.Parameter`` objects (their ``.data`` becomes a view),
-    the optimizer's state keeps one ``exp_avg`` / ``exp_avg_sq`` / ``step`` per parameter (the views),
-    so ``state_dict``, saving and loading are SB3's. Checked before each use (:meth:`valid`): a
-    loaded optimizer state or anything else that replaced a tensor is flattened afresh."""
-
-    __slots__ = ("params", "p", "m", "v", "t", "g", "d", "pviews", "mviews", "vviews", "steps", "__weakref__")
-
-    def __init__(self, opt: th.optim.Optimizer, params: list[th.Tensor]) -> None:
-        st = [opt.state[p] for p in params]
-        self.p, self.pviews = _flat_views(params)
-        self.m, self.mviews = _flat_views([s["exp_avg"] for s in st])
-        self.v, self.vviews = _flat_views([s["exp_avg_sq"] for s in st])
-        self.t, self.steps = _flat_views([s["step"] for s in st])  # the step counts (0-dim float tensors)
-        # the gradients and the denominator, written in place each step (a fresh ~0.5 MB tensor per
-        # operation costs its page faults: the fused kernel allocates nothing)
-        self.g, self.d = th.empty_like(self.p), th.empty_like(self.p)
-        self.params = params
-        for p, pv, s, mv, vv, t in zip(params, self.pviews, st, self.mviews, self.vviews, self.steps, strict=True):
-            p.data = pv
-            s["exp_avg"], s["exp_avg_sq"], s["step"] = mv, vv, t
-
-    @staticmethod
-    def eligible(opt: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
-        """Dense float parameters of one dtype and device, real, contiguous, with Adam's state and
-        one step count (a fallback ``Optimizer.step`` that skipped a parameter leaves them unequal).
-        One parameter too (the entropy coefficient's): the functional's per-call work is most of its
-        update."""
-        if not params:
-            return False
-        p0 = params[0]
-        if not all(p.dtype == p0.dtype and p.device == p0.device and p.layout == th.strided and p.is_contiguous()
-                   and p.is_floating_point() for p in params):
-            return False
-        st = [opt.state.get(p) for p in params]
-        if not all(s and "exp_avg" in s and s["exp_avg"].is_contiguous() and s["exp_avg_sq"].is_contiguous()
-                   and s["step"].dim() == 0 and s["step"].dtype == st[0]["step"].dtype for s in st):
-            return False
-        return len({float(s["step"]) for s in st}) == 1
-
-    def valid(self, opt: th.optim.Optimizer, params: list[th.Tensor]) -> bool:
-        """The same parameters, still on these buffers, with these moment tensors as their state."""
-        if len(params) != len(self.params) or any(a is not b for a, b in zip(params, self.params, strict=True)):
-            return False
-        for p, pv, mv, vv, t in zip(params, self.pviews, self.mviews, self.vviews, self.steps, strict=True):
-            s = opt.state.get(p)
-            if (s is None or s.get("exp_avg") is not mv or s.get("exp_avg_sq") is not vv or s.get("step") is not t
-                    or p.data_ptr() != pv.data_ptr()):
-                return False
-        return True
-
-    def step(self, grads: list[th.Tensor], *, lr: float, beta1: float, beta2: float, eps: float,
-             weight_decay: float) -> None:
-        """``_single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable) on the buffers."""
-        self.t.add_(1)  # each parameter's ``step_t += 1``
-        g = th.cat([x.reshape(-1) for x in grads], out=self.g)
-        if weight_decay != 0:
-            g = g.add(self.p, alpha=weight_decay)
-        self.m.lerp_(g, 1 - beta1)
-        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-        step = self.t[0].item()
-        bias_correction1 = 1 - beta1**step
-        bias_correction2 = 1 - beta2**step
-        step_size = lr / bias_correction1
-        bias_correction2_sqrt = bias_correction2**0.5
-        denom = th.sqrt(self.v, out=self.d).div_(bias_correction2_sqrt).add_(eps)  # (v.sqrt() / c).add_(eps)
-        self.p.addcdiv_(self.m, denom, value=-step_size)
-
-
-def flat_targets(cache: tuple | None, flat: _Flat | None, params: list[th.Tensor],
-                 targets: list[th.Tensor]) -> tuple[th.Tensor | None, tuple | None]:
-    """Polyak targets' values as one buffer laid out as the flat Adam buffer of their parameters
-    (``lean-sb3adam``: :class:`_Flat`), their tensors views of it, so that the Polyak update is two
-    operations on two buffers: (the buffer, the cache to pass next time); (None, cache) where the
-    optimizer is not flat or does not hold exactly ``params``. Each element is updated as SB3's
-    ``polyak_update`` updates it. ``cache`` is what the previous call returned (None at first)."""
-    if flat is None:
-        return None, cache
-    if cache is not None and cache[0] is flat and cache[1] is params and all(  # laid out for these already
-            t.data_ptr() == v.data_ptr() for t, v in zip(targets, cache[3], strict=True)):
-        return cache[2], cache
-    if len(flat.params) != len(params) or any(a is not b for a, b in zip(flat.params, params, strict=True)):
-        return None, cache
-    if len(targets) != len(params) or any(t.shape != p.shape or t.dtype != p.dtype or t.device != p.device
-                                          or not t.is_contiguous() for t, p in zip(targets, params, strict=True)):
-        return None, cache
-    buf, views = _flat_views(targets)
-    for t, v in zip(targets, views, strict=True):
-        t.data = v
-    return buf, (flat, params, buf, views)
-
-
-#: each optimizer's flat buffers (``_Flat``), kept while the optimizer lives
-_FLAT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-class _LeanAdam:
-    """``zero_grad`` and ``step`` of a single-group torch Adam without the ``Optimizer`` wrapper's
-    per-call work (``Adam.step``'s group building and checks, ``zero_grad``'s loop: ~0.5 ms of a 4.6
-    ms profiled update on one core), on the optimizer's own state tensors:
-
-    * fused (``fused=True``, LeanSAC's): the kernel ``torch.optim.adam._fused_adam`` calls, with its
-      step counters advanced as it advances them;
-    * SB3's per-tensor Adam (``fused`` unset or False, ``lean-sb3adam``): its operations run over the
-      parameters and moments laid out in flat buffers (:class:`_Flat`), bit for bit the per-tensor
-      update; where they cannot be (``foreach`` set, mixed dtypes, ...), torch's public functional
-      ``torch.optim.adam.adam``, the very function ``Adam.step`` calls, with the same arguments
-      (``foreach`` and ``fused`` as the group has them, so torch picks the same kernel). Either way
-      the update is SB3's bit for bit (``tests/test_gail_trainers.py``).
-
-    The first step (which creates the state), a gradient missing, or any other option (amsgrad,
-    hooks, several groups, ...) goes through ``opt.step()`` itself. Made afresh at each ``train``
-    call, so a loaded optimizer state is always the one updated."""
-
-    def __init__(self, opt: th.optim.Optimizer) -> None:
-        self.opt = opt
-        self.group = opt.param_groups[0]
-        self.params: list[th.Tensor] = list(self.group["params"])
-        g = self.group
-        self.plain = (len(opt.param_groups) == 1 and not g.get("amsgrad") and not g.get("maximize")
-                      and not g.get("capturable") and not g.get("differentiable")
-                      and not g.get("decoupled_weight_decay") and not opt._optimizer_step_pre_hooks
-                      and not opt._optimizer_step_post_hooks)
-        self.fused = g.get("fused") is True  # else SB3's per-tensor Adam, through the functional
-        self.state: tuple[list, list, list] | None = None
-        self.flat: _Flat | None = None
-        self._bind()
-
-    def _bind(self) -> None:
-        """The optimizer's state tensors, once it has them (after its first step); for SB3's Adam,
-        laid out flat where they can be."""
-        opt = self.opt
-        if self.plain and all(p in opt.state and "exp_avg" in opt.state[p] for p in self.params):
-            if not self.fused and not self.group.get("foreach") and not self.group.get("fused"):
-                flat = _FLAT.get(opt)
-                if flat is None or not flat.valid(opt, self.params):
-                    flat = _Flat(opt, self.params) if _Flat.eligible(opt, self.params) else None
-                    if flat is None:
-                        _FLAT.pop(opt, None)
-                    else:
-                        _FLAT[opt] = flat
-                self.flat = flat
-            st = [opt.state[p] for p in self.params]
-            self.state = ([s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st])
-
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
-
-    def step(self) -> None:
-        grads = [p.grad for p in self.params]
-        if self.state is None or any(g is None for g in grads):
-            self.opt.step()
-            _FLAT.pop(self.opt, None)  # it may have advanced some step counts only
-            self.flat = None
-            self._bind()  # the state exists now
-            return
-        g = self.group
-        exp_avgs, exp_avg_sqs, steps = self.state
-        if self.fused:
-            th._foreach_add_(steps, 1)
-            fused_adam_(self.params, grads, exp_avgs, exp_avg_sqs, steps, lr=g["lr"], betas=g["betas"], eps=g["eps"],
-                        weight_decay=g["weight_decay"])
-            return
-        beta1, beta2 = g["betas"]
-        with th.no_grad():  # as Adam.step runs it (not differentiable); the function advances the steps
-            if self.flat is not None:
-                self.flat.step(grads, lr=float(g["lr"]), beta1=float(beta1), beta2=float(beta2), eps=g["eps"],
-                               weight_decay=g["weight_decay"])
-                return
-            functional_adam(self.params, grads, exp_avgs, exp_avg_sqs, [], steps, foreach=g["foreach"],
-                            capturable=False, differentiable=False, fused=g["fused"], grad_scale=None, found_inf=None,
-                            has_complex=False, decoupled_weight_decay=False, amsgrad=False, beta1=beta1, beta2=beta2,
-                            lr=g["lr"], weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
 
 __all__ = ["LeanSAC"]
 

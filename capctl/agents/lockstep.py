@@ -39,7 +39,8 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 
 from capctl.agents.experts import HookDispatcher, TrainHooks
-from capctl.agents.lean_sac import denormals_flushed, fused_adam_
+from capctl.agents.lean_adam import fused_adam_
+from capctl.agents.lean_sac import denormals_flushed
 
 __all__ = ["LockstepSAC", "RunRNG", "capture_rng", "compatible"]
 
