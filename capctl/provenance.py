@@ -52,7 +52,12 @@ def cpu() -> str:
 
 @cache
 def git_commit() -> str | None:
-    """``HEAD`` of the source tree, with ``+dirty`` when it has uncommitted changes; None outside git."""
+    """``HEAD`` of the source tree, with ``+dirty`` when it has uncommitted changes; None outside git.
+
+    Read once per process (cached). The CLI reads it as it starts (``capctl.cli.app``), so a worker
+    that runs for hours records the commit of the code it imported then, not the checkout's ``HEAD``
+    at the time it records a run (session 20: an evaluation by a worker started on one commit
+    recorded a commit made an hour later, while its code was the earlier one)."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
                               timeout=5, check=True).stdout.strip()

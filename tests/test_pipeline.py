@@ -422,3 +422,16 @@ def test_resume_drops_the_best_weights_kept_after_its_checkpoint(tmp_path):
     assert (tmp_path / "model_val_100.zip").exists() and not (tmp_path / "model_val_400.zip").exists()
     assert [a.step for a in repo.artifacts_of(st, run, "checkpoint")] == [400]  # other kinds untouched
     st.dispose()
+
+
+def test_the_cli_reads_the_git_commit_as_it_starts():
+    """A long-lived worker records the commit of the code it imported at its start, not the checkout's
+    HEAD when it records a run later (after more commits): the CLI reads it once, first thing."""
+    from capctl.provenance import git_commit
+
+    git_commit.cache_clear()
+    r = CliRunner().invoke(app, ["experiments"])
+    assert r.exit_code == 0, r.output
+    assert git_commit.cache_info().currsize == 1  # read by the command's start, though it records no run
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    assert head and git_commit().removesuffix("+dirty") == head

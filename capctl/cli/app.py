@@ -135,6 +135,9 @@ def _root(
                                            help="SQLAlchemy URL of the results database "
                                                 "(default sqlite:///<results>/capctl.db)")] = None,
 ) -> None:
+    from capctl.provenance import git_commit
+
+    git_commit()  # read once, as the process starts: the commit of the code it loaded, not of a later checkout
     state.experiments = experiments
     state.results = results
     state.db = db
