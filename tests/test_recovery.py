@@ -440,15 +440,21 @@ def test_sigterm_hands_the_job_back_at_once(results, store):
 
 def test_sigterm_of_capctl_run_stops_its_workers_and_hands_their_jobs_back(results, store):
     """``kill`` of the pool (``capctl run``), not of its workers: it stops every worker with SIGTERM,
-    so each hands its job back and marks its run interrupted, and no worker is left training."""
-    p = capctl(results, "run", "--exp", "1", "--profile", "smoke", "--workers", "2", "--no-table")
+    so each hands its job back and marks its run interrupted, and no worker is left training. (Two
+    expert jobs of 100k steps, one per worker: a smoke expert of the matrix could finish inside the
+    window between the test seeing it run and the signal arriving, on a loaded machine: session 20.)"""
+    for seed in (4, 5):
+        queue.add_job(store, "expert", "1", f"expert seed {seed}", {"exp": "1", "algo": "sac", "reward": None,
+                                                                   "seed": seed, "profile": "smoke",
+                                                                   "timesteps": 100_000})
+    p = capctl(results, "run", "--workers", "2", "--no-table")
     try:
-        st = wait_for(lambda: (results / "capctl.db").exists()
-                      and Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results), "the database", procs=[p])
-        job = wait_for(lambda: next((j for j in queue.jobs(st) if j.stage == "expert" and j.status == "running"
-                                     and any(r.status == "running" for r in repo.list_runs(st, kind="expert"))),
-                                    None), "the expert job to start", procs=[p])
-        pids = {int(repo.parse_process(j.worker)[1]) for j in queue.jobs(st) if j.worker}
+        running = wait_for(lambda: (lambda js: js if len(js) == 2 else None)(
+            [j for j in queue.jobs(store) if j.status == "running"
+             and sum(r.status == "running" for r in repo.list_runs(store, kind="expert")) == 2]),
+            "both expert jobs to start", procs=[p])
+        pids = {int(repo.parse_process(j.worker)[1]) for j in running}
+        assert len(pids) == 2  # one job per worker
         p.send_signal(signal.SIGTERM)
         out = p.communicate(timeout=60)[0].decode()
     finally:
@@ -456,9 +462,10 @@ def test_sigterm_of_capctl_run_stops_its_workers_and_hands_their_jobs_back(resul
     assert p.returncode == 130 and "stopped: every worker handed its job back" in " ".join(out.split()), out
     for pid in pids:  # every worker has exited (and been reaped by the pool)
         wait_for(lambda pid=pid: not os.path.exists(f"/proc/{pid}"), f"worker {pid} to exit", timeout=30)
-    job = next(j for j in queue.jobs(st) if j.id == job.id)
-    assert job.status == "queued" and job.attempts == 0, (job.status, job.attempts, job.error)
-    assert [r.status for r in repo.list_runs(st, kind="expert")] == ["interrupted"]
+    jobs_now = queue.jobs(store)
+    assert [(j.status, j.attempts) for j in jobs_now] == [("queued", 0), ("queued", 0)], [
+        (j.status, j.attempts, j.error) for j in jobs_now]
+    assert [r.status for r in repo.list_runs(store, kind="expert")] == ["interrupted", "interrupted"]
 
 
 # ------------------------------------------------------------------------------------ 6: numbers on the CLI
