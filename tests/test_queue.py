@@ -42,7 +42,7 @@ def test_expansion_has_dependencies_and_is_idempotent(store):
     # exp 1: pd eval, expert, its eval, rollout, gail-sac, gail-ppo and their evals; exp 2 also has ddpg
     # DDPG's default trainer since session 20 (LeanDDPG), named in the job
     assert "expert ddpg exp 2 seed 0 (lean)" in jobs and not any(k.startswith("expert ddpg exp 1") for k in jobs)
-    assert "gail-ppo exp 1 seed 0" in jobs
+    assert "gail-ppo exp 1 seed 0 (2048 steps)" in jobs  # one PPO round: the smoke budget is shorter
     con = sqlite3.connect(store.results_dir / "capctl.db")
     deps = {(a, b) for a, b in con.execute("select job_id, depends_on from job_deps")}
     assert (jobs["rollout exp 1 seed 0"].id, jobs["expert sac exp 1 seed 0"].id) in deps
@@ -479,3 +479,25 @@ def test_the_live_display_shows_each_running_job_from_the_database(store):
     assert row0.split() == [worker, "expert", "sac", "exp", "1", "seed", "0", "1,600/6,000", "300", "0:00:15"], text
     row1 = next(line for line in text.splitlines() if "seed 1" in line)
     assert row1.split()[-3:] == ["0/6,000", "-", "-"], text
+
+
+def test_a_ppo_learner_job_trains_at_least_one_round_and_runs(store):
+    """A profile whose budget is shorter than one PPO rollout (smoke's 600 steps against PPO's 2048) queues
+    the GAIL-PPO learner with one round's budget, as the report's command for that row says, and the job
+    then trains (before session 20 it failed three attempts: "less than one GAIL round"); at the quick
+    profile the job names no budget (the key it always had)."""
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1"], profile="quick", ablations=["learner"], stages=["imitate"])
+    (quick,) = [j for j in queue.jobs(store) if j.spec.get("learner") == "ppo"]
+    assert "timesteps" not in quick.spec and quick.label == "gail-ppo exp 1 seed 0"
+    queue.dequeue(store, m, job_ids=[j.id for j in queue.jobs(store)])
+    queue.expand(store, m, experiments=["1"], profile="smoke", ablations=["learner"],
+                 stages=["expert", "rollout", "imitate"])
+    (ppo,) = [j for j in queue.jobs(store) if j.spec.get("learner") == "ppo"]
+    n_steps = m.algorithm("ppo").n_steps
+    assert ppo.spec["timesteps"] == n_steps > m.profile("smoke").timesteps
+    assert ppo.label == f"gail-ppo exp 1 seed 0 ({n_steps} steps)"
+    assert queue.work(store, m, worker="t", poll_s=0.05) == 4  # expert, rollout, GAIL-SAC, GAIL-PPO
+    assert {j.status for j in queue.jobs(store)} == {"done"}
+    learner = repo.get_run(store, next(j for j in queue.jobs(store) if j.id == ppo.id).run_id)
+    assert learner.status == "finished" and learner.config["total_timesteps"] == n_steps

@@ -122,7 +122,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
                     learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
                 for learner, buf in learners:
-                    lj, llabel = _learner_job(add, e.key, learner, buf, seed, profile, lt, ro)
+                    lj, llabel = _learner_job(add, matrix, e.key, learner, buf, seed, profile, lt, ro)
                     evaluate(lj, e.key, llabel)
     return add.expansion()
 
@@ -206,8 +206,8 @@ def _rollout_job(add, exp: str, seed: int, expert_job: int) -> int:
     return add("rollout", exp, f"rollout exp {exp} seed {seed}", {"exp": exp, "seed": seed}, deps=[expert_job])
 
 
-def _learner_job(add, exp: str, learner: str, buf: int | None, seed: int, profile: str, trainer: str | None,
-                 rollout_job: int) -> tuple[int, str]:
+def _learner_job(add, matrix: Matrix, exp: str, learner: str, buf: int | None, seed: int, profile: str,
+                 trainer: str | None, rollout_job: int) -> tuple[int, str]:
     from capctl import pipeline
 
     lspec = {"exp": exp, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
@@ -217,7 +217,20 @@ def _learner_job(add, exp: str, learner: str, buf: int | None, seed: int, profil
     if lt is not None:
         lspec["trainer"] = lt
     label = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {exp} seed {seed}{f' ({lt})' if lt else ''}"
+    round_steps = _smallest_round(matrix, learner)
+    if round_steps is not None and matrix.profile(profile).budget(matrix.experiment(exp).timesteps) < round_steps:
+        # a profile whose budget is shorter than one on-policy rollout (smoke's 600 steps against PPO's 2048)
+        # trains one round, as the report's command for this row says (capctl.report.catalog)
+        lspec["timesteps"] = round_steps
+        label += f" ({round_steps} steps)"
     return add("imitate", exp, label, lspec, deps=[rollout_job]), label
+
+
+def _smallest_round(matrix: Matrix, learner: str) -> int | None:
+    """The fewest generator steps a GAIL learner of this preset trains: one rollout of an on-policy
+    generator (PPO's ``n_steps``); None for the others, which train any budget."""
+    algo = matrix.algorithm(learner)
+    return algo.n_steps if algo.kind == "ppo" else None
 
 
 def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),
@@ -257,7 +270,7 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                 _evaluate_job(add, store, matrix, m.exp, label, profile, ex)
             else:
                 ex, _ = _expert_job(add, store, matrix, m.exp, "sac", None, seed, profile, trainer)
-                lj, label = _learner_job(add, m.exp, role.learner, role.expert_buffer, seed, profile, t,
+                lj, label = _learner_job(add, matrix, m.exp, role.learner, role.expert_buffer, seed, profile, t,
                                          _rollout_job(add, m.exp, seed, ex))
                 _evaluate_job(add, store, matrix, m.exp, label, profile, lj)
     return add.expansion()

@@ -43,7 +43,7 @@ def run_job(store: Store, matrix: Matrix, job: Job) -> int | None:
     if job.stage == "imitate":
         return pipeline.imitate(store, matrix, exp=sp["exp"], method=sp["method"], learner=sp["learner"],
                                 expert_buffer=sp["expert_buffer"], seed=sp["seed"], profile=sp["profile"],
-                                rollout_run=_dep_run(store, job), resume="auto",
+                                timesteps=sp.get("timesteps"), rollout_run=_dep_run(store, job), resume="auto",
                                 trainer=job_learner_trainer(sp)).run_id
     if job.stage == "evaluate":
         if sp.get("controller"):
