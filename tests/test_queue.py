@@ -501,3 +501,28 @@ def test_a_ppo_learner_job_trains_at_least_one_round_and_runs(store):
     assert {j.status for j in queue.jobs(store)} == {"done"}
     learner = repo.get_run(store, next(j for j in queue.jobs(store) if j.id == ppo.id).run_id)
     assert learner.status == "finished" and learner.config["total_timesteps"] == n_steps
+
+
+def test_queue_timesteps_overrides_the_experts_budget_as_runs_of_their_own(store, results):
+    """``capctl queue --timesteps N``: expert jobs of that budget (its own config: beside the profile's,
+    never in place of it) that train and are evaluated; the learners keep the profile's budget."""
+    m = load_matrix()
+    r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--stages",
+                                 "expert,rollout,imitate", "--timesteps", "400", "--profile", "smoke"])
+    assert r.exit_code == 0 and "3 new job(s) queued" in r.output, r.output
+    by = {j.stage: j for j in queue.jobs(store)}
+    assert by["expert"].spec["timesteps"] == 400 and by["expert"].label == "expert sac exp 1 seed 0 (400 steps)"
+    assert "timesteps" not in by["imitate"].spec  # the learner trains the profile's budget
+    plain = queue.expand(store, m, experiments=["1"], stages=["expert"], profile="smoke")
+    assert plain.created == 1  # the profile's own expert is another job
+    queue.dequeue(store, m, job_ids=plain.jobs)
+    assert queue.work(store, m, worker="t", poll_s=0.05) == 3
+    runs = {r.kind: r for r in repo.list_runs(store)}
+    assert runs["expert"].config["total_timesteps"] == 400 and runs["expert"].timesteps_done == 400
+    assert runs["learner"].config["total_timesteps"] == m.profile("smoke").timesteps
+    assert repo.config_hash(runs["expert"].config) == repo.config_hash(
+        pipeline.expert_config(m, "1", "sac", None, 0, "smoke", 400))
+    for bad, msg in ((["--timesteps", "0"], "--timesteps must be > 0"),
+                     (["--missing", "--table", "2", "--timesteps", "400"], "--timesteps goes without --missing")):
+        r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--profile", "smoke", *bad])
+        assert r.exit_code == 2 and msg in r.output, r.output

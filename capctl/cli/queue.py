@@ -13,7 +13,7 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from capctl.cli._common import check_timing, show_frame, with_globals
+from capctl.cli._common import check_positive, check_timing, show_frame, with_globals
 from capctl.cli.app import app, console, db_url, err_console, finite, int_list, matrix, results_dir, state, store
 from capctl.errors import UserError
 
@@ -23,13 +23,15 @@ def _list(text: str | None, default: tuple[str, ...] = ()) -> list[str]:
 
 
 def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: str, profile: str,
-           max_attempts: int, trainer: str | None = None, learner_trainer: str | None = None):
+           max_attempts: int, trainer: str | None = None, learner_trainer: str | None = None,
+           timesteps: int | None = None):
     from capctl import queue
 
     keys = queue.parse_experiments(m, exp)
     return queue.expand(st, m, experiments=keys, stages=_list(stages, queue.STAGES),
                         ablations=_list(ablations), seeds=int_list(seeds, "--seeds"), profile=profile,
-                        max_attempts=max_attempts, trainer=trainer, learner_trainer=learner_trainer)
+                        max_attempts=max_attempts, trainer=trainer, learner_trainer=learner_trainer,
+                        timesteps=timesteps)
 
 
 _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean, lockstep (what run --lockstep N groups), "
@@ -63,14 +65,20 @@ def queue_cmd(
     baseline: Annotated[bool, typer.Option("--baseline", help="with --missing: the baseline report")] = False,
     ablation: Annotated[str | None, typer.Option("--ablation", help="with --missing: this ablation's report")
                         ] = None,
+    timesteps: Annotated[int | None, typer.Option("--timesteps", help="the experts' budget instead of the "
+                                                                      "profile's (runs of their own identity; "
+                                                                      "learners keep the profile's)")] = None,
 ) -> None:
     """Expand the matrix into jobs with their dependencies (queuing twice adds nothing); with --missing,
     the jobs of the runs a report lacks."""
+    check_positive("--timesteps", timesteps)
     m = matrix()
     if profile is not None:
         m.profile(profile)
     if max_attempts < 1:
         raise UserError("--max-attempts must be >= 1")
+    if missing and timesteps is not None:
+        raise UserError("--timesteps goes without --missing: a report's missing runs are the profile's")
     if missing:
         out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
                                    baseline, ablation, learner_trainer)
@@ -80,7 +88,7 @@ def queue_cmd(
                             "queue); --ablations adds ablations to the matrix's jobs")
         st = store()
         out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer,
-                     learner_trainer)
+                     learner_trainer, timesteps)
         what = ""
     if missing and not out.jobs:
         console.print(f"{what}nothing to queue", highlight=False)

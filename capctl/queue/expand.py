@@ -71,7 +71,7 @@ class Expansion:
 def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
            ablations: Sequence[str] = (), seeds: Sequence[int] = (0,), profile: str = "quick",
            baseline: bool = True, max_attempts: int = 3, trainer: str | None = None,
-           learner_trainer: str | None = None) -> Expansion:
+           learner_trainer: str | None = None, timesteps: int | None = None) -> Expansion:
     """Queue the pipeline for these experiments (idempotent: queuing twice adds nothing).
 
     ``trainer`` fixes how the SAC experts and GAIL-SAC learners train (``lean``, ``lockstep``,
@@ -81,7 +81,12 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     DDPG experts train alone, with SB3's own update under ``sb3`` and LeanDDPG (SB3's DDPG bit for
     bit) under any other; GAIL-PPO learners have one trainer and ignore it. ``learner_trainer``
     (default: ``trainer``) is the GAIL-SAC learners' alone, and may also be ``lean-sb3adam``.
+    ``timesteps`` overrides the experts' budget (not the learners': a learner of such an expert trains
+    the profile's); it is part of each expert job and of its run's config, so those experts are runs of
+    their own identity beside the profile's.
     """
+    if timesteps is not None and timesteps <= 0:
+        raise UserError(f"--timesteps must be > 0, got {timesteps}")
     lt = _check_trainer(trainer, learner_trainer)
     _check_stages(stages)
     bad = [a for a in ablations if a not in ABLATIONS]
@@ -107,7 +112,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
             for algo, reward in variants:
                 if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
                     continue
-                ex, label = _expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer)
+                ex, label = _expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer, timesteps)
                 evaluate(ex, e.key, label)
                 if algo != "sac" or reward is not None or e.key not in LEARNER_EXPERIMENTS:
                     continue
@@ -184,11 +189,13 @@ def _evaluate_job(add, store: Store, matrix: Matrix, exp: str, label: str, profi
 
 
 def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
-                trainer: str | None) -> tuple[int, str]:
+                trainer: str | None, timesteps: int | None = None) -> tuple[int, str]:
     """The expert job of this config (added as done when a finished run of it exists); (id, label)."""
     from capctl import pipeline
 
     spec = {"exp": exp, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
+    if timesteps is not None:
+        spec["timesteps"] = timesteps
     kind = matrix.algorithm(algo).kind
     if kind == "sac":
         t = _job_trainer(trainer, pipeline.default_trainer(kind))
@@ -196,9 +203,11 @@ def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: 
         t = _job_trainer("sb3" if trainer == "sb3" else pipeline.default_trainer(kind), JOB_DDPG_TRAINER)
     if t is not None:
         spec["trainer"] = t
-    cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, None, t)
+    cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, timesteps, t)
     done = repo.find_run(store, repo.config_hash(cfg), "expert", ["finished"])
     label = f"expert {algo}{'/' + reward if reward else ''} exp {exp} seed {seed}{f' ({t})' if t else ''}"
+    if timesteps is not None:
+        label += f" ({timesteps:,} steps)"
     return add("expert", exp, label, spec, done_run=done.id if done else None), label
 
 
