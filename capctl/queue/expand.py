@@ -86,7 +86,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     their own identity beside the profile's.
     """
     if timesteps is not None and timesteps <= 0:
-        raise UserError(f"--timesteps must be > 0, got {timesteps}")
+        raise UserError(f"timesteps must be > 0, got {timesteps}")
     lt = _check_trainer(trainer, learner_trainer)
     _check_stages(stages)
     bad = [a for a in ablations if a not in ABLATIONS]
