@@ -44,7 +44,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from capctl.agents.experts import linear_schedule
 from capctl.agents.generators import LearnerPPO, LearnerSAC, LearnerSB3SAC
 from capctl.agents.rollouts import make_venv
-from capctl.config import AlgoSpec, ImitationSpec
+from capctl.config import AlgoSpec, ImitationSpec, gail_round_steps
 from capctl.sim.spec import SimSpec
 
 __all__ = ["GailLearner", "build_gail", "GAIL_TRAINERS", "ProcessedReward"]
@@ -219,10 +219,8 @@ def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, 
             train_freq=algo.train_freq, gradient_steps=algo.gradient_steps, tau=algo.tau,
             replay_buffer_class=ReplayBufferRewardWrapper,
             replay_buffer_kwargs={"replay_buffer_class": ReplayBuffer, "reward_fn": relabel}, **common)
-        gen_steps = cfg.gen_train_timesteps
     elif learner == "ppo":
         gen = LearnerPPO("MlpPolicy", venv, n_steps=algo.n_steps, n_epochs=algo.n_epochs, **common)
-        gen_steps = max(cfg.gen_train_timesteps // algo.n_steps, 1) * algo.n_steps
     else:
         raise ValueError(f"unknown learner {learner!r}")
     gen.global_total_timesteps = total_timesteps
@@ -231,7 +229,8 @@ def build_gail(algo: AlgoSpec, learner: str, spec: SimSpec, demos: Transitions, 
     logger = im_logger.configure(str(log_dir), format_strs=["csv"])
     trainer = GAIL(demonstrations=demos, demo_batch_size=min(cfg.demo_batch_size, len(demos)), venv=venv,
                    gen_algo=gen, reward_net=reward_net, n_disc_updates_per_round=cfg.n_disc_updates_per_round,
-                   gen_train_timesteps=gen_steps, gen_replay_buffer_capacity=cfg.gen_replay_buffer_capacity,
+                   gen_train_timesteps=gail_round_steps(algo, cfg),
+                   gen_replay_buffer_capacity=cfg.gen_replay_buffer_capacity,
                    disc_opt_kwargs={"lr": cfg.disc_learning_rate}, custom_logger=logger, log_dir=str(log_dir),
                    allow_variable_horizon=True)
     trainer.reward_train.eval()  # eval between discriminator updates (see ProcessedReward)

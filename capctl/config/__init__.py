@@ -22,7 +22,14 @@ from __future__ import annotations
 
 from capctl.config.load import load_matrix, make_env_spec
 from capctl.config.matrix import REPO_ROOT, Matrix, default_matrix_path
-from capctl.config.specs import MODEL_SELECTION, AlgoSpec, ExperimentSpec, ImitationSpec, ProfileSpec
+from capctl.config.specs import (
+    MODEL_SELECTION,
+    AlgoSpec,
+    ExperimentSpec,
+    ImitationSpec,
+    ProfileSpec,
+    gail_round_steps,
+)
 from capctl.errors import ConfigError
 from capctl.sim.registry import PERTURBATIONS, PerturbationSpec
 from capctl.sim.spec import SimSpec, env_spec_from_dict, env_spec_to_dict, recorded_env_problem
@@ -34,6 +41,7 @@ __all__ = [
     "ProfileSpec",
     "ImitationSpec",
     "ExperimentSpec",
+    "gail_round_steps",
     "Matrix",
     "load_matrix",
     "make_env_spec",

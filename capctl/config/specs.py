@@ -56,6 +56,15 @@ class ImitationSpec:
     ablation_expert_buffer: int = 2000
 
 
+def gail_round_steps(algo: AlgoSpec, imitation: ImitationSpec) -> int:
+    """Generator steps per GAIL round, the fewest a GAIL learner's budget may hold: imitation's
+    ``gen_train_timesteps`` for an off-policy generator (SAC), whole rollouts of ``n_steps`` for PPO's
+    (at least one, as imitation's trainer collects them)."""
+    if algo.kind == "ppo":
+        return max(imitation.gen_train_timesteps // algo.n_steps, 1) * algo.n_steps
+    return imitation.gen_train_timesteps
+
+
 # --------------------------------------------------------------------------- profiles
 @dataclass(frozen=True)
 class ProfileSpec:

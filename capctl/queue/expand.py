@@ -9,7 +9,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from capctl.config import Matrix
+from capctl.config import Matrix, gail_round_steps
 from capctl.errors import UserError
 from capctl.paper import ABLATIONS as PAPER_ABLATIONS
 from capctl.paper import LEARNER_EXPERIMENTS
@@ -226,20 +226,13 @@ def _learner_job(add, matrix: Matrix, exp: str, learner: str, buf: int | None, s
     if lt is not None:
         lspec["trainer"] = lt
     label = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {exp} seed {seed}{f' ({lt})' if lt else ''}"
-    round_steps = _smallest_round(matrix, learner)
-    if round_steps is not None and matrix.profile(profile).budget(matrix.experiment(exp).timesteps) < round_steps:
-        # a profile whose budget is shorter than one on-policy rollout (smoke's 600 steps against PPO's 2048)
-        # trains one round, as the report's command for this row says (capctl.report.catalog)
+    round_steps = gail_round_steps(matrix.algorithm(learner), matrix.imitation_for(profile))
+    if matrix.profile(profile).budget(matrix.experiment(exp).timesteps) < round_steps:
+        # a profile whose budget is shorter than one GAIL round (smoke's 600 steps against a PPO
+        # rollout of 2048) trains one round, as the report's command for this row says
         lspec["timesteps"] = round_steps
         label += f" ({round_steps} steps)"
     return add("imitate", exp, label, lspec, deps=[rollout_job]), label
-
-
-def _smallest_round(matrix: Matrix, learner: str) -> int | None:
-    """The fewest generator steps a GAIL learner of this preset trains: one rollout of an on-policy
-    generator (PPO's ``n_steps``); None for the others, which train any budget."""
-    algo = matrix.algorithm(learner)
-    return algo.n_steps if algo.kind == "ppo" else None
 
 
 def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from capctl.config import Matrix
+from capctl.config import Matrix, gail_round_steps
 from capctl.errors import CapctlError
 from capctl.runs import ExpertSpec, RecordError, RunSpec, spec_of
 from capctl.store import queries
@@ -339,13 +339,14 @@ def _imitate_flags(cat: Catalog, role: Role, exp: str, profile: str) -> str:
         flags += f" --method {role.method}"
     elif role.learner != "sac":
         flags += f" --learner {role.learner}"
-        ppo = next((a for a in cat.matrix.algorithms.values() if a.kind == role.learner), None)
+        algo = next((a for a in cat.matrix.algorithms.values() if a.kind == role.learner), None)
         try:
             budget = cat.matrix.profile(profile).budget(cat.matrix.experiment(exp).timesteps)
+            round_steps = gail_round_steps(algo, cat.matrix.imitation_for(profile)) if algo else None
         except CapctlError:
-            budget = None
-        if ppo is not None and budget is not None and budget < ppo.n_steps:
-            flags += f" --timesteps {ppo.n_steps}"  # one PPO rollout is the smallest GAIL round
+            budget = round_steps = None
+        if budget is not None and round_steps is not None and budget < round_steps:
+            flags += f" --timesteps {round_steps}"  # a budget must hold one GAIL round (PPO's: one rollout)
     if role.expert_buffer is not None:
         flags += f" --expert-buffer {role.expert_buffer}"
     return flags
