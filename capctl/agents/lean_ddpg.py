@@ -18,7 +18,8 @@ backward pass were about 40 %; the rest was ``polyak_update``'s per-tensor loop,
   the critic's parameters detached (SB3 computes their gradients and then throws them away);
 * the target-policy noise SB3 draws and clips to zero (``target_noise_clip=0``) is still drawn and
   added, so torch's global random stream and every signed zero are SB3's;
-* the replay batch is gathered straight from the buffer's arrays (SB3's own two index draws);
+* the replay batch is gathered straight from the buffer's arrays (SB3's own two index draws:
+  LeanSAC's :class:`~capctl.agents.lean_sac.GatheredBatches`);
 * no train/eval mode switch (SB3 switches the policy's actor and critic, a recursive
   ``Module.train``, to eval before every env step and back to train before every update): the fast
   path covers only plain Linear/ReLU/Tanh networks, which compute the same in both modes, so the
@@ -47,21 +48,19 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import DDPG
-from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
 from torch.nn import functional as F
 
 from capctl.agents.lean_adam import _LeanAdam, flat_targets
-from capctl.agents.lean_sac import _LazyMean, _mlp, _mlp_frozen, _set_training_mode_if_changed
+from capctl.agents.lean_sac import GatheredBatches, _LazyMean, _mlp, _mlp_frozen, _set_training_mode_if_changed
 
 __all__ = ["LeanDDPG"]
 
 _PLAIN_LAYERS = (nn.Linear, nn.ReLU, nn.Tanh)
 
 
-class LeanDDPG(DDPG):
+class LeanDDPG(GatheredBatches, DDPG):
     """SB3 DDPG with a lean ``train`` and ``_sample_action`` (see the module docstring)."""
 
     def _setup_model(self) -> None:
@@ -115,20 +114,6 @@ class LeanDDPG(DDPG):
         return self.policy.unscale_action(scaled), scaled
 
     # -- learning ------------------------------------------------------------------------------
-    def _sample_fast(self, batch_size: int) -> ReplayBufferSamples:
-        """``ReplayBuffer.sample``: the same two index draws from numpy's global stream, the same
-        rows, without five tensor copies."""
-        buf = self.replay_buffer
-        if type(buf) is not ReplayBuffer or buf.optimize_memory_usage or self._vec_normalize_env is not None:
-            return buf.sample(batch_size, env=self._vec_normalize_env)
-        upper = buf.buffer_size if buf.full else buf.pos
-        bi = np.random.randint(0, upper, size=batch_size)
-        ei = np.random.randint(0, high=buf.n_envs, size=(batch_size,))
-        dones = (buf.dones[bi, ei] * (1 - buf.timeouts[bi, ei])).reshape(-1, 1)
-        return ReplayBufferSamples(th.from_numpy(buf.observations[bi, ei, :]), th.from_numpy(buf.actions[bi, ei, :]),
-                                   th.from_numpy(buf.next_observations[bi, ei, :]), th.from_numpy(dones),
-                                   th.from_numpy(buf.rewards[bi, ei].reshape(-1, 1)))
-
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         c = self._lists()
         if not c["fast"]:

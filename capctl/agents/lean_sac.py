@@ -135,7 +135,43 @@ class _LazyMean:
     __radd__ = __add__
 
 
-class LeanSAC(SAC):
+class GatheredBatches:
+    """Replay batches gathered straight from a plain buffer's arrays (a mixin of the lean off-policy
+    trainers, LeanSAC and LeanDDPG, before their SB3 class): ``_sample_fast`` is ``ReplayBuffer.sample``
+    with the same two index draws and rows, without its per-array tensor copies."""
+
+    def batch_storage(self) -> ReplayBuffer | None:
+        """The plain ``ReplayBuffer`` whose arrays the lean update gathers its batches from; None
+        where only the buffer's own ``sample`` will do (memory-optimised buffers, VecNormalize,
+        other buffer classes). A subclass whose buffer wraps a plain one returns the inner buffer."""
+        buf = self.replay_buffer
+        if type(buf) is ReplayBuffer and not buf.optimize_memory_usage and self._vec_normalize_env is None:
+            return buf
+        return None
+
+    def batch_rewards(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, dones: np.ndarray,
+                      rewards: np.ndarray) -> np.ndarray:
+        """The rewards a gathered batch trains on, shape (B, 1): the stored ones. (A GAIL learner's
+        generator relabels them with its discriminator's current reward.)"""
+        return rewards
+
+    def _sample_fast(self, batch_size: int):
+        """``ReplayBuffer.sample``: the same two index draws from numpy's global stream, the same
+        rows, without five tensor copies (one gather per array, then ``from_numpy``)."""
+        buf = self.batch_storage()
+        if buf is None:
+            return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+        upper = buf.buffer_size if buf.full else buf.pos
+        bi = np.random.randint(0, upper, size=batch_size)
+        ei = np.random.randint(0, high=buf.n_envs, size=(batch_size,))
+        obs, acts, next_obs = buf.observations[bi, ei, :], buf.actions[bi, ei, :], buf.next_observations[bi, ei, :]
+        dones = (buf.dones[bi, ei] * (1 - buf.timeouts[bi, ei])).reshape(-1, 1)
+        rewards = self.batch_rewards(obs, acts, next_obs, dones, buf.rewards[bi, ei].reshape(-1, 1))
+        return ReplayBufferSamples(th.from_numpy(obs), th.from_numpy(acts), th.from_numpy(next_obs),
+                                   th.from_numpy(dones), th.from_numpy(rewards))
+
+
+class LeanSAC(GatheredBatches, SAC):
     """SB3 SAC with a lean ``train`` (see module docstring).
 
     Adam runs fused (``fused=True``, PyTorch's single-kernel CPU Adam: the same update rule as the
@@ -246,36 +282,6 @@ class LeanSAC(SAC):
         return self._train(gradient_steps, batch_size, self.actor.action_log_prob,
                            lambda critic, o, a, frozen=False: critic(o, a),
                            lambda b: self.replay_buffer.sample(b, env=self._vec_normalize_env))
-
-    def batch_storage(self) -> ReplayBuffer | None:
-        """The plain ``ReplayBuffer`` whose arrays the lean update gathers its batches from; None
-        where only the buffer's own ``sample`` will do (memory-optimised buffers, VecNormalize,
-        other buffer classes). A subclass whose buffer wraps a plain one returns the inner buffer."""
-        buf = self.replay_buffer
-        if type(buf) is ReplayBuffer and not buf.optimize_memory_usage and self._vec_normalize_env is None:
-            return buf
-        return None
-
-    def batch_rewards(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, dones: np.ndarray,
-                      rewards: np.ndarray) -> np.ndarray:
-        """The rewards a gathered batch trains on, shape (B, 1): the stored ones. (A GAIL learner's
-        generator relabels them with its discriminator's current reward.)"""
-        return rewards
-
-    def _sample_fast(self, batch_size: int):
-        """``ReplayBuffer.sample``: the same two index draws from numpy's global stream, the same
-        rows, without five tensor copies (one gather per array, then ``from_numpy``)."""
-        buf = self.batch_storage()
-        if buf is None:
-            return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
-        upper = buf.buffer_size if buf.full else buf.pos
-        bi = np.random.randint(0, upper, size=batch_size)
-        ei = np.random.randint(0, high=buf.n_envs, size=(batch_size,))
-        obs, acts, next_obs = buf.observations[bi, ei, :], buf.actions[bi, ei, :], buf.next_observations[bi, ei, :]
-        dones = (buf.dones[bi, ei] * (1 - buf.timeouts[bi, ei])).reshape(-1, 1)
-        rewards = self.batch_rewards(obs, acts, next_obs, dones, buf.rewards[bi, ei].reshape(-1, 1))
-        return ReplayBufferSamples(th.from_numpy(obs), th.from_numpy(acts), th.from_numpy(next_obs),
-                                   th.from_numpy(dones), th.from_numpy(rewards))
 
     def _train(self, gradient_steps: int, batch_size: int, log_prob_fn, q_fn, sample_fn) -> None:
         if not self.policy.training and self._mode_matters():
