@@ -568,3 +568,61 @@ def test_a_pd_evaluation_is_the_pd_row_of_every_profile_at_its_T(tmp_path):
     assert r.exit_code == 1 and "no row yet" in r.output, r.output  # nothing to print: exit 1, as before
     assert "no finished PD evaluation at T = 30 s (run 1 is at T = 20 s: in the reports of profiles bigger, smoke)" \
         in " ".join(r.output.split()), r.output
+
+
+def test_a_learner_row_holds_learners_of_one_adam(tmp_path):
+    """Learner seeds of SB3's per-tensor Adam and of the fused kernel are never averaged into one
+    mean: the row takes the Adam of its newest finished learner (``lean`` and ``lockstep`` being one
+    update, ``sb3`` and ``lean-sb3adam`` another) and names the runs it left out. Synthetic rows."""
+    from run_records import record
+
+    from capctl.config import load_matrix
+    from capctl.pipeline.learners import LEARNER_TRAINERS
+    from capctl.report import tables
+    from capctl.runs import ADAM_OF_LEARNER_TRAINER
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    assert {t for ts in LEARNER_TRAINERS.values() for t in ts} <= set(ADAM_OF_LEARNER_TRAINER)  # none unclassed
+    m = load_matrix(ROOT / "experiments.toml")
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    e = m.experiment("1")
+    eid = repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
+
+    def run(kind, parent=None, seed=0, duty=None, **cfg):
+        config = record(m, kind, "1", t=20.0, parent=parent, seed=seed, **cfg)
+        rid = repo.create_run(st, name=kind, kind=kind, experiment_id=eid, config=config, versions={},
+                              git_commit=None, seed=seed, algo="sac", reward="refined", profile="smoke",
+                              parent_run_id=parent)
+        repo.end_run(st, rid, "finished")
+        if duty is not None:
+            ev = run("evaluation", parent=rid, horizon_s=20.0)
+            repo.add_eval_results(st, ev, [{"state_index": i, "initial_error_deg": 1.0, "rms_deg": 5.0,
+                                            "duty_cycle": duty, "max_deg": 9.0, "min_deg": 0.5,
+                                            "episode_return": 0.0} for i in range(6)])
+        return rid
+
+    expert = run("expert", duty=0.9)
+    ro = run("rollout", parent=expert)
+    learner = dict(parent=ro, method="gail", learner="sac", expert_buffer=None, expert_run=expert)
+
+    def row():
+        df = tables.paper_table(st, m, 2, profile="smoke")
+        got = df[df["row"] == "learner"].iloc[0]
+        return got["runs"], got["duty cycle"], [n for n in df.attrs["notes"] if "left out" in n]
+
+    fused0 = run("learner", seed=0, duty=0.2, trainer="lockstep", **learner)
+    fused1 = run("learner", seed=1, duty=0.4, trainer="lean", **learner)
+    assert row() == (f"{fused0} {fused1}", pytest.approx(0.3), [])  # lean and lockstep: one update
+    sb3adam0 = run("learner", seed=0, duty=0.8, trainer="lean-sb3adam", **learner)
+    runs, duty, notes = row()
+    assert (runs, duty) == (str(sb3adam0), pytest.approx(0.8))  # not 0.8 and 0.4 averaged
+    assert len(notes) == 1 and f"left out run(s) {fused0} {fused1} (trainer lockstep, lean)" in notes[0], notes
+    assert "(per-tensor)" in notes[0]
+    sb3_2 = run("learner", seed=2, duty=0.6, **learner)  # SB3's own learner: the same Adam as lean-sb3adam
+    assert row()[:2] == (f"{sb3adam0} {sb3_2}", pytest.approx(0.7))
+    # the missing list and the CLI agree: nothing is missing, the note is printed
+    out = CliRunner().invoke(app, ["--db", f"sqlite:///{tmp_path / 'capctl.db'}", "report", "--table", "2",
+                                   "--profile", "smoke"])
+    assert out.exit_code == 0, out.output
+    assert f"left out run(s) {fused0} {fused1}" in " ".join(out.output.split()), out.output

@@ -259,12 +259,29 @@ class Catalog:
         return used, missing
 
     def finished_per_seed(self, role: Role, exp: str, profile: str) -> list[RunRow]:
-        """The newest finished run of each seed that makes this row, by seed."""
+        """The newest finished run of each seed that makes this row, by seed (learners: of one Adam,
+        :meth:`left_out`)."""
         per_seed: dict[int | None, RunRow] = {}
-        for r in self.candidates(role, exp, profile):
-            if r.status == "finished":
-                per_seed[r.seed] = r  # runs are oldest first: the newest of each seed wins
+        for r in self._one_computation(role, exp, profile)[0]:
+            per_seed[r.seed] = r  # runs are oldest first: the newest of each seed wins
         return [per_seed[s] for s in sorted(per_seed, key=lambda s: (s is None, s or 0))]
+
+    def left_out(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], str | None]:
+        """(finished runs that would make this row but compute another update than its newest run,
+        the Adam of the row's runs): a learner row holds learners of one generator Adam
+        (:attr:`capctl.runs.LearnerSpec.adam`), that of its newest finished run, so seeds of SB3's
+        update and of the fused kernel are never averaged into one mean. Expert rows take every
+        trainer (([], None))."""
+        _kept, out, adam = self._one_computation(role, exp, profile)
+        return out, adam
+
+    def _one_computation(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], list[RunRow], str | None]:
+        fin = [r for r in self.candidates(role, exp, profile) if r.status == "finished"]
+        if role.kind != "learner" or not fin:
+            return fin, [], None
+        adam = self.spec(fin[-1]).adam  # runs are oldest first
+        kept = [r for r in fin if self.spec(r).adam == adam]
+        return kept, [r for r in fin if self.spec(r).adam != adam], adam
 
     def evaluate_command(self, run: RunRow, profile: str) -> str:
         """``capctl evaluate --run N --profile P``: the evaluation of a run at its own T (``--profile``

@@ -132,6 +132,20 @@ def _invalid_notes(cat: Catalog, plan: list[tuple[str, list[Role]]]) -> list[str
     return notes
 
 
+def _left_out_notes(cat: Catalog, plan: list[tuple[str, list[Role]]], profile: str) -> list[str]:
+    """A note per learner row that left finished runs out for their generator's Adam (Catalog.left_out)."""
+    notes = []
+    for exp, roles in plan:
+        for role in roles:
+            out, adam = cat.left_out(role, exp, profile)
+            if out:
+                trainers = ", ".join(dict.fromkeys(cat.spec(r).trainer for r in out))
+                notes.append(f"experiment {exp}, {role.label}: left out run(s) " + " ".join(str(r.id) for r in out)
+                             + f" (trainer {trainers}): a row holds learners of one Adam, that of its newest "
+                             f"run ({adam}); theirs differs in rounding (docs/imitation.md)")
+    return notes
+
+
 def _catalog(store: Store | Catalog, matrix: Matrix) -> Catalog:
     return store if isinstance(store, Catalog) else Catalog(store, matrix)
 
@@ -172,7 +186,7 @@ def paper_table(store: Store | Catalog, matrix: Matrix, n: int, profile: str | N
     notes = ["mean over the six initial states" + ("; mean and sample std over seeds" if any(
         r["n_seeds"] > 1 for r in rows) else "") + "; RMS, max, min in deg"]
     df = _frame(rows, title=title, name=f"table{n}", profile=prof, missing=missing,
-                notes=notes + _invalid_notes(cat, plan))
+                notes=notes + _invalid_notes(cat, plan) + _left_out_notes(cat, plan, prof))
     if paper:
         df = _with_paper(df, n, pv)
         src = pv["source"]
@@ -223,7 +237,8 @@ def baseline_table(store: Store | Catalog, matrix: Matrix, profile: str | None =
     notes = ["mean over the six initial states; RMS, max, min in deg",
              "learners only for the paper's GAIL experiments (" + ", ".join(LEARNER_EXPERIMENTS) + ")"]
     return _frame(rows, title=f"Baseline: PD controller vs SAC expert vs GAIL-SAC learner, {how}", name="baseline",
-                  profile=prof, missing=missing, notes=notes + _invalid_notes(cat, plan))
+                  profile=prof, missing=missing,
+                  notes=notes + _invalid_notes(cat, plan) + _left_out_notes(cat, plan, prof))
 
 
 def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: str | None = None,
@@ -253,7 +268,8 @@ def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: s
     rows, missing = _build(cat, plan, prof)
     return _frame(rows, title=f"Ablation {kind}: {what} ({where}), {how}", name=f"ablation-{kind}", profile=prof,
                   missing=missing + extra_missing,
-                  notes=["mean over the six initial states; RMS, max, min in deg"] + _invalid_notes(cat, plan))
+                  notes=["mean over the six initial states; RMS, max, min in deg"] + _invalid_notes(cat, plan)
+                  + _left_out_notes(cat, plan, prof))
 
 
 def report_missing(store: Store | Catalog, matrix: Matrix, *, table: int | None = None, baseline: bool = False,

@@ -2,6 +2,7 @@
 config, and what the queue and the reports read back by attribute. No database, no torch."""
 
 from capctl.runs.specs import (
+    ADAM_OF_LEARNER_TRAINER,
     SPECS,
     EnvRecord,
     EvaluationSpec,
@@ -16,5 +17,6 @@ from capctl.runs.specs import (
     spec_of,
 )
 
-__all__ = ["SPECS", "EnvRecord", "EvaluationSpec", "ExpertSpec", "LearnerSpec", "RecordError", "RolloutSpec",
+__all__ = ["ADAM_OF_LEARNER_TRAINER", "SPECS", "EnvRecord",
+           "EvaluationSpec", "ExpertSpec", "LearnerSpec", "RecordError", "RolloutSpec",
            "RunSpec", "Selection", "algo_record", "imitation_record", "spec_of"]

@@ -28,7 +28,7 @@ from capctl.config import AlgoSpec, ImitationSpec, env_spec_from_dict, recorded_
 from capctl.errors import CapctlError
 
 __all__ = ["RecordError", "EnvRecord", "Selection", "ExpertSpec", "EvaluationSpec", "RolloutSpec", "LearnerSpec",
-           "RunSpec", "SPECS", "spec_of", "algo_record", "imitation_record"]
+           "RunSpec", "SPECS", "spec_of", "algo_record", "imitation_record", "ADAM_OF_LEARNER_TRAINER"]
 
 
 class RecordError(CapctlError):
@@ -263,6 +263,12 @@ class RolloutSpec(_Spec):
         return cls(**cls._read(d))
 
 
+#: a learner's generator trainer -> the Adam its update is computed with: SB3's own (per tensor) or
+#: PyTorch's fused kernel (LeanSAC's, alone or in lockstep). GAIL-PPO and BC learners record no trainer
+#: (SB3's / imitation's own: per tensor).
+ADAM_OF_LEARNER_TRAINER = {"sb3": "per-tensor", "lean-sb3adam": "per-tensor", "lean": "fused", "lockstep": "fused"}
+
+
 @dataclass(frozen=True)
 class LearnerSpec(_Spec):
     """A GAIL learner (``learner`` the generator, SAC or PPO) or a BC learner of a rollout run's demonstrations."""
@@ -303,6 +309,14 @@ class LearnerSpec(_Spec):
         if self.trainer != "sb3":
             cfg["trainer"] = self.trainer
         return cfg
+
+    @property
+    def adam(self) -> str:
+        """The Adam the generator's update is computed with (``ADAM_OF_LEARNER_TRAINER``): learners of
+        one Adam compute one update (SB3's and ``lean-sb3adam`` bit for bit; ``lean`` and ``lockstep``
+        the same fused update, stacked or alone), those of the two differ in rounding from the first
+        update on (docs/imitation.md)."""
+        return ADAM_OF_LEARNER_TRAINER.get(self.trainer, self.trainer)
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> LearnerSpec:
