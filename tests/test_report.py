@@ -617,12 +617,72 @@ def test_a_learner_row_holds_learners_of_one_adam(tmp_path):
     sb3adam0 = run("learner", seed=0, duty=0.8, trainer="lean-sb3adam", **learner)
     runs, duty, notes = row()
     assert (runs, duty) == (str(sb3adam0), pytest.approx(0.8))  # not 0.8 and 0.4 averaged
-    assert len(notes) == 1 and f"left out run(s) {fused0} {fused1} (trainer lockstep, lean)" in notes[0], notes
-    assert "(per-tensor)" in notes[0]
+    assert notes == [f"experiment 1, learner: left out run(s) {fused0} (trainer lockstep: fused Adam, not the "
+                     "newest learner's per-tensor (a row holds one update))",
+                     f"experiment 1, learner: left out run(s) {fused1} (trainer lean: fused Adam, not the newest "
+                     "learner's per-tensor (a row holds one update))"], notes
     sb3_2 = run("learner", seed=2, duty=0.6, **learner)  # SB3's own learner: the same Adam as lean-sb3adam
     assert row()[:2] == (f"{sb3adam0} {sb3_2}", pytest.approx(0.7))
     # the missing list and the CLI agree: nothing is missing, the note is printed
     out = CliRunner().invoke(app, ["--db", f"sqlite:///{tmp_path / 'capctl.db'}", "report", "--table", "2",
                                    "--profile", "smoke"])
     assert out.exit_code == 0, out.output
-    assert f"left out run(s) {fused0} {fused1}" in " ".join(out.output.split()), out.output
+    assert f"left out run(s) {fused1} (trainer lean" in " ".join(out.output.split()), out.output
+
+
+def test_an_expert_at_another_budget_is_a_measurement_beside_the_row(tmp_path):
+    """An expert trained at another budget than the profile's for its experiment (``--timesteps``)
+    does not replace the row's expert, however new; neither does a learner of it. The notes name
+    both; with only such an expert, the missing list says why it does not count and what to run.
+    Synthetic rows."""
+    from run_records import record
+
+    from capctl.config import load_matrix
+    from capctl.report import tables
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    m = load_matrix(ROOT / "experiments.toml")
+    budget = m.profile("smoke").budget(m.experiment("2").timesteps)
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+
+    def run(kind, exp, parent=None, duty=None, **cfg):
+        e = m.experiment(exp)
+        eid = repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
+        config = record(m, kind, exp, t=20.0, parent=parent, **cfg)
+        rid = repo.create_run(st, name=kind, kind=kind, experiment_id=eid, config=config, versions={},
+                              git_commit=None, seed=0, algo="sac", reward="refined", profile="smoke",
+                              parent_run_id=parent)
+        repo.end_run(st, rid, "finished")
+        if duty is not None:
+            ev = run("evaluation", exp, parent=rid, horizon_s=20.0)
+            repo.add_eval_results(st, ev, [{"state_index": i, "initial_error_deg": 1.0, "rms_deg": 5.0,
+                                            "duty_cycle": duty, "max_deg": 9.0, "min_deg": 0.5,
+                                            "episode_return": 0.0} for i in range(6)])
+        return rid
+
+    def learner_of(exp, expert, duty):
+        ro = run("rollout", exp, parent=expert)
+        return run("learner", exp, parent=ro, duty=duty, method="gail", learner="sac", expert_buffer=None,
+                   expert_run=expert)
+
+    row_expert = run("expert", "2", duty=0.5)
+    row_learner = learner_of("2", row_expert, 0.4)
+    longer = run("expert", "2", duty=0.9, total_timesteps=2 * budget)
+    its_learner = learner_of("2", longer, 0.8)
+    df = tables.paper_table(st, m, 4, profile="smoke")
+    got = {r["row"]: (r["runs"], r["duty cycle"]) for _, r in df[df["exp"] == "2"].iterrows()}
+    assert got == {"expert": (str(row_expert), pytest.approx(0.5)), "learner": (str(row_learner), pytest.approx(0.4))}
+    notes = [n for n in df.attrs["notes"] if "left out" in n]
+    assert notes == [f"experiment 2, learner: left out run(s) {its_learner} (imitates expert run {longer} of "
+                     f"{2 * budget:,} steps, not profile smoke's {budget:,})",
+                     f"experiment 2, expert: left out run(s) {longer} ({2 * budget:,} steps, not profile smoke's "
+                     f"{budget:,} for this experiment)"], notes
+    # only an expert of another budget: missing, with why, and the command that trains the row's
+    only = run("expert", "3", duty=0.9, total_timesteps=2 * budget)
+    learner_of("3", only, 0.8)
+    miss = {x.row: x for x in tables.paper_table(st, m, 4, profile="smoke").attrs["missing"] if x.exp == "3"}
+    assert f"left out: run {only} ({2 * budget:,} steps" in miss["expert"].reason, miss
+    assert miss["expert"].commands == ("capctl train expert --exp 3 --profile smoke",)
+    assert miss["learner"].commands == ("capctl train expert --exp 3 --profile smoke", "capctl rollout --exp 3",
+                                        "capctl imitate --exp 3 --profile smoke"), miss["learner"]

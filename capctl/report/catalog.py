@@ -20,12 +20,12 @@ Pure functions of the store and the matrix; neither torch nor MuJoCo is imported
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import Any
 
 from capctl.config import Matrix, gail_round_steps
 from capctl.errors import CapctlError
+from capctl.report.roles import EXPERT, LEARNER, PD, Missing, NothingToReport, Role
 from capctl.runs import ExpertSpec, RecordError, RunSpec, spec_of
 from capctl.store import queries
 from capctl.store.db import Store
@@ -36,61 +36,6 @@ __all__ = ["METRICS", "DEFAULT_PROFILE", "NothingToReport", "Missing", "Role", "
 
 METRICS = tuple(queries.METRIC_COLUMNS.values())  # "RMS", "duty cycle", "max", "min"
 DEFAULT_PROFILE = "quick"  # the CLI's default profile, when the database has no evaluation yet
-
-class NothingToReport(CapctlError):
-    """A table or figure none of whose runs exist yet: the missing list says what to run."""
-
-    exit_code = 1
-
-    def __init__(self, message: str, missing: Sequence[Missing] = ()) -> None:
-        super().__init__(message)
-        self.missing = list(missing)
-
-
-@dataclass(frozen=True)
-class Missing:
-    """A run a table row needs that is not in the database, and the commands that make it."""
-
-    exp: str
-    row: str
-    reason: str
-    commands: tuple[str, ...] = ()
-    role: Role | None = field(default=None, compare=False)  # what the row is (None: not a run of a role)
-    #: the run the row has but cannot use yet: finished without an evaluation at T, or to resume
-    run_id: int | None = field(default=None, compare=False)
-
-    def __str__(self) -> str:
-        text = f"experiment {self.exp}, {self.row}: {self.reason}"
-        if self.commands:
-            text += ": " + ", then ".join(self.commands)
-        return text
-
-
-@dataclass(frozen=True)
-class Role:
-    """What a row is: which runs of an experiment make it."""
-
-    label: str
-    kind: str  # "expert" | "learner" | "pd"
-    algo: str = "sac"  # expert: the algorithm's kind
-    reward: str = "refined"  # expert: the reward preset
-    method: str = "gail"  # learner: gail | bc
-    learner: str = "sac"  # learner: GAIL's generator
-    expert_buffer: int | None = None  # learner: expert transitions (None = all)
-
-    def describe(self, profile: str) -> str:
-        if self.kind == "pd":
-            return "PD controller evaluation"
-        if self.kind == "expert":
-            return f"{self.algo.upper()} expert (reward {self.reward}, profile {profile})"
-        buf = "all expert transitions" if self.expert_buffer is None else f"{self.expert_buffer} expert transitions"
-        what = f"GAIL-{self.learner.upper()} learner" if self.method == "gail" else f"{self.method.upper()} learner"
-        return f"{what} ({buf}, profile {profile})"
-
-
-EXPERT = Role("expert", "expert")
-LEARNER = Role("learner", "learner")
-PD = Role("PD", "pd")
 
 # --------------------------------------------------------------------------------- the catalog
 def _close(a: Any, b: Any) -> bool:
@@ -255,33 +200,68 @@ class Catalog:
                                                            for o in others})) + ")"
             missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role, r.id))
         if not finished:
-            missing.append(replace(self.missing_run(role, exp, profile, cands), role=role))
+            m = self.missing_run(role, exp, profile, cands)
+            out = self.left_out(role, exp, profile)
+            if out:  # say why the finished runs there are do not count, so they are not taken for lost
+                m = replace(m, reason=m.reason + "; left out: " + "; ".join(f"run {r.id} ({why})" for r, why in out))
+            missing.append(replace(m, role=role))
         return used, missing
 
     def finished_per_seed(self, role: Role, exp: str, profile: str) -> list[RunRow]:
-        """The newest finished run of each seed that makes this row, by seed (learners: of one Adam,
-        :meth:`left_out`)."""
+        """The newest finished run of each seed that makes this row, by seed (of the runs
+        :meth:`left_out` does not leave out)."""
         per_seed: dict[int | None, RunRow] = {}
-        for r in self._one_computation(role, exp, profile)[0]:
+        for r in self._row_runs(role, exp, profile)[0]:
             per_seed[r.seed] = r  # runs are oldest first: the newest of each seed wins
         return [per_seed[s] for s in sorted(per_seed, key=lambda s: (s is None, s or 0))]
 
-    def left_out(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], str | None]:
-        """(finished runs that would make this row but compute another update than its newest run,
-        the Adam of the row's runs): a learner row holds learners of one generator Adam
-        (:attr:`capctl.runs.LearnerSpec.adam`), that of its newest finished run, so seeds of SB3's
-        update and of the fused kernel are never averaged into one mean. Expert rows take every
-        trainer (([], None))."""
-        _kept, out, adam = self._one_computation(role, exp, profile)
-        return out, adam
+    def left_out(self, role: Role, exp: str, profile: str) -> list[tuple[RunRow, str]]:
+        """Finished runs of this row's role that the row leaves out, each with why:
 
-    def _one_computation(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], list[RunRow], str | None]:
+        * an expert trained at another budget than the profile's for the experiment (a ``--timesteps``
+          run: a measurement beside the row until experiments.toml makes that budget the profile's),
+          and a learner of such an expert;
+        * a learner whose generator computes another update than the row's newest learner: a row
+          holds learners of one Adam (:attr:`capctl.runs.LearnerSpec.adam`), so seeds of SB3's update
+          and of the fused kernel are never averaged into one mean (docs/imitation.md).
+        """
+        return self._row_runs(role, exp, profile)[1]
+
+    def budget(self, exp: str, profile: str) -> int | None:
+        """The expert budget the matrix gives an experiment under a profile (None: a profile the
+        matrix no longer has)."""
+        try:
+            return self.matrix.profile(profile).budget(self.matrix.experiment(exp).timesteps)
+        except CapctlError:
+            return None
+
+    def _row_runs(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], list[tuple[RunRow, str]]]:
         fin = [r for r in self.candidates(role, exp, profile) if r.status == "finished"]
-        if role.kind != "learner" or not fin:
-            return fin, [], None
-        adam = self.spec(fin[-1]).adam  # runs are oldest first
-        kept = [r for r in fin if self.spec(r).adam == adam]
-        return kept, [r for r in fin if self.spec(r).adam != adam], adam
+        budget = self.budget(exp, profile)
+
+        def off_budget(expert: RunRow | None) -> int | None:
+            if expert is None or budget is None or expert.kind != "expert":
+                return None
+            steps = self.spec(expert).total_timesteps
+            return steps if steps != budget else None
+
+        kept, out = [], []
+        for r in fin:
+            ex = r if role.kind == "expert" else self.by_id.get(getattr(self.spec(r), "expert_run", None))
+            steps = off_budget(ex)
+            if steps is None:
+                kept.append(r)
+            elif ex is r:
+                out.append((r, f"{steps:,} steps, not profile {profile}'s {budget:,} for this experiment"))
+            else:
+                out.append((r, f"imitates expert run {ex.id} of {steps:,} steps, not profile {profile}'s {budget:,}"))
+        if role.kind == "learner" and kept:
+            adam = self.spec(kept[-1]).adam  # runs are oldest first: the newest learner's
+            out += [(r, f"trainer {self.spec(r).trainer}: {self.spec(r).adam} Adam, not the newest learner's "
+                        f"{adam} (a row holds one update)") for r in kept if self.spec(r).adam != adam]
+            kept = [r for r in kept if self.spec(r).adam == adam]
+        out.sort(key=lambda x: x[0].id)
+        return kept, out
 
     def evaluate_command(self, run: RunRow, profile: str) -> str:
         """``capctl evaluate --run N --profile P``: the evaluation of a run at its own T (``--profile``
@@ -321,7 +301,9 @@ class Catalog:
             return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
                            (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
         imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
-        expert = self.newest_finished("expert", exp, lambda r: self._sac_refined(r) and r.profile == profile)
+        budget = self.budget(exp, profile)
+        expert = self.newest_finished("expert", exp, lambda r: self._sac_refined(r) and r.profile == profile and (
+            budget is None or self.spec(r).total_timesteps == budget))  # the expert row's budget
         if expert is None:
             return Missing(exp, role.label, f"no finished {desc}, and no finished SAC expert (profile {profile}) "
                                             "to imitate",

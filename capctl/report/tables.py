@@ -133,16 +133,15 @@ def _invalid_notes(cat: Catalog, plan: list[tuple[str, list[Role]]]) -> list[str
 
 
 def _left_out_notes(cat: Catalog, plan: list[tuple[str, list[Role]]], profile: str) -> list[str]:
-    """A note per learner row that left finished runs out for their generator's Adam (Catalog.left_out)."""
+    """A note per row that left finished runs of its role out, and why (Catalog.left_out)."""
     notes = []
     for exp, roles in plan:
         for role in roles:
-            out, adam = cat.left_out(role, exp, profile)
-            if out:
-                trainers = ", ".join(dict.fromkeys(cat.spec(r).trainer for r in out))
-                notes.append(f"experiment {exp}, {role.label}: left out run(s) " + " ".join(str(r.id) for r in out)
-                             + f" (trainer {trainers}): a row holds learners of one Adam, that of its newest "
-                             f"run ({adam}); theirs differs in rounding (docs/imitation.md)")
+            by_why: dict[str, list[int]] = {}
+            for r, why in cat.left_out(role, exp, profile):
+                by_why.setdefault(why, []).append(r.id)
+            for why, ids in by_why.items():
+                notes.append(f"experiment {exp}, {role.label}: left out run(s) {' '.join(map(str, ids))} ({why})")
     return notes
 
 
