@@ -686,3 +686,26 @@ def test_an_expert_at_another_budget_is_a_measurement_beside_the_row(tmp_path):
     assert miss["expert"].commands == ("capctl train expert --exp 3 --profile smoke",)
     assert miss["learner"].commands == ("capctl train expert --exp 3 --profile smoke", "capctl rollout --exp 3",
                                         "capctl imitate --exp 3 --profile smoke"), miss["learner"]
+
+
+def test_the_missing_learner_command_holds_one_gail_round_at_any_generator(tmp_path):
+    """Under a profile whose budget is shorter than one GAIL round, the command a missing learner
+    row suggests carries ``--timesteps`` of one round, for SAC's generator as for PPO's (imitate
+    refuses a budget below a round)."""
+    from capctl.config import load_matrix
+    from capctl.report import tables
+    from capctl.store.db import Store
+
+    text = (ROOT / "experiments.toml").read_text()
+    extra = '[profiles.tiny]\ndescription = "below one round"\ntimesteps = 100\ngen_train_timesteps = 200\n\n'
+    (tmp_path / "experiments.toml").write_text(text.replace("[profiles.smoke]\n", extra + "[profiles.smoke]\n", 1))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+    m = load_matrix(tmp_path / "experiments.toml")
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    sac = next(x for x in tables.paper_table(st, m, 2, profile="tiny").attrs["missing"] if x.row == "learner")
+    assert sac.commands[-1] == "capctl imitate --exp 1 --timesteps 200 --profile tiny", sac
+    ppo = next(x for x in tables.ablation_table(st, m, "learner", profile="tiny").attrs["missing"]
+               if x.row == "GAIL-PPO")
+    assert "--learner ppo --timesteps 2048" in ppo.commands[-1], ppo
+    smoke = next(x for x in tables.paper_table(st, m, 2, profile="smoke").attrs["missing"] if x.row == "learner")
+    assert smoke.commands[-1] == "capctl imitate --exp 1 --profile smoke"  # a round fits: no --timesteps

@@ -336,14 +336,15 @@ def _imitate_flags(cat: Catalog, role: Role, exp: str, profile: str) -> str:
     flags = ""
     if role.method != "gail":
         flags += f" --method {role.method}"
-    elif role.learner != "sac":
-        flags += f" --learner {role.learner}"
+    else:
+        if role.learner != "sac":
+            flags += f" --learner {role.learner}"
         algo = next((a for a in cat.matrix.algorithms.values() if a.kind == role.learner), None)
+        budget = cat.budget(exp, profile)
         try:
-            budget = cat.matrix.profile(profile).budget(cat.matrix.experiment(exp).timesteps)
             round_steps = gail_round_steps(algo, cat.matrix.imitation_for(profile)) if algo else None
-        except CapctlError:
-            budget = round_steps = None
+        except CapctlError:  # a profile the matrix no longer has
+            round_steps = None
         if budget is not None and round_steps is not None and budget < round_steps:
             flags += f" --timesteps {round_steps}"  # a budget must hold one GAIL round (PPO's: one rollout)
     if role.expert_buffer is not None:
