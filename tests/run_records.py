@@ -38,7 +38,7 @@ def record(matrix: Matrix, kind: str, exp: str, *, profile: str = "smoke", t: fl
     elif kind == "learner":
         p = matrix.profile(profile)
         method = fields.pop("method", "gail")
-        steps = p.budget(matrix.experiment(key).timesteps)
+        steps = matrix.budget(key, profile)
         spec = LearnerSpec(method=method, learner=fields.pop("learner", "sac") if method == "gail" else None,
                            experiment=key, rollout_run=parent if parent is not None else 0,
                            expert_run=fields.pop("expert_run", None), expert_buffer=fields.pop("expert_buffer", None),

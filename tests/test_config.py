@@ -49,6 +49,50 @@ def test_profiles_scale_budgets():
     assert m.env_spec(2, profile="smoke").eval_horizon_s < e.eval_horizon_s
 
 
+def test_an_experiments_own_budget_under_a_profile(tmp_path):
+    """``[profiles.P.experiment_timesteps]``: one experiment's budget under a profile (its expert's and
+    its GAIL learner's), the others keep the profile's; an expert trained at that budget with
+    ``--timesteps`` before the entry existed has the config, and so the identity, of one trained
+    under it (the entry adopts such a measured run with no retraining). Bad entries: one error
+    with the line, at load."""
+    from run_records import record
+
+    from capctl import pipeline
+    from capctl.pipeline.learners import learner_config
+    from capctl.store import repo
+    from capctl.store.db import Store
+
+    own_entry = '[profiles.smoke.experiment_timesteps]\n"2" = 1200\n\n[profiles.smoke]\n'
+    p = _broken(tmp_path, "[profiles.smoke]\n", own_entry)
+    m = load_matrix(p)
+    assert (m.budget("2", "smoke"), m.budget("3", "smoke"), m.budget("2", "quick")) == (1200, 600, 600_000)
+    base = load_matrix(TOML)
+    own = pipeline.expert_config(m, "2", "sac", None, 0, "smoke", None)
+    assert own["total_timesteps"] == 1200
+    assert own == pipeline.expert_config(base, "2", "sac", None, 0, "smoke", 1200)  # --timesteps 1200: one identity
+    assert pipeline.expert_config(m, "3", "sac", None, 0, "smoke", None) == \
+        pipeline.expert_config(base, "3", "sac", None, 0, "smoke", None)  # every other experiment unchanged
+    st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
+    e = m.experiment("2")
+    eid = repo.ensure_experiment(st, e.key, e.id, e.variant, e.description, e.perturbations)
+    ro = repo.create_run(st, name="rollout", kind="rollout", experiment_id=eid, versions={}, git_commit=None, seed=0,
+                         config=record(m, "rollout", "2", controller="pd"), algo=None, reward="refined",
+                         profile="smoke")
+    repo.end_run(st, ro, "finished")
+    cfg, _ = learner_config(st, m, exp="2", method="gail", learner="sac", expert_buffer=None, seed=0, profile="smoke",
+                            timesteps=None, rollout_run=ro)
+    assert cfg["total_timesteps"] == 1200
+    st.dispose()
+    for i, (entry, pattern) in enumerate((('"99" = 1200', "experiment '99' is not in the matrix"),
+                                          ('"2" = 0', "a positive integer"), ('"2" = "many"', "a positive integer"))):
+        (tmp_path / f"bad{i}").mkdir()
+        bad = _broken(tmp_path / f"bad{i}", "[profiles.smoke]\n",
+                      f"[profiles.smoke.experiment_timesteps]\n{entry}\n\n[profiles.smoke]\n")
+        with pytest.raises(ConfigError, match=pattern) as info:
+            load_matrix(bad)
+        assert re.search(r"experiments\.toml:\d+:", str(info.value)), str(info.value)
+
+
 def _broken(tmp_path: Path, old: str, new: str) -> Path:
     text = TOML.read_text()
     assert old in text, old

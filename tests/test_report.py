@@ -643,7 +643,7 @@ def test_an_expert_at_another_budget_is_a_measurement_beside_the_row(tmp_path):
     from capctl.store.db import Store
 
     m = load_matrix(ROOT / "experiments.toml")
-    budget = m.profile("smoke").budget(m.experiment("2").timesteps)
+    budget = m.budget("2", "smoke")
     st = Store(f"sqlite:///{tmp_path / 'capctl.db'}", results_dir=tmp_path)
 
     def run(kind, exp, parent=None, duty=None, **cfg):

@@ -69,7 +69,8 @@ def experiments_cmd() -> None:
     counts = _existing_runs()
     for e in m.experiments:
         t.add_row(e.key, ", ".join(e.perturbations) or "-", f"{e.eval_horizon_s:g}",
-                  *[_steps(p.budget(e.timesteps)) for p in m.profiles.values()], _runs_cell(counts.get(e.key, {})))
+                  *[_steps(p.budget(e.timesteps, e.key)) for p in m.profiles.values()],
+                  _runs_cell(counts.get(e.key, {})))
     console.print(t)
     console.print("Profile columns: training steps per expert (and per GAIL learner).", highlight=False)
     pt = Table(title="Profiles", title_justify="left")

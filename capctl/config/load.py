@@ -67,6 +67,12 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
     profiles = _profiles(r, raw)
     imitation = _imitation(r, raw)
     exps = _experiments(r, raw, perts)
+    keys = {e.key for e in exps}
+    for name, prof in profiles.items():
+        for key, _steps in prof.experiment_timesteps:
+            if key not in keys:
+                raise r.fail(f"profiles.{name}.experiment_timesteps.{key}",
+                             f"experiment {key!r} is not in the matrix; known: {', '.join(e.key for e in exps)}")
     used = set(range(env.eval_seed, env.eval_seed + env.eval_states + 1))  # the states' and their episodes' seeds
     for name, prof in profiles.items():
         if prof.model_selection != "final" and used & set(range(prof.validation_seed,
@@ -225,6 +231,11 @@ def _profiles(r: Reader, raw: dict) -> dict[str, ProfileSpec]:
             if kw["validation_every"] and kw.get("model_selection", "final") == "final":
                 raise r.fail(f"{kp}.validation_every", "validates for model_selection = \"best_validation\"; "
                              "this profile hands on its final model")
+        if "experiment_timesteps" in tab:
+            own = r.table(tab["experiment_timesteps"], f"{kp}.experiment_timesteps")
+            kw["experiment_timesteps"] = tuple(
+                (str(k), r.get(own, k, int, f"{kp}.experiment_timesteps", check=_POS, expect="a positive integer"))
+                for k in own)
         profiles[name] = ProfileSpec(name=name, **kw)
     return profiles
 

@@ -52,6 +52,12 @@ class Matrix:
         ids = sorted({e.key for e in self.experiments}, key=_natural)
         raise ConfigError(f"experiment {text} is not in {self.path.name}; known: {', '.join(ids)}")
 
+    def budget(self, exp: str | int, profile: str) -> int:
+        """An experiment's budget (expert and GAIL learner steps) under a profile
+        (:meth:`ProfileSpec.budget`: its own ``experiment_timesteps`` entry, else the profile's)."""
+        e = self.experiment(exp)
+        return self.profile(profile).budget(e.timesteps, e.key)
+
     def profile(self, name: str) -> ProfileSpec:
         if name not in self.profiles:
             raise ConfigError(f"profile {name!r} is not in {self.path.name}; known: {', '.join(self.profiles)}")

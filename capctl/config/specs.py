@@ -102,8 +102,18 @@ class ProfileSpec:
     validation_every: int = 0
     #: the discount of every algorithm preset under this profile (None: the preset's own, SB3's default)
     gamma: float | None = None
+    #: ((experiment key, budget), ...): an experiment's budget under this profile in place of
+    #: ``timesteps`` / ``timesteps_scale`` (``[profiles.P.experiment_timesteps]``: "6" = 1200000), for
+    #: an experiment measured to need more than the profile gives the others
+    experiment_timesteps: tuple[tuple[str, int], ...] = ()
 
-    def budget(self, paper_timesteps: int) -> int:
+    def budget(self, paper_timesteps: int, experiment: str | None = None) -> int:
+        """The budget (expert and GAIL learner steps) of an experiment under this profile: its own entry
+        of ``experiment_timesteps`` (``experiment``: its key), else ``timesteps``, else the paper's
+        ``paper_timesteps`` times ``timesteps_scale``."""
+        own = dict(self.experiment_timesteps).get(experiment) if experiment is not None else None
+        if own is not None:
+            return own
         if self.timesteps is not None:
             return self.timesteps
         return max(1, int(round(paper_timesteps * self.timesteps_scale)))

@@ -42,7 +42,7 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
         raise UserError("ppo is a learner ablation (`capctl imitate --learner ppo`), not an expert algorithm")
     p = matrix.profile(profile)
     spec = matrix.env_spec(exp, reward=reward, profile=profile)
-    steps = timesteps if timesteps is not None else p.budget(e.timesteps)
+    steps = timesteps if timesteps is not None else p.budget(e.timesteps, e.key)
     if steps <= 0:
         raise UserError(f"timesteps must be > 0, got {steps}")
     if not 0 <= seed < 2**32:  # numpy's and torch's seeding range, checked before any row is written

@@ -87,7 +87,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
                                 if getattr(p, k) is not None})
     if p.gamma is not None and (expert is None or learner != "sac" or expert.algo != "sac"):
         algo = replace(algo, gamma=p.gamma)  # a preset (not the expert's own config): the profile's discount
-    steps = timesteps if timesteps is not None else p.budget(e.timesteps)
+    steps = timesteps if timesteps is not None else p.budget(e.timesteps, e.key)
     if steps <= 0:
         raise UserError(f"timesteps must be > 0, got {steps}")
     spec = LearnerSpec(method=method, learner=learner if method == "gail" else None, experiment=e.key,

@@ -227,7 +227,7 @@ def _learner_job(add, matrix: Matrix, exp: str, learner: str, buf: int | None, s
         lspec["trainer"] = lt
     label = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {exp} seed {seed}{f' ({lt})' if lt else ''}"
     round_steps = gail_round_steps(matrix.algorithm(learner), matrix.imitation_for(profile))
-    if matrix.profile(profile).budget(matrix.experiment(exp).timesteps) < round_steps:
+    if matrix.budget(exp, profile) < round_steps:
         # a profile whose budget is shorter than one GAIL round (smoke's 600 steps against a PPO
         # rollout of 2048) trains one round, as the report's command for this row says
         lspec["timesteps"] = round_steps

@@ -231,7 +231,7 @@ class Catalog:
         """The expert budget the matrix gives an experiment under a profile (None: a profile the
         matrix no longer has)."""
         try:
-            return self.matrix.profile(profile).budget(self.matrix.experiment(exp).timesteps)
+            return self.matrix.budget(exp, profile)
         except CapctlError:
             return None
 
