@@ -526,3 +526,23 @@ def test_queue_timesteps_overrides_the_experts_budget_as_runs_of_their_own(store
                      (["--missing", "--table", "2", "--timesteps", "400"], "--timesteps goes without --missing")):
         r = CliRunner().invoke(app, ["--results", str(results), "queue", "--exp", "1", "--profile", "smoke", *bad])
         assert r.exit_code == 2 and msg in r.output, r.output
+
+
+def test_status_names_the_jobs_a_free_worker_takes_next_in_its_order(store, results):
+    """``capctl status`` says which ready jobs come next, in the order ``claim`` takes them (the short
+    stages first, then the oldest), and how many more are queued; ``claim`` takes the first named."""
+    exp_job, _ = queue.add_job(store, "expert", "1", "expert sac exp 1 seed 0",
+                               {"exp": "1", "algo": "sac", "reward": None, "seed": 0, "profile": "smoke"})
+    dep, _ = queue.add_job(store, "evaluate", "1", "evaluate expert sac exp 1 seed 0",
+                           {"exp": "1", "profile": "smoke", "of": "dependency"}, deps=[exp_job])
+    pd_job, _ = queue.add_job(store, "evaluate", "1", "pd", {"exp": "1", "profile": "smoke", "controller": "pd",
+                                                             "horizon_s": 1.0})
+    assert queue.next_ready(store) == [pd_job, exp_job]  # the evaluation first, though queued later
+    r = CliRunner().invoke(app, ["--results", str(results), "status"])
+    assert r.exit_code == 0, r.output
+    assert (f"next: job {pd_job} (pd), then job {exp_job} (expert sac exp 1 seed 0); 1 more queued"
+            in " ".join(r.output.split())), r.output
+    assert queue.claim(store, "w").id == pd_job
+    assert queue.claim(store, "w").id == exp_job
+    r = CliRunner().invoke(app, ["--results", str(results), "status"])
+    assert "next: none ready; 1 queued job(s) wait for the running ones" in " ".join(r.output.split()), r.output

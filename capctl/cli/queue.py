@@ -395,6 +395,14 @@ def _print_status(st, stale_after: float = 120.0) -> None:
                       highlight=False)
     for jid, why in sorted(blocked.items()):
         console.print(f"[yellow]waiting[/] job {jid}: {why}", highlight=False)
+    by_id = {j.id: j for j in queue.jobs(st)}
+    ready = queue.next_ready(st, limit=4)
+    later = sum(1 for j in by_id.values() if j.status == "queued") - len(blocked)
+    if ready:  # what a free worker takes, in its order (a lockstep worker takes a group's peers with the first)
+        console.print("next: " + ", then ".join(f"job {i} ({by_id[i].label})" for i in ready)
+                      + (f"; {later - len(ready)} more queued" if later > len(ready) else ""), highlight=False)
+    elif later:
+        console.print(f"next: none ready; {later} queued job(s) wait for the running ones", highlight=False)
 
 
 def _paper_table_for(m, st, exp: str, profile: str) -> None:

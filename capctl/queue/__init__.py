@@ -30,6 +30,7 @@ from capctl.queue.claiming import (
     finish,
     hand_back,
     job_heartbeat,
+    next_ready,
     requeue_stale,
 )
 from capctl.queue.expand import (
@@ -59,7 +60,7 @@ __all__ = [
     "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES",
     "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked", "check_timing", "claim",
     "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep", "expand", "fail", "finish",
-    "hand_back", "job_heartbeat", "job_expert_trainer", "job_learner_trainer", "jobs", "parse_experiments",
-    "queue_missing", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts",
-    "wait_workers", "work",
+    "hand_back", "job_heartbeat", "job_expert_trainer", "job_learner_trainer", "jobs", "next_ready",
+    "parse_experiments", "queue_missing", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers",
+    "status_counts", "wait_workers", "work",
 ]

@@ -17,7 +17,7 @@ from capctl.store.jobs import heartbeat as job_heartbeat
 from capctl.store.models import Job
 
 __all__ = ["JOB_STALE_AFTER_S", "HEARTBEAT_S", "STALE_HEARTBEATS", "SHORT_FIRST", "check_timing", "dead_jobs",
-           "requeue_stale", "adopt", "claim", "job_heartbeat", "finish", "fail", "hand_back"]
+           "requeue_stale", "adopt", "next_ready", "claim", "job_heartbeat", "finish", "fail", "hand_back"]
 
 JOB_STALE_AFTER_S = 120.0
 HEARTBEAT_S = 10.0
@@ -85,6 +85,12 @@ def adopt(store: Store, job_id: int, worker: str) -> Job | None:
     if proc is not None and prev != worker:
         repo.mark_process_runs_stale(store, *proc, f"worker {prev}: its job {job_id} was taken over by {worker}")
     return jobs.set_worker(store, job_id, worker)
+
+
+def next_ready(store: Store, limit: int = 5) -> list[int]:
+    """The ready queued jobs in the order a free worker takes them (:func:`claim`'s order: the short
+    stages first, then the oldest)."""
+    return jobs.ready_ids(store, None, limit=limit, first=SHORT_FIRST)
 
 
 def claim(store: Store, worker: str, stale_after_s: float = JOB_STALE_AFTER_S,
