@@ -378,7 +378,8 @@ def _print_status(st, stale_after: float = 120.0) -> None:
     dead = {j.id: why for j, why in queue.dead_jobs(st, stale_after)}
     progress = {p.job_id: p for p in queue.ProgressMeter().sample(st).running}
     now = utcnow()
-    for j in queue.jobs(st):
+    every = queue.jobs(st)  # read once: the running, failed and next jobs below are all of it
+    for j in every:
         if j.status != "running":
             continue
         age = (now - j.heartbeat_at).total_seconds() if j.heartbeat_at else float("inf")
@@ -389,13 +390,13 @@ def _print_status(st, stale_after: float = 120.0) -> None:
             console.print(f"[yellow]running[/] job {j.id} ({j.label}) in worker {j.worker}, attempt {j.attempts}: "
                           f"heartbeat {age:.0f} s ago; handed back if it stays silent for {stale_after - age:.0f} s "
                           f"more{_run_progress(progress.get(j.id), now)}", highlight=False)
-    failed = [j for j in queue.jobs(st) if j.status == "failed"]
+    failed = [j for j in every if j.status == "failed"]
     for j in failed:
         console.print(f"[red]failed[/] job {j.id} ({j.label}) after {j.attempts} attempt(s): {j.error}",
                       highlight=False)
     for jid, why in sorted(blocked.items()):
         console.print(f"[yellow]waiting[/] job {jid}: {why}", highlight=False)
-    by_id = {j.id: j for j in queue.jobs(st)}
+    by_id = {j.id: j for j in every}
     ready = queue.next_ready(st, limit=4)
     later = sum(1 for j in by_id.values() if j.status == "queued") - len(blocked)
     if ready:  # what a free worker takes, in its order (a lockstep worker takes a group's peers with the first)

@@ -79,6 +79,7 @@ class Catalog:
         self.means = queries.eval_means(store)
         # by (evaluated run, policy_step): None for the run's own model, a step for the weights at
         # that step (``capctl evaluate --step``), which is never taken for the run's own
+        self._rows: dict[tuple[Role, str, str], tuple[list[RunRow], list[tuple[RunRow, str]]]] = {}  # _row_runs
         self._evals: dict[tuple[int | None, int | None], list[RunRow]] = {}
         for r in self.runs:
             if r.kind == "evaluation" and r.status == "finished" and r.id in self.means:
@@ -235,20 +236,26 @@ class Catalog:
         except CapctlError:
             return None
 
+    def _off_budget(self, expert: RunRow | None, budget: int | None) -> int | None:
+        """An expert's steps where they are not ``budget`` (the row's); None where they are, or where
+        there is no expert run or no budget to hold it to."""
+        if expert is None or budget is None or expert.kind != "expert":
+            return None
+        steps = self.spec(expert).total_timesteps
+        return steps if steps != budget else None
+
     def _row_runs(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], list[tuple[RunRow, str]]]:
+        """(the finished runs a row keeps, [(left out, why)]), once per row: the catalog never changes."""
+        key = (role, exp, profile)
+        return self._rows[key] if key in self._rows else self._rows.setdefault(key, self._split_row(*key))
+
+    def _split_row(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], list[tuple[RunRow, str]]]:
         fin = [r for r in self.candidates(role, exp, profile) if r.status == "finished"]
         budget = self.budget(exp, profile)
-
-        def off_budget(expert: RunRow | None) -> int | None:
-            if expert is None or budget is None or expert.kind != "expert":
-                return None
-            steps = self.spec(expert).total_timesteps
-            return steps if steps != budget else None
-
         kept, out = [], []
         for r in fin:
             ex = r if role.kind == "expert" else self.by_id.get(getattr(self.spec(r), "expert_run", None))
-            steps = off_budget(ex)
+            steps = self._off_budget(ex, budget)
             if steps is None:
                 kept.append(r)
             elif ex is r:
@@ -302,8 +309,8 @@ class Catalog:
                            (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
         imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
         budget = self.budget(exp, profile)
-        expert = self.newest_finished("expert", exp, lambda r: self._sac_refined(r) and r.profile == profile and (
-            budget is None or self.spec(r).total_timesteps == budget))  # the expert row's budget
+        expert = self.newest_finished("expert", exp, lambda r: self._sac_refined(r) and r.profile == profile
+                                      and self._off_budget(r, budget) is None)  # at the expert row's budget
         if expert is None:
             return Missing(exp, role.label, f"no finished {desc}, and no finished SAC expert (profile {profile}) "
                                             "to imitate",
