@@ -2,25 +2,31 @@
 
     python studies/campaign_cost.py --results DIR [--results DIR ...] [--shipped results/quick]
 
-The shipped bundle leaves checkpoints out, so the times are read from the working databases that
-trained the runs (``--results``, any number: a run found in several is counted once, by its
-identity, from the one that trained it furthest); ``--shipped`` counts only the runs that are in
-that bundle.
+The times are each training's clock (``capctl.store.queries.run_clock``): since session 22 every
+expert and learner records it at each checkpoint and at its end, as metrics that a bundle carries,
+so a bundle can be costed by itself (``--results results/quick``). Runs trained before then have
+only their checkpoints' times, which a bundle leaves out: they are read from the working databases
+that trained them (``--results``, any number: a run found in several is counted once, by its
+identity, from the one that trained it furthest, a recorded clock first); ``--shipped`` counts only
+the runs that are in that bundle.
 
 A run's phase is read from its typed spec (issue 18's phases): phase 2 is an ablation (a DDPG or
 previous-reward expert, a PPO learner, a learner of a smaller expert buffer), phase 3 a seed other
 than 0, phase 1 the rest; an evaluation or rollout takes the phase of the run it reads (a PD
 evaluation is phase 1).
 
-Training time of an expert or learner: the sum of the intervals between its consecutive checkpoints
-(``created_at``), except those that span a stop and a resume (longer than 3 x the run's median
-interval, as ``long_run_rate.py``), whose steps are counted at the run's median rate instead.
+Training time of an expert or learner: its recorded training seconds (``clock/train_s``) where it
+has them; else the sum of the intervals between its consecutive checkpoints, except those that
+span a stop and a resume (longer than 3 x the run's median interval, as ``long_run_rate.py``),
+whose steps are counted at the run's median rate instead.
 Core time: each interval divided by the number of runs of one lockstep process, which checkpoint
 the same step at the same moment (within ``--together`` s): the runs of a lockstep group share one
 core. The steps before a run's first checkpoint are counted at its median rate too. Evaluations and
-rollouts count ``ended_at - started_at``, one core each. Every process ran on one torch thread,
-one process per core, so core time is what the campaign took from the machine; while the
-machine was shared (other work on the same cores) a run's rate, and so its core time, is worse
+rollouts count ``ended_at - started_at``, one core each. "Of them timed" counts the runs whose
+time is known: an expert or learner that none of the databases holds a clock of (trained on a
+machine whose working database is gone) counts 0 hours, so the hours are a lower bound. Every
+process ran on one torch thread, one process per core, so core time is what the campaign took from
+the machine; while the machine was shared (other work on the same cores) a run's rate, and so its core time, is worse
 than the machine alone would give.
 """
 
@@ -35,7 +41,7 @@ from pathlib import Path
 from long_run_rate import kept_intervals
 
 from capctl.runs.specs import spec_of
-from capctl.store import repo
+from capctl.store import queries, repo
 from capctl.store.db import Store, default_db_url
 
 TRAINED = ("expert", "learner")
@@ -57,12 +63,9 @@ def phase_of(run, by_id) -> int:
 
 
 def checkpoints(store: Store, runs) -> dict[int, list[tuple[int, float]]]:
-    """run id -> [(step, unix time)] of its checkpoints, by step."""
-    out = {}
-    for r in runs:
-        cks = sorted(repo.artifacts_of(store, r.id, "checkpoint"), key=lambda a: a.step or 0)
-        out[r.id] = [(a.step, a.created_at.timestamp()) for a in cks if a.step is not None]
-    return out
+    """run id -> [(step, unix time)] of its clock (``capctl.store.queries.run_clock``: the recorded
+    clock, which a bundle carries, else its checkpoints' times), by step."""
+    return {r.id: queries.run_clock(store, r.id) for r in runs}
 
 
 def group_sizes(cks: dict[int, list[tuple[int, float]]], together_s: float) -> dict[tuple[int, int], int]:
@@ -91,17 +94,21 @@ def identity(run, by_id) -> str:
     return json.dumps([run.kind, run.seed, cfg], sort_keys=True)
 
 
-def training_cost(run, lst, sizes) -> tuple[float, float, float | None]:
+def training_cost(run, lst, sizes, train_s: float | None = None) -> tuple[float, float, float | None]:
     """(training seconds, core seconds, median steps/s) of an expert or learner run; ``sizes``:
-    checkpoint step -> runs of its lockstep process."""
+    checkpoint step -> runs of its lockstep process; ``train_s``: its recorded training seconds
+    (``capctl.store.queries.train_seconds``), which then stand for the training time instead of
+    the intervals and the median rate (the core share still comes from the intervals)."""
     kept = kept_intervals(lst)
     if not kept:
-        return 0.0, 0.0, None
+        return (train_s or 0.0), (train_s or 0.0), None
     rate = statistics.median(n / dt for _, n, dt in kept)
     wall = sum(dt for _, _, dt in kept)
     core = sum(dt / sizes.get(s + n, 1) for s, n, dt in kept)
-    # steps not inside a kept interval (before the first checkpoint, across a stop) at the median rate
     share = core / wall if wall else 1.0
+    if train_s is not None:
+        return train_s, train_s * share, rate
+    # steps not inside a kept interval (before the first checkpoint, across a stop) at the median rate
     missing = (run.timesteps_done or 0) - sum(n for _, n, _ in kept)
     extra = max(missing, 0) / rate
     return wall + extra, core + extra * share, rate
@@ -121,12 +128,13 @@ def main() -> None:
         ship = {r.id: r for r in repo.list_runs(st)}
         shipped = {identity(r, ship) for r in ship.values()}
         st.dispose()
-    best: dict[str, tuple] = {}  # identity -> (run, its database's runs by id, its checkpoints, group sizes)
+    best: dict[str, tuple] = {}  # identity -> (run, its database's runs by id, its clock, group sizes, train_s)
     for d in a.results or [Path("results")]:
         store = Store(default_db_url(d), results_dir=d, create=False)
         by_id = {r.id: r for r in repo.list_runs(store)}
         runs = [r for r in by_id.values() if not a.finished or r.status == "finished"]
         cks = checkpoints(store, [r for r in by_id.values() if r.kind in TRAINED])
+        secs = {r.id: queries.train_seconds(store, r.id) for r in by_id.values() if r.kind in TRAINED}
         store.dispose()
         # lockstep groups within one database (the runs of one process share it), over all its runs
         sizes = group_sizes(cks, a.together)
@@ -134,18 +142,19 @@ def main() -> None:
             key = identity(r, by_id)
             if shipped is not None and key not in shipped:
                 continue
-            if key not in best or (r.timesteps_done or 0) > (best[key][0].timesteps_done or 0):
+            furthest = ((r.timesteps_done or 0), secs.get(r.id) is not None)
+            if key not in best or furthest > ((best[key][0].timesteps_done or 0), best[key][4] is not None):
                 lst = cks.get(r.id, [])
-                best[key] = (r, by_id, lst, {s: sizes.get((r.id, s), 1) for s, _ in lst})
+                best[key] = (r, by_id, lst, {s: sizes.get((r.id, s), 1) for s, _ in lst}, secs.get(r.id))
 
-    rows = defaultdict(lambda: {"runs": 0, "steps": 0, "wall": 0.0, "core": 0.0})
+    rows = defaultdict(lambda: {"runs": 0, "timed": 0, "steps": 0, "wall": 0.0, "core": 0.0})
     rates = defaultdict(list)
-    for r, by_id, lst, own in best.values():
+    for r, by_id, lst, own, train_s in best.values():
         ph = phase_of(r, by_id)
         row = rows[ph, r.kind]
         row["runs"] += 1
         if r.kind in TRAINED:
-            wall, core, rate = training_cost(r, lst, own)
+            wall, core, rate = training_cost(r, lst, own, train_s)
             row["steps"] += r.timesteps_done or 0
             if rate is not None:
                 trainer = r.config.get("trainer", "sb3")
@@ -154,20 +163,21 @@ def main() -> None:
             wall = core = (r.ended_at - r.started_at).total_seconds() if r.ended_at and r.started_at else 0.0
         row["wall"] += wall
         row["core"] += core
+        row["timed"] += wall > 0 or r.kind not in TRAINED  # a run no database holds a clock of counts 0 h
 
-    print("| phase | kind | runs | steps trained | run hours | core-hours |")
-    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    print("| phase | kind | runs | of them timed | steps trained | run hours | core-hours |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     for ph in sorted({p for p, _ in rows}):
-        tot = {"runs": 0, "steps": 0, "wall": 0.0, "core": 0.0}
+        tot = {"runs": 0, "timed": 0, "steps": 0, "wall": 0.0, "core": 0.0}
         for kind in ("expert", "learner", "rollout", "evaluation"):
             row = rows.get((ph, kind))
             if not row:
                 continue
             for k in tot:
                 tot[k] += row[k]
-            print(f"| {ph} | {kind} | {row['runs']} | {row['steps']:,} | {row['wall'] / 3600:.1f} | "
+            print(f"| {ph} | {kind} | {row['runs']} | {row['timed']} | {row['steps']:,} | {row['wall'] / 3600:.1f} | "
                   f"{row['core'] / 3600:.1f} |")
-        print(f"| {ph} | **all** | {tot['runs']} | {tot['steps']:,} | {tot['wall'] / 3600:.1f} | "
+        print(f"| {ph} | **all** | {tot['runs']} | {tot['timed']} | {tot['steps']:,} | {tot['wall'] / 3600:.1f} | "
               f"**{tot['core'] / 3600:.1f}** |")
     print()
     print("| kind | trainer | runs per process (most seen) | runs | steps/s per run (median of run medians) | range |")

@@ -18,7 +18,7 @@ import argparse
 import statistics
 from pathlib import Path
 
-from capctl.store import repo
+from capctl.store import queries, repo
 from capctl.store.db import Store, default_db_url
 
 
@@ -34,10 +34,9 @@ def kept_intervals(points: list[tuple[int, float]]) -> list[tuple[int, int, floa
 
 
 def intervals(store: Store, run_id: int) -> list[tuple[int, float]]:
-    """(start step, steps/s) of each interval between consecutive checkpoints of a run."""
-    cks = sorted(repo.artifacts_of(store, run_id, "checkpoint"), key=lambda a: a.step or 0)
-    points = [(a.step or 0, a.created_at.timestamp()) for a in cks]
-    return [(s, n / dt) for s, n, dt in kept_intervals(points)]
+    """(start step, steps/s) of each interval between consecutive points of a run's clock (its
+    recorded clock, which a bundle carries, else its checkpoints' times)."""
+    return [(s, n / dt) for s, n, dt in kept_intervals(queries.run_clock(store, run_id))]
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 from sqlalchemy import select
 
 from capctl import queue
-from capctl.store import repo
+from capctl.store import queries, repo
 from capctl.store.db import Store
 from capctl.store.models import Artifact, Job, Metric, Run
 
@@ -116,6 +116,14 @@ def check_resumed(store: Store, killed: dict) -> None:
     if steps:
         assert steps == sorted(steps) and len(steps) == len(set(steps)), steps
     assert job.status == "done" and job.run_id == r.id and job.attempts == 2, (job.status, job.run_id, job.attempts)
+    # its training clock went on from the checkpoint's seconds: the time the kill lost (after the
+    # checkpoint, and until the job was handed back) is in neither
+    clock = repo.metrics_of(store, r.id, queries.CLOCK_TRAIN)
+    steps, secs = [st for st, _, _ in clock], [v for _, _, v in clock]
+    assert killed["step"] in steps and steps[-1] == r.total_timesteps, (killed["step"], steps)
+    assert steps == sorted(set(steps)) and all(b > a > 0 for a, b in zip(secs, secs[1:])), clock
+    assert [st for st, _ in queries.run_clock(store, r.id)] == steps
+    assert secs[-1] < (r.ended_at - r.started_at).total_seconds(), (secs, r.started_at, r.ended_at)
 
 
 def check_one_finished_run_per_config(store: Store, expected: dict[str, int]) -> None:

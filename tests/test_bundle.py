@@ -147,6 +147,35 @@ def test_bundle_ships_the_handed_on_weights_and_traces_only(source, full, ids):
     assert not (full / "capctl.db-wal").exists()
 
 
+def test_the_bundle_carries_each_trainings_clock(source, full, ids):
+    """What a training cost outlives its machine: the expert's and the learner's clock (the wall
+    time at each checkpoint and at the end, and the seconds trained so far) are in the bundle,
+    which has none of their checkpoints, and read back as the source's."""
+    from capctl.store import queries
+    from capctl.store.db import Store
+
+    src, bun = Store(f"sqlite:///{source / 'capctl.db'}", source), Store(f"sqlite:///{full / 'capctl.db'}", full)
+    try:
+        for kind, rid in ids.items():
+            ckpts = [st for (st,) in _q(source, "select step from artifacts where run_id=? and kind='checkpoint' "
+                                                "order by step", rid)]
+            total = _q(source, "select total_timesteps from runs where id=?", rid)[0][0]
+            clock = queries.run_clock(src, rid)
+            assert ckpts and [st for st, _ in clock] == sorted(set(ckpts) | {total}), (kind, ckpts, clock)
+            times = [t for _, t in clock]
+            assert times == sorted(times), clock
+            secs = queries.metric_series(src, rid, queries.CLOCK_TRAIN)[1]
+            assert len(secs) == len(clock) and all(b > a > 0 for a, b in zip(secs, secs[1:])), secs
+            assert secs[-1] <= times[-1] - times[0] + secs[0] + 1e-6, (secs, times)  # the clocks agree
+            [(bid,)] = _q(full, "select id from runs where kind=?", kind)  # one of each (the ids differ)
+            assert not _q(full, "select id from artifacts where run_id=? and kind='checkpoint'", bid)
+            assert queries.run_clock(bun, bid) == clock
+            assert queries.train_seconds(bun, bid) == secs[-1]
+    finally:
+        src.dispose()
+        bun.dispose()
+
+
 def test_report_reads_a_bundle_in_place_without_changing_it(full):
     before = _sha(full / "capctl.db")
     r = _ok(_cli(full, "report", "--table", "2", "--paper", "--profile", "smoke"))

@@ -100,7 +100,7 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
                         parent_run_id=run_id, algo=controller or src.algo,
                         reward=spec.reward_name, profile=src.profile if run_id is not None else profile)
     done = {"steps": 0}
-    with RunRecorder(store, eval_id).recording(lambda: done["steps"]):  # finished, interrupted or failed
+    with RunRecorder(store, eval_id, trains=False).recording(lambda: done["steps"]):  # finished, interrupted or failed
         res = evaluate_policy(spec, policy, progress=progress)
         init = initial_errors_deg(spec)
         rows = [{"state_index": i, "initial_error_deg": float(init[i]), **res.per_state[i],

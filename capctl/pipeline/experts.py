@@ -224,6 +224,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
 
     def on_checkpoint(model, step: int) -> None:
         rec.heartbeat(step)  # nothing is saved once another process holds the run (RunTakenOver)
+        rec.clock(step)  # before the checkpoint's row: a resume from an older one cuts it back
         rec.flush()
         zp = rdir / f"checkpoint_{step:09d}.zip"
         model.save(zp)

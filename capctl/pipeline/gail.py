@@ -49,6 +49,7 @@ class _GailRun:
     def checkpoint(self, step: int) -> None:
         store, rdir, g = self.store, self.row.rdir, self.g
         self.rec.heartbeat(step)  # nothing is saved once another process holds the run (RunTakenOver)
+        self.rec.clock(step)  # before the checkpoint's row: a resume from an older one cuts it back
         self.rec.flush()
         zp = rdir / f"checkpoint_{step:09d}.zip"
         g.gen.save(zp)

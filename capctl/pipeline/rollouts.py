@@ -179,7 +179,7 @@ def _record_rollout(store: Store, rid: int, e, policy, spec, seed: int, episodes
                     timesteps: int | None) -> dict[str, Any]:
     from capctl.agents.rollouts import generate_rollouts, save_rollouts
 
-    rec, done = RunRecorder(store, rid), {"steps": 0}
+    rec, done = RunRecorder(store, rid, trains=False), {"steps": 0}
     with rec.recording(lambda: done["steps"]):  # finished, interrupted or failed
         trajs, stats = generate_rollouts(policy, spec, seed=seed, episodes=episodes, timesteps=timesteps)
         path = run_dir(store, rid, f"{e.label}-rollout") / "trajectories"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 import signal
 import sys
+import time
 import traceback
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -18,8 +19,10 @@ from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
 from capctl.store.db import Store
+from capctl.store.queries import CLOCK_TRAIN, CLOCK_UNIX
 
 Progress = Callable[[int, int], None]
+
 
 
 @dataclass
@@ -114,11 +117,26 @@ def _remove_artifacts(store: Store, arts) -> None:
 
 
 class RunRecorder:
-    """Buffered learning-curve writes, heartbeats, and the run's status on the way out."""
+    """Buffered learning-curve writes, heartbeats, the clock of a training (``trains``: an expert's
+    or a learner's, :meth:`clock`), and the run's status on the way out."""
 
-    def __init__(self, store: Store, run_id: int) -> None:
-        self.store, self.run_id = store, run_id
+    def __init__(self, store: Store, run_id: int, *, trains: bool = True) -> None:
+        self.store, self.run_id, self.trains = store, run_id, trains
         self._buf: list[tuple[int, str, float]] = []
+        self._clock: tuple[float, float | None] | None = None  # (monotonic start, train_s at the start)
+        self._clocked: int | None = None  # the step last clocked
+
+    def clock(self, step: int) -> None:
+        """Record the training's clock (:data:`CLOCK_UNIX`, :data:`CLOCK_TRAIN`) at ``step``, once per
+        step; a no-op outside :meth:`recording` (whose entry starts the clock)."""
+        if self._clock is None or step == self._clocked:
+            return
+        t0, base = self._clock
+        vals = {CLOCK_UNIX: time.time()}
+        if base is not None:
+            vals[CLOCK_TRAIN] = base + time.monotonic() - t0
+        self.metrics(step, vals)
+        self._clocked = step
 
     def metrics(self, step: int, vals: dict[str, float]) -> None:
         self._buf.extend((step, k, v) for k, v in vals.items())
@@ -151,7 +169,13 @@ class RunRecorder:
 
     @contextmanager
     def recording(self, steps_done: Callable[[], int]):
-        """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed."""
+        """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed. The
+        training clock starts here, from the seconds recorded at the step it resumes from."""
+        if self.trains:  # an expert or a learner (an evaluation has its started_at and ended_at)
+            kept = repo.metrics_of(self.store, self.run_id, CLOCK_TRAIN)  # a resume cut them back to its step
+            # a run resumed from a checkpoint of before the clock has no training seconds to go on from
+            base = kept[-1][2] if kept else (0.0 if steps_done() == 0 else None)
+            self._clock = (time.monotonic(), base)
         try:
             with sigterm_as_interrupt():
                 yield self
@@ -168,6 +192,7 @@ class RunRecorder:
                          steps_done(), own=True)
             raise
         self.heartbeat()  # refuses (RunTakenOver) before anything is written if another process holds the run
+        self.clock(steps_done())
         self.flush()
         repo.finish_run(self.store, self.run_id, steps_done(), own=True)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from datetime import UTC
 from typing import Any
 
 from sqlalchemy import func, select
@@ -18,10 +19,20 @@ from capctl.store.db import Store
 from capctl.store.models import Artifact, EvalResult, Metric, Run
 from capctl.store.records import RunRecord, load_runs
 
-__all__ = ["RunRow", "EvalMeans", "runs", "eval_means", "eval_rows", "metric_series", "artifact_of", "METRIC_COLUMNS"]
+__all__ = ["RunRow", "EvalMeans", "runs", "eval_means", "eval_rows", "metric_series", "artifact_of", "METRIC_COLUMNS",
+           "CLOCK_UNIX", "CLOCK_TRAIN", "run_clock", "train_seconds"]
 
 #: eval_results column -> report column.
 METRIC_COLUMNS = {"rms_deg": "RMS", "duty_cycle": "duty cycle", "max_deg": "max", "min_deg": "min"}
+
+
+#: The metrics of a training's clock, which an expert's or learner's recorder writes at each
+#: checkpoint and at its end (``capctl.pipeline.runs.RunRecorder.clock``): the wall time then (unix
+#: seconds), and the seconds spent training the steps kept so far, over all the processes that
+#: trained them (a resume goes on from the value at its checkpoint; steps a stop lost are not in
+#: it). They travel with the curve into a bundle, which leaves the checkpoints behind, so what a
+#: run cost outlives the machine that trained it (``docs/results.md``, "What the campaign cost").
+CLOCK_UNIX, CLOCK_TRAIN = "clock/unix_s", "clock/train_s"
 
 
 #: the reports' name of a run record
@@ -83,3 +94,22 @@ def artifact_of(store: Store, run_id: int, kind: str) -> Artifact | None:
     with store.session() as s:
         return s.scalar(select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)
                         .order_by(Artifact.step.desc().nulls_last(), Artifact.id.desc()).limit(1))
+
+
+def run_clock(store: Store, run_id: int) -> list[tuple[int, float]]:
+    """[(step, unix seconds)] of a training, by step: its recorded clock (:data:`CLOCK_UNIX`), and
+    for the steps it has none (a run trained, or begun, before the clock was recorded) the times its
+    checkpoints were saved (a working database's: a bundle leaves checkpoints out)."""
+    with store.session() as s:
+        q = (select(Artifact.step, Artifact.created_at)
+             .where(Artifact.run_id == run_id, Artifact.kind == "checkpoint", Artifact.step.is_not(None)))
+        points = {int(st): t.replace(tzinfo=UTC).timestamp() for st, t in s.execute(q)}  # stored naive, in UTC
+    points.update(zip(*metric_series(store, run_id, CLOCK_UNIX)))
+    return sorted(points.items())
+
+
+def train_seconds(store: Store, run_id: int) -> float | None:
+    """The seconds a training spent on the steps it kept (:data:`CLOCK_TRAIN` at its last step), or
+    None for a run that recorded no clock."""
+    _, vals = metric_series(store, run_id, CLOCK_TRAIN)
+    return vals[-1] if vals else None
