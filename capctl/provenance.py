@@ -19,7 +19,7 @@ SIMD_LEVELS = ("avx512f", "avx2", "avx", "sse4_2", "neon", "asimd")
 @cache
 def package_versions() -> dict[str, str]:
     """The packages' versions, and the ``cpu`` (:func:`cpu`): the same versions on another CPU may
-    differ in a result's last digits (docs/reproducibility.md)."""
+    differ in a result's last digits (``docs/bundles.md``, "Another CPU")."""
     out = {"python": platform.python_version()}
     for name in PACKAGES:
         try:

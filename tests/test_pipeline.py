@@ -148,6 +148,12 @@ def test_same_seed_same_result(tmp_path):
     con = _db(tmp_path)
     curves = [[tuple(x) for x in con.execute(
         "select step, name, value from metrics where run_id=? order by id", (rid,))] for rid in (1, 2)]
+    # the clock (when each checkpoint was saved, the seconds trained) is when, not what: the same
+    # steps in both, every other point the same value
+    clocks = [[(st, n) for st, n, _ in c if n.startswith("clock/")] for c in curves]
+    assert clocks[0] == clocks[1] == [(300, "clock/unix_s"), (300, "clock/train_s"), (400, "clock/unix_s"),
+                                      (400, "clock/train_s")], clocks
+    curves = [[x for x in c if not x[1].startswith("clock/")] for c in curves]
     assert curves[0] == curves[1] and curves[0]
     cfg = con.execute("select config_hash, git_commit, versions from runs").fetchall()
     assert cfg[0][0] == cfg[1][0] and "torch" in cfg[0][2]
