@@ -404,6 +404,34 @@ def _hash(cfg: dict) -> str:
     return config_hash(cfg)
 
 
+def test_export_queued_takes_the_queues_runs_not_those_trained_beside_them(tmp_path):
+    """``export --queued``: a campaign's runs (those its done jobs made), not the checks trained by
+    hand in the same database, which a plain export of the profile takes as well."""
+    from capctl import queue
+    from capctl.config import load_matrix
+    from capctl.store.db import Store
+
+    d = tmp_path / "results"
+    _ok(_cli(d, "train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate"))  # a check, by hand
+    st = Store(f"sqlite:///{d / 'capctl.db'}", d)
+    try:
+        queue.add_job(st, "evaluate", "1", "evaluate pd exp 1", {"exp": "1", "profile": "smoke", "controller": "pd"})
+        assert queue.work(st, load_matrix(), worker="t", poll_s=0.05) == 1
+    finally:
+        st.dispose()
+    out = tmp_path / "campaign"
+    r = _ok(_cli(d, "export", "--out", str(out), "--queued", "--profile", "smoke"))
+    assert "1 run(s) added" in r.output, r.output
+    assert _q(out, "select kind, name from runs") == [("evaluation", "exp01__eval__pd")]
+    everything = tmp_path / "everything"
+    _ok(_cli(d, "export", "--out", str(everything), "--profile", "smoke"))
+    assert sorted(k for (k,) in _q(everything, "select kind from runs")) == ["evaluation", "expert"]
+    line = _one_line_error(_cli(d, "export", "--out", str(tmp_path / "x"), "--queued", "--run", "1"))
+    assert "--queued" in line and not (tmp_path / "x").exists()
+    line = _one_line_error(_cli(d, "export", "--out", str(tmp_path / "y"), "--queued", "--exp", "2"))
+    assert "no finished run made by the queue" in line and not (tmp_path / "y").exists(), line
+
+
 def test_bad_input_exits_2_with_one_line(source, tmp_path):
     assert "no such bundle directory" in _one_line_error(_cli(tmp_path / "r", "import", str(tmp_path / "nope")))
     (tmp_path / "empty").mkdir()

@@ -25,19 +25,21 @@ def export_cmd(
     profile: Annotated[str | None, typer.Option("--profile", "-p", help="only runs of this profile")] = None,
     exp: Annotated[str | None, typer.Option("--exp", "-e", help="only these experiments (e.g. 1,2,11:1e-2)")] = None,
     run: Annotated[str | None, typer.Option("--run", "-r", help="only these runs (ids, e.g. 3,7)")] = None,
+    queued: Annotated[bool, typer.Option("--queued", help="only runs the queue's done jobs made (a campaign's, "
+                                                          "not what was trained beside it by hand)")] = False,
 ) -> None:
     """Write finished runs (with their evaluations and what they depend on) as a results bundle."""
     from capctl.store import bundle
 
-    if run is not None and (profile is not None or exp is not None):
-        raise UserError("give either --run IDS or --profile/--exp filters, not both")
+    if run is not None and (profile is not None or exp is not None or queued):
+        raise UserError("give either --run IDS or --profile/--exp/--queued filters, not both")
     ids = int_list(run, "--run") if run is not None else None
     if ids is not None and not ids:
         raise UserError("--run needs at least one run id")
     exps = [e.strip() for e in exp.split(",") if e.strip()] if exp is not None else None
     if exps is not None and not exps:
         raise UserError("--exp needs at least one experiment")
-    rep = bundle.export_bundle(store(create=False), out, profile=profile, exps=exps, run_ids=ids)
+    rep = bundle.export_bundle(store(create=False), out, profile=profile, exps=exps, run_ids=ids, queued=queued)
     m = rep.merge
     console.print(f"bundle {rep.out}: {m.n_added} run(s) added ({_kinds(m.added)}), {m.matched} already there; "
                   f"{m.files_written} file(s) written ({_mb(m.bytes_written)})", highlight=False, soft_wrap=True)

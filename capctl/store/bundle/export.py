@@ -31,7 +31,7 @@ from capctl.store.bundle.rows import (
     is_bundle,
 )
 from capctl.store.db import Store, utcnow
-from capctl.store.models import SCHEMA_VERSION, Artifact
+from capctl.store.models import SCHEMA_VERSION, Artifact, Job
 
 
 def _horizon(run: dict[str, Any]) -> float | None:
@@ -39,13 +39,21 @@ def _horizon(run: dict[str, Any]) -> float | None:
     return None if h is None else float(h)
 
 
+def queued_runs(store: Store) -> set[int]:
+    """The runs the queue's done jobs made (or found already finished: an imported run)."""
+    with store.session() as s:
+        return set(s.scalars(select(Job.run_id).where(Job.status == "done", Job.run_id.is_not(None))))
+
+
 def select_runs(store: Store, *, profile: str | None = None, exps: Iterable[str] | None = None,
-                run_ids: Iterable[int] | None = None) -> list[int]:
+                run_ids: Iterable[int] | None = None, queued: bool = False) -> list[int]:
     """The finished runs an export takes, with their finished evaluations and every run they depend on.
 
     ``run_ids``: these runs. Otherwise every finished expert, rollout and learner of ``profile``
     and of the experiments ``exps`` (all when None), and the baseline controllers' evaluations of
-    those experiments at that profile (their ``profile``, or the horizon T of a selected run).
+    those experiments at that profile (their ``profile``, or the horizon T of a selected run);
+    ``queued``: of those, only the runs the queue's done jobs made (:func:`queued_runs`: a
+    campaign's, not the checks and trials trained beside it in the same database).
     """
     runs = _run_rows(store)
     exps = None if exps is None else {str(e) for e in exps}
@@ -58,7 +66,11 @@ def select_runs(store: Store, *, profile: str | None = None, exps: Iterable[str]
                 raise BundleError(f"run {i} is {runs[i]['status']}: only finished runs are exported")
             base.add(i)
     else:
-        ok = [r for r in runs.values() if r["status"] == "finished"
+        pool = list(runs.values())
+        if queued:
+            made = queued_runs(store)
+            pool = [r for r in pool if r["id"] in made]
+        ok = [r for r in pool if r["status"] == "finished"
               and (exps is None or r["experiment"]["key"] in exps)]
         base = {r["id"] for r in ok if r["kind"] != "evaluation" and (profile is None or r["profile"] == profile)}
         horizons = {(runs[i]["experiment"]["key"], _horizon(runs[i])) for i in base}
@@ -68,7 +80,8 @@ def select_runs(store: Store, *, profile: str | None = None, exps: Iterable[str]
         if not base:
             what = ", ".join(x for x in (f"profile {profile}" if profile else "",
                                          f"experiments {','.join(sorted(exps))}" if exps else "") if x)
-            raise BundleError(f"no finished run in {store.url}" + (f" of {what}" if what else ""))
+            raise BundleError(f"no finished run{' made by the queue' if queued else ''} in {store.url}"
+                              + (f" of {what}" if what else ""))
     chosen = set(base)
     chosen |= {r["id"] for r in runs.values() if r["kind"] == "evaluation" and r["status"] == "finished"
                and r["parent_run_id"] in base}
@@ -152,7 +165,7 @@ def _compact(store: Store) -> None:
 
 
 def export_bundle(store: Store, out: str | os.PathLike[str], *, profile: str | None = None,
-                  exps: Iterable[str] | None = None, run_ids: Iterable[int] | None = None,
+                  exps: Iterable[str] | None = None, run_ids: Iterable[int] | None = None, queued: bool = False,
                   reduce_model: Callable[[dict, Path], bytes] | None = None) -> ExportReport:
     """Write the runs :func:`select_runs` picks into the bundle ``out`` (created, or extended when
     it is one already). ``reduce_model(run config, zip path) -> bytes``: an SB3 zip's weights-only
@@ -165,7 +178,7 @@ def export_bundle(store: Store, out: str | os.PathLike[str], *, profile: str | N
                           "export into a new or empty directory, or into a bundle")
     if out.is_dir() and (out / DB_FILE).resolve() == Path(store.url.removeprefix("sqlite:///")).resolve():
         raise BundleError(f"{out} is the database being exported")
-    ids = select_runs(store, profile=profile, exps=exps, run_ids=run_ids)
+    ids = select_runs(store, profile=profile, exps=exps, run_ids=run_ids, queued=queued)
     runs = _run_rows(store, ids)
     files, left = _export_files(store, ids, runs, reduce_model or _default_reduce)
     fresh = not out.exists() or not any(out.iterdir())
