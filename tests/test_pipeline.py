@@ -85,6 +85,20 @@ def test_train_kill_resume_evaluate(tmp_path, sig):
     if sig == signal.SIGKILL:
         assert "stale" in r.output
 
+    # not finished: its model is not evaluated yet, one of its saved checkpoints is
+    r = _cli(tmp_path, "evaluate", "--run", str(run["id"]), "--profile", "smoke", "--no-plot")
+    assert r.exit_code == 2 and "not finished" in r.output and "--step" in r.output, r.output
+    con = _db(tmp_path)
+    first = con.execute("select min(step) from artifacts where run_id=? and kind='checkpoint'",
+                        (run["id"],)).fetchone()[0]
+    con.close()
+    r = _cli(tmp_path, "evaluate", "--run", str(run["id"]), "--step", str(first), "--profile", "smoke", "--no-plot")
+    assert r.exit_code == 0, r.output
+    con = _db(tmp_path)
+    (cfg,) = con.execute("select config from runs where kind='evaluation'").fetchone()
+    assert json.loads(cfg)["policy_step"] == first
+    con.close()
+
     r = _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "1200",
              "--seed", "3", "--resume")
     assert r.exit_code == 0, r.output
@@ -111,7 +125,7 @@ def test_train_kill_resume_evaluate(tmp_path, sig):
     r = _cli(tmp_path, "evaluate", "--run", str(run["id"]), "--profile", "smoke")
     assert r.exit_code == 0, r.output
     con = _db(tmp_path)
-    ev = con.execute("select * from runs where kind='evaluation'").fetchone()
+    ev = con.execute("select * from runs where kind='evaluation' order by id desc").fetchone()
     assert ev["parent_run_id"] == run["id"] and ev["status"] == "finished"
     res = con.execute("select * from eval_results where run_id=? order by state_index", (ev["id"],)).fetchall()
     assert [r["state_index"] for r in res] == list(range(6))

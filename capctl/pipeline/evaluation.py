@@ -37,8 +37,9 @@ def _resolve(store: Store, matrix: Matrix, *, exp: str | None, controller: str |
         src = repo.get_run(store, run_id)
         if src.kind not in ("expert", "learner"):
             raise UserError(f"run {run_id} is a {src.kind} run; only expert and learner runs can be evaluated")
-        if src.status != "finished":
-            raise UserError(f"run {run_id} is {src.status}, not finished: resume it first")
+        if src.status != "finished" and step is None:  # a saved checkpoint is what it is, mid-run too
+            raise UserError(f"run {run_id} is {src.status}, not finished: evaluate it once it finishes, "
+                            "or one of its checkpoints now with --step")
         e = matrix.experiment(src.experiment.key)
         spec = env_spec_from_dict(src.config["env"], matrix.env.model_path.parent)
         if profile is not None and matrix.profile(profile).eval_horizon_s is not None:
@@ -78,7 +79,8 @@ def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller
     """Evaluate a baseline controller (``exp`` + ``controller``) or a trained run (``run_id``).
 
     ``step``: evaluate the run's weights at that step (a checkpoint, or the final weights at the
-    run's last step, :func:`model_candidates`) instead of the model it hands on. Such an evaluation
+    run's last step, :func:`model_candidates`) instead of the model it hands on; a checkpoint of a
+    run still training (or interrupted) too. Such an evaluation
     records ``policy_step`` in its config; the reports never take it for the run's own.
     ``figure``: write the trace figure (capctl.report.traces.write_evaluation_figure) once it is stored."""
     e, spec, label, src, cfg = _resolve(store, matrix, exp=exp, controller=controller, run_id=run_id,
