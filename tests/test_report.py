@@ -508,6 +508,8 @@ def test_80_columns_no_cell_is_cut(results, ids, monkeypatch):
             r = runner.invoke(app, ["--results", str(results), *args], terminal_width=80)
             assert r.exit_code == 0, (args, r.output)
             assert "…" not in r.output, (terminal, args, r.output)
+            if args[-1] == "expert-buffer":  # text in brackets is the title's, not rich markup
+                assert "[imitation]" in r.output, r.output
             if terminal or args[0] != "runs":
                 assert not _wide_lines(r.output), (terminal, args, _wide_lines(r.output))
     # piped, the run list is one line per run (parseable with grep / awk), whatever its width

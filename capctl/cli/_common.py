@@ -146,9 +146,11 @@ def show_frame(df, fmt: str = "rich", out: Path | None = None, selectors: dict[s
         tail()
         return True
     if fmt == "rich":
+        from rich.markup import escape
+
         console.print(tables.rich_table(df))
         for note in df.attrs.get("notes", []):
-            console.print(f"[dim]{note}[/]", highlight=False)
+            console.print(f"[dim]{escape(note)}[/]", highlight=False)
         tail()
         return True
     local = df.copy()

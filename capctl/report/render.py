@@ -66,7 +66,8 @@ def rich_table(df: pd.DataFrame):
 
     cols, cells = _cells(df)
     paper = any(c.endswith(" paper") for c in cols)
-    t = Table(title=df.attrs.get("title", ""), title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True,
+    # the title as it is written (Text, not markup: "[imitation] ..." is a section of experiments.toml)
+    t = Table(title=Text(df.attrs.get("title", "")), title_justify="left", box=box.SIMPLE_HEAD, collapse_padding=True,
               caption="each metric: measured / paper / measured - paper" if paper else None, caption_justify="left")
     idx = {c: i for i, c in enumerate(cols)}
     shown = [c for c in cols if not (c.endswith(" paper") or c.endswith(" diff") or c in ("runs", "evals"))]
