@@ -87,7 +87,7 @@ def test_train_kill_resume_evaluate(tmp_path, sig):
 
     # not finished: its model is not evaluated yet, one of its saved checkpoints is
     r = _cli(tmp_path, "evaluate", "--run", str(run["id"]), "--profile", "smoke", "--no-plot")
-    assert r.exit_code == 2 and "not finished" in r.output and "--step" in r.output, r.output
+    assert r.exit_code == 2 and "not finished" in r.output and "checkpoints now" in r.output, r.output
     con = _db(tmp_path)
     first = con.execute("select min(step) from artifacts where run_id=? and kind='checkpoint'",
                         (run["id"],)).fetchone()[0]

@@ -39,7 +39,7 @@ def _resolve(store: Store, matrix: Matrix, *, exp: str | None, controller: str |
             raise UserError(f"run {run_id} is a {src.kind} run; only expert and learner runs can be evaluated")
         if src.status != "finished" and step is None:  # a saved checkpoint is what it is, mid-run too
             raise UserError(f"run {run_id} is {src.status}, not finished: evaluate it once it finishes, "
-                            "or one of its checkpoints now with --step")
+                            "or one of its saved checkpoints now, by its step")
         e = matrix.experiment(src.experiment.key)
         spec = env_spec_from_dict(src.config["env"], matrix.env.model_path.parent)
         if profile is not None and matrix.profile(profile).eval_horizon_s is not None:
