@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -169,6 +170,9 @@ def test_same_seed_same_result(tmp_path):
                                       (400, "clock/train_s")], clocks
     curves = [[x for x in c if not x[1].startswith("clock/")] for c in curves]
     assert curves[0] == curves[1] and curves[0]
+    r = _cli(tmp_path, "runs", "show", "1", "--no-config")  # the clock, as times
+    assert r.exit_code == 0 and re.search(r"trained for +0:00:\d\d \(its clock", r.output), r.output
+    assert re.search(r"clock/unix_s +2 +20\d\d-\d\d-\d\d \d\d:\d\d:\d\d UTC", r.output), r.output
     cfg = con.execute("select config_hash, git_commit, versions from runs").fetchall()
     assert cfg[0][0] == cfg[1][0] and "torch" in cfg[0][2]
     from capctl.provenance import cpu  # and where it ran: the same code may differ in the last digits elsewhere

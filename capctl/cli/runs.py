@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from datetime import UTC, datetime
 from typing import Annotated
 
 import typer
@@ -101,6 +102,11 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
             console.print(f"  {k:16s} {v}", highlight=False, soft_wrap=k != "error")
     console.print(f"  {'experiment':16s} {r.experiment.key}: {r.experiment.description}", highlight=False)
     console.print(f"  {'versions':16s} " + ", ".join(f"{k} {v}" for k, v in r.versions.items()), highlight=False)
+    from capctl.store.queries import CLOCK_TRAIN
+
+    trained = next((last for name, _, last in metrics if name == CLOCK_TRAIN), None)
+    if trained is not None:
+        console.print(f"  {'trained for':16s} {_clock_text(trained)} (its clock, over the steps kept)", highlight=False)
     if r.artifacts:
         from rich import box
 
@@ -119,7 +125,7 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
         for col in ("name", "points", "last"):
             t.add_column(col, no_wrap=col != "name", overflow="fold", justify="left" if col == "name" else "right")
         for name, n, last in metrics:
-            t.add_row(name, str(n), f"{last:.6g}")
+            t.add_row(name, str(n), _last(name, last))
         console.print(t)
     if r.evaluations:
         from capctl.pipeline import _row_dict
@@ -127,3 +133,20 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
         print_rows([_row_dict(e) for e in r.evaluations], "evaluation")
     if config:
         console.print_json(json.dumps(r.config))
+
+
+def _clock_text(seconds: float) -> str:
+    m, sec = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}"
+
+
+def _last(name: str, value: float) -> str:
+    """A curve's last value as the metrics table shows it: the training clock as a time."""
+    from capctl.store.queries import CLOCK_TRAIN, CLOCK_UNIX
+
+    if name == CLOCK_UNIX:
+        return datetime.fromtimestamp(value, UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    if name == CLOCK_TRAIN:
+        return _clock_text(value)
+    return f"{value:.6g}"
