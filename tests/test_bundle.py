@@ -166,7 +166,8 @@ def test_the_bundle_carries_each_trainings_clock(source, full, ids):
             assert times == sorted(times), clock
             secs = queries.metric_series(src, rid, queries.CLOCK_TRAIN)[1]
             assert len(secs) == len(clock) and all(b > a > 0 for a, b in zip(secs, secs[1:])), secs
-            assert secs[-1] <= times[-1] - times[0] + secs[0] + 1e-6, (secs, times)  # the clocks agree
+            # the clocks agree (to the microseconds between reading the wall clock and the monotonic one)
+            assert secs[-1] - secs[0] == pytest.approx(times[-1] - times[0], abs=0.01), (secs, times)
             [(bid,)] = _q(full, "select id from runs where kind=?", kind)  # one of each (the ids differ)
             assert not _q(full, "select id from artifacts where run_id=? and kind='checkpoint'", bid)
             assert queries.run_clock(bun, bid) == clock
