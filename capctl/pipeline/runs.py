@@ -19,10 +19,9 @@ from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
 from capctl.store.db import Store
-from capctl.store.queries import CLOCK_TRAIN, CLOCK_UNIX
+from capctl.store.queries import CLOCK_TRAIN, CLOCK_UNIX, train_seconds
 
 Progress = Callable[[int, int], None]
-
 
 
 @dataclass
@@ -172,9 +171,9 @@ class RunRecorder:
         """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed. The
         training clock starts here, from the seconds recorded at the step it resumes from."""
         if self.trains:  # an expert or a learner (an evaluation has its started_at and ended_at)
-            kept = repo.metrics_of(self.store, self.run_id, CLOCK_TRAIN)  # a resume cut them back to its step
+            kept = train_seconds(self.store, self.run_id)  # a resume cut the clock back to its step
             # a run resumed from a checkpoint of before the clock has no training seconds to go on from
-            base = kept[-1][2] if kept else (0.0 if steps_done() == 0 else None)
+            base = kept if kept is not None else (0.0 if steps_done() == 0 else None)
             self._clock = (time.monotonic(), base)
         try:
             with sigterm_as_interrupt():

@@ -64,6 +64,12 @@ def queued_ids(store: Store) -> list[int]:
         return list(s.scalars(select(Job.id).where(Job.status == "queued")))
 
 
+def done_run_ids(store: Store) -> set[int]:
+    """The runs the done jobs made (or found already finished: an imported run)."""
+    with store.session() as s:
+        return set(s.scalars(select(Job.run_id).where(Job.status == "done", Job.run_id.is_not(None))))
+
+
 def ready_ids(store: Store, stages: Iterable[str] | None = None, limit: int = 20,
               first: Sequence[str] = ()) -> list[int]:
     """The oldest queued jobs (of these stages) whose dependencies are all done, oldest first; jobs

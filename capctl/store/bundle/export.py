@@ -31,18 +31,13 @@ from capctl.store.bundle.rows import (
     is_bundle,
 )
 from capctl.store.db import Store, utcnow
-from capctl.store.models import SCHEMA_VERSION, Artifact, Job
+from capctl.store.jobs import done_run_ids
+from capctl.store.models import SCHEMA_VERSION, Artifact
 
 
 def _horizon(run: dict[str, Any]) -> float | None:
     h = run["config"].get("horizon_s", (run["config"].get("env") or {}).get("eval_horizon_s"))
     return None if h is None else float(h)
-
-
-def queued_runs(store: Store) -> set[int]:
-    """The runs the queue's done jobs made (or found already finished: an imported run)."""
-    with store.session() as s:
-        return set(s.scalars(select(Job.run_id).where(Job.status == "done", Job.run_id.is_not(None))))
 
 
 def select_runs(store: Store, *, profile: str | None = None, exps: Iterable[str] | None = None,
@@ -52,7 +47,7 @@ def select_runs(store: Store, *, profile: str | None = None, exps: Iterable[str]
     ``run_ids``: these runs. Otherwise every finished expert, rollout and learner of ``profile``
     and of the experiments ``exps`` (all when None), and the baseline controllers' evaluations of
     those experiments at that profile (their ``profile``, or the horizon T of a selected run);
-    ``queued``: of those, only the runs the queue's done jobs made (:func:`queued_runs`: a
+    ``queued``: of those, only the runs the queue's done jobs made (``jobs.done_run_ids``: a
     campaign's, not the checks and trials trained beside it in the same database).
     """
     runs = _run_rows(store)
@@ -68,7 +63,7 @@ def select_runs(store: Store, *, profile: str | None = None, exps: Iterable[str]
     else:
         pool = list(runs.values())
         if queued:
-            made = queued_runs(store)
+            made = done_run_ids(store)
             pool = [r for r in pool if r["id"] in made]
         ok = [r for r in pool if r["status"] == "finished"
               and (exps is None or r["experiment"]["key"] in exps)]
