@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -546,3 +547,38 @@ def test_status_names_the_jobs_a_free_worker_takes_next_in_its_order(store, resu
     assert queue.claim(store, "w").id == exp_job
     r = CliRunner().invoke(app, ["--results", str(results), "status"])
     assert "next: none ready; 1 queued job(s) wait for the running ones" in " ".join(r.output.split()), r.output
+
+
+def test_a_budget_changed_under_done_jobs_queues_the_new_budgets_jobs_and_those_downstream(store, results, tmp_path):
+    """An expert job's arguments hold no budget (the matrix says it when the job runs). After
+    ``[profiles.P.experiment_timesteps]`` changes an experiment's budget, queuing again finds its done
+    expert job of the old budget and supersedes it: the new budget's expert job, its evaluation and
+    its rollout are queued (the rollout follows through its dependency), the old jobs and runs stay,
+    and queuing under either matrix again adds nothing."""
+    m = load_matrix()
+    stages = ["expert", "rollout", "evaluate"]
+    first = queue.expand(store, m, experiments=["1"], stages=stages, profile="smoke")
+    assert first.created == 4  # pd evaluation, expert, its evaluation, rollout
+    assert queue.work(store, m, worker="t", poll_s=0.05) == 4
+    text = (ROOT / "experiments.toml").read_text()
+    assert "[profiles.smoke]\n" in text
+    own = tmp_path / "experiments.toml"
+    own.write_text(text.replace("[profiles.smoke]\n",
+                                '[profiles.smoke.experiment_timesteps]\n"1" = 800\n\n[profiles.smoke]\n', 1))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+    m800 = load_matrix(own)
+    second = queue.expand(store, m800, experiments=["1"], stages=stages, profile="smoke")
+    jobs = queue.jobs(store)
+    new = [j for j in jobs if j.id not in first.jobs]
+    assert second.created == 3 and sorted(j.stage for j in new) == ["evaluate", "expert", "rollout"]
+    assert {j.status for j in new} == {"queued"} and {j.status for j in jobs if j.id in first.jobs} == {"done"}
+    pd = [j.id for j in jobs if j.label == "evaluate pd exp 1"]
+    assert pd == [j for j in second.jobs if j in first.jobs]  # PD's evaluation is what it was
+    assert queue.work(store, m800, worker="t", poll_s=0.05) == 3
+    experts = sorted((r.config["total_timesteps"], r.timesteps_done) for r in repo.list_runs(store, kind="expert"))
+    assert experts == [(600, 600), (800, 800)]
+    rollouts = repo.list_runs(store, kind="rollout")
+    parents = {repo.get_run(store, r.parent_run_id).config["total_timesteps"] for r in rollouts}
+    assert len(rollouts) == 2 and parents == {600, 800}  # each budget's expert rolled out
+    assert queue.expand(store, m800, experiments=["1"], stages=stages, profile="smoke").created == 0
+    assert queue.expand(store, m, experiments=["1"], stages=stages, profile="smoke").created == 0

@@ -19,7 +19,7 @@ themselves are kept for the studies, tests and docs that reach them there.
 
 from capctl.config import env_spec_from_dict, env_spec_to_dict
 from capctl.pipeline.evaluation import _row_dict as _row_dict
-from capctl.pipeline.evaluation import evaluate, evaluation_config, stored_evaluation
+from capctl.pipeline.evaluation import evaluate, evaluation_config, evaluation_identity, stored_evaluation
 from capctl.pipeline.experts import default_trainer, expert_config, train_expert, train_experts_lockstep
 from capctl.pipeline.learners import (
     LEARNER_TRAINERS,
@@ -48,7 +48,7 @@ from capctl.pipeline.weights import model_candidates
 __all__ = [
     "EvalOutcome", "LEARNER_TRAINERS", "Progress", "RunRecorder", "TrainOutcome", "checkpoint_curve",
     "checkpoint_evaluations", "default_learner_trainer", "default_trainer", "env_spec_from_dict", "env_spec_to_dict",
-    "evaluate", "evaluation_config", "expert_config", "imitate", "imitate_lockstep", "learner_config",
-    "model_candidates", "ranked", "rollout", "rollout_config", "run_dir", "sigterm_as_interrupt", "start_run",
-    "stored_evaluation", "train_expert", "train_experts_lockstep", "validate", "validation_scores", "warn",
+    "evaluate", "evaluation_config", "evaluation_identity", "expert_config", "imitate", "imitate_lockstep",
+    "learner_config", "model_candidates", "ranked", "rollout", "rollout_config", "run_dir", "sigterm_as_interrupt",
+    "start_run", "stored_evaluation", "train_expert", "train_experts_lockstep", "validate", "validation_scores", "warn",
 ]

@@ -63,13 +63,24 @@ def stored_evaluation(store: Store, matrix: Matrix, *, exp: str | None = None, c
                       horizon_s: float | None = None) -> int | None:
     """The id of the finished evaluation :func:`evaluate` would find stored for these arguments (and
     return without evaluating), or None: none is stored, or the run is not finished yet."""
+    return evaluation_identity(store, matrix, exp=exp, controller=controller, run_id=run_id, profile=profile,
+                               horizon_s=horizon_s)[1]
+
+
+def evaluation_identity(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,
+                        run_id: int | None = None, profile: str | None = None,
+                        horizon_s: float | None = None) -> tuple[str | None, int | None]:
+    """``(config hash, stored id)`` of the evaluation :func:`evaluate` would make for these arguments:
+    the hash None where they do not resolve yet (the run is not finished), the id None where that
+    evaluation is not stored (:func:`stored_evaluation`)."""
     try:
         *_, cfg = _resolve(store, matrix, exp=exp, controller=controller, run_id=run_id, profile=profile,
                            horizon_s=horizon_s, step=None)
     except UserError:
-        return None
-    done = repo.find_run(store, repo.config_hash(cfg), "evaluation", ["finished"])
-    return done.id if done is not None else None
+        return None, None
+    h = repo.config_hash(cfg)
+    done = repo.find_run(store, h, "evaluation", ["finished"])
+    return h, done.id if done is not None else None
 
 
 def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,

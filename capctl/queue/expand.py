@@ -1,5 +1,6 @@
 """The matrix as jobs: which runs the pipeline of an experiment needs, queued with their dependencies
-(idempotent: a job is keyed by its stage, arguments and dependencies)."""
+(idempotent: a job is keyed by its stage, arguments and dependencies, and a done job whose run is not
+what those arguments make now is superseded by the job of the new config)."""
 
 from __future__ import annotations
 
@@ -39,10 +40,13 @@ def _key(stage: str, spec: dict[str, Any], deps: Sequence[int]) -> str:
 
 
 def add_job(store: Store, stage: str, experiment: str, label: str, spec: dict[str, Any],
-            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None) -> tuple[int, bool]:
-    """Queue a job (or find the identical one); ``(id, created)``. ``done_run`` adds it as done."""
+            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None,
+            makes: str | None = None) -> tuple[int, bool]:
+    """Queue a job (or find the identical one); ``(id, created)``. ``done_run`` adds it as done;
+    ``makes`` (the config hash of the run it makes now) supersedes a done job of the same arguments
+    whose run is of another config (:func:`capctl.store.jobs.add_job`)."""
     return jobs.add_job(store, _key(stage, spec, deps), stage, experiment, label, spec, deps=deps,
-                        max_attempts=max_attempts, done_run=done_run)
+                        max_attempts=max_attempts, done_run=done_run, makes=makes)
 
 
 def parse_experiments(matrix: Matrix, text: str) -> list[str]:
@@ -173,19 +177,19 @@ class _Adder:
 def _pd_job(add, store: Store, matrix: Matrix, exp: str, profile: str) -> int:
     from capctl import pipeline
 
-    done = pipeline.stored_evaluation(store, matrix, exp=exp, controller="pd", profile=profile)
+    makes, done = pipeline.evaluation_identity(store, matrix, exp=exp, controller="pd", profile=profile)
     return add("evaluate", exp, f"evaluate pd exp {exp}", {"exp": exp, "profile": profile, "controller": "pd"},
-               done_run=done)
+               done_run=done, makes=makes)
 
 
 def _evaluate_job(add, store: Store, matrix: Matrix, exp: str, label: str, profile: str, target: int) -> int:
     from capctl import pipeline
 
     dep = jobs.get_job(store, target)
-    done = (pipeline.stored_evaluation(store, matrix, run_id=dep.run_id, profile=profile)
-            if dep is not None and dep.status == "done" and dep.run_id is not None else None)
+    makes, done = (pipeline.evaluation_identity(store, matrix, run_id=dep.run_id, profile=profile)
+                   if dep is not None and dep.status == "done" and dep.run_id is not None else (None, None))
     return add("evaluate", exp, f"evaluate {label}", {"exp": exp, "profile": profile, "of": "dependency"},
-               deps=[target], done_run=done)
+               deps=[target], done_run=done, makes=makes)
 
 
 def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
@@ -204,11 +208,14 @@ def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: 
     if t is not None:
         spec["trainer"] = t
     cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, timesteps, t)
-    done = repo.find_run(store, repo.config_hash(cfg), "expert", ["finished"])
+    makes = repo.config_hash(cfg)
+    done = repo.find_run(store, makes, "expert", ["finished"])
     label = f"expert {algo}{'/' + reward if reward else ''} exp {exp} seed {seed}{f' ({t})' if t else ''}"
     if timesteps is not None:
         label += f" ({timesteps:,} steps)"
-    return add("expert", exp, label, spec, done_run=done.id if done else None), label
+    # the budget is not in the job's arguments (the matrix says it when the job runs), so a change of
+    # it reaches a done job through ``makes``: a job of the new budget, and new jobs downstream of it
+    return add("expert", exp, label, spec, done_run=done.id if done else None, makes=makes), label
 
 
 def _rollout_job(add, exp: str, seed: int, expert_job: int) -> int:

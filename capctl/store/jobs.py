@@ -9,6 +9,7 @@ out as detached rows (:class:`~capctl.store.models.Job`): read their attributes,
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -16,7 +17,7 @@ from sqlalchemy import and_, case, delete, exists, func, select, update
 from sqlalchemy.orm import aliased
 
 from capctl.store.db import Store, utcnow
-from capctl.store.models import Job, JobDep
+from capctl.store.models import Job, JobDep, Run
 
 __all__ = [
     "add_job", "get_job", "all_jobs", "running_jobs", "queued_ids", "ready_ids", "take", "requeue", "set_worker",
@@ -27,12 +28,24 @@ __all__ = [
 
 # ------------------------------------------------------------------------------------ adding, reading
 def add_job(store: Store, key: str, stage: str, experiment: str, label: str, spec: dict[str, Any],
-            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None) -> tuple[int, bool]:
-    """Queue a job under ``key`` (or find the one of that key); ``(id, created)``. ``done_run`` adds it as done."""
+            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None,
+            makes: str | None = None) -> tuple[int, bool]:
+    """Queue a job under ``key`` (or find the one of that key); ``(id, created)``. ``done_run`` adds it as done.
+
+    ``makes``: the config hash of the run the job makes now, where the queue knows it (an expert's, an
+    evaluation's). A job of ``key`` that is done with a run of another config (the matrix changed
+    under it: an experiment's budget, a horizon) is not what the arguments ask for any more: the job
+    of this config is queued (or found) under a key of its own, ``key`` and ``makes`` together, and
+    the jobs that depend on it follow, since a job's key holds its dependencies' ids. A queued or
+    running job of ``key`` makes what the matrix says when it runs, so it is the one."""
     with store.session() as s:
-        old = s.scalar(select(Job.id).where(Job.key == key))
+        old = s.execute(select(Job.id, Job.status, Run.config_hash).outerjoin(Run, Run.id == Job.run_id)
+                        .where(Job.key == key)).first()
+        if old is not None and makes is not None and old.status == "done" and old.config_hash not in (None, makes):
+            key = hashlib.sha256(f"{key}:{makes}".encode()).hexdigest()
+            old = s.execute(select(Job.id).where(Job.key == key)).first()
         if old is not None:
-            return old, False
+            return old.id, False
         now = utcnow()
         job = Job(key=key, stage=stage, experiment=experiment, label=label, spec=spec, max_attempts=max_attempts,
                   status="done" if done_run else "queued", run_id=done_run, created_at=now,
