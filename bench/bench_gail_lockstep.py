@@ -10,6 +10,12 @@ included, as for the baseline). Issue 19's target: >= 2.5 x at N = 8.
 ``--lean-baseline`` also times one lean learner (``trainer="lean"``, the single-run default) per
 repeat: lockstep against it is reported, no target.
 
+``--sb3adam`` (session 23) times ``lockstep-sb3adam``: the N learners' generators are
+``lean-sb3adam`` ones (SB3's per-tensor Adam, which the stack keeps), and the baseline is one
+``lean-sb3adam`` learner alone, the campaign's learner: what a worker's ``--lockstep N`` gains on
+phase 3's learners. Target: >= 1.3 x per run at N = 3 (what would take phase 3's learners, most of
+its hours, from ~30 core-hours to ~23).
+
 Each lockstep run also reports where its time went beside the stacked update: the relabeling of
 every sampled batch by each learner's own discriminator (``LearnerSAC.batch_rewards``) and the
 discriminators' rounds (``GailLearner.train_discriminator``), which stay one per learner.
@@ -18,7 +24,7 @@ Timed in wall clock and in CPU time of the process, both printed (see ``bench_ga
 machine whose cores are busy with other trainings, read the CPU-time ratio).
 
     python bench/bench_gail_lockstep.py [--n 4,8] [--timesteps 3000] [--pairs 2] [--lean-baseline]
-                                        [--learning-starts 1000] [--round 1000]
+                                        [--learning-starts 1000] [--round 1000] [--sb3adam]
 
 ``--pairs``: timed (SB3, lockstep) pairs per N, in alternating order (AB, BA, ...).
 ``--learning-starts`` overrides the preset's 1000 random steps (a long run is updates almost only:
@@ -38,6 +44,7 @@ from capctl.agents.gail_lockstep import LockstepGAIL  # noqa: E402
 from capctl.agents.lockstep import capture_rng  # noqa: E402
 
 TARGET_N8 = 2.5
+TARGET_SB3ADAM_N3 = 1.3
 
 
 def _timed(obj, name: str, acc: list[float]) -> None:
@@ -63,7 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--round", type=int, default=1000, help="gen_train_timesteps per GAIL round")
     ap.add_argument("--buffer", type=int, default=100_000)
     ap.add_argument("--lean-baseline", action="store_true", help="also time one lean learner per repeat")
+    ap.add_argument("--sb3adam", action="store_true", help="lockstep-sb3adam against one lean-sb3adam learner")
     args = ap.parse_args(argv)
+    base, gen = ("lean-sb3adam", "lean-sb3adam") if args.sb3adam else ("sb3", "lean")
+    base_name = "lean-sb3adam learner" if args.sb3adam else "SB3 learner"
     ns = [int(x) for x in args.n.split(",")]
     print(_util.machine_line())
     spec, algo, cfg, demos, tmp = setup(args.round)
@@ -79,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         gs, rngs = [], []
         relabel, disc = [0.0], [0.0]
         for s in range(n):
-            g = learner(spec, algo, cfg, demos, tmp, seed=s, steps=steps, trainer="lean", buffer=args.buffer,
+            g = learner(spec, algo, cfg, demos, tmp, seed=s, steps=steps, trainer=gen, buffer=args.buffer,
                         learning_starts=args.learning_starts)
             rngs.append(capture_rng())
             _timed(g.gen, "batch_rewards", relabel)
@@ -94,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         shares.clear()
         for r in range(args.pairs):
             for which in ("sb3", "lockstep") if r % 2 == 0 else ("lockstep", "sb3"):
-                times[which].append(timed((lambda: single("sb3")) if which == "sb3" else (lambda n=n: lockstep(n))))
+                times[which].append(timed((lambda: single(base)) if which == "sb3" else (lambda n=n: lockstep(n))))
             if args.lean_baseline:
                 times["lean"].append(timed(lambda: single("lean")))
         pairs = [n * tp[1] / tl[1] for tp, tl in zip(times["sb3"], times["lockstep"])]
@@ -103,13 +113,14 @@ def main(argv: list[str] | None = None) -> int:
         dis = statistics.median(s[1] / s[2] for s in shares)
         print(f"  N={n}: of the lockstep run's wall time, relabeling the batches {rel:.1%}, the discriminators' "
               f"rounds {dis:.1%} (one per learner)", flush=True)
-        report(f"lockstep learners N={n:2d} per run vs SB3 learner", times, "sb3", "lockstep", steps, n,
-               TARGET_N8 if n == 8 else None)
+        target = (TARGET_SB3ADAM_N3 if n == 3 else None) if args.sb3adam else (TARGET_N8 if n == 8 else None)
+        report(f"lockstep{'-sb3adam' if args.sb3adam else ''} learners N={n:2d} per run vs {base_name}", times,
+               "sb3", "lockstep", steps, n, target)
         if times["lean"]:
             report(f"lockstep learners N={n:2d} per run vs lean learner", times, "lean", "lockstep", steps, n, None)
         med = {k: statistics.median(t[1] for t in v) for k, v in times.items() if v}
         rows.append((n, steps / med["sb3"], n * steps / med["lockstep"]))
-    print("\n| N | SB3 learner steps/s (CPU time) | lockstep steps/s per run (CPU time) | ratio |\n"
+    print(f"\n| N | {base_name} steps/s (CPU time) | lockstep steps/s per run (CPU time) | ratio |\n"
           "| ---: | ---: | ---: | ---: |")
     for n, sp, sl in rows:
         print(f"| {n} | {sp:.0f} | {sl:.0f} | {sl / sp:.2f} |")

@@ -275,14 +275,21 @@ def test_trainer_is_checked(matrix, demos, tmp_path):
 T, ROUND = 200, 40
 
 
+@pytest.fixture(scope="module", params=["lean", "lean-sb3adam"])
+def generator(request):
+    """The single learners' generator: ``lean`` (fused Adam), whose models ``lockstep`` stacks, or
+    ``lean-sb3adam`` (SB3's per-tensor Adam), whose models ``lockstep-sb3adam`` stacks."""
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def learners_alone(matrix, demos, tmp_path_factory):
+def learners_alone(matrix, demos, tmp_path_factory, generator):
     """Three single lean learners: exp 1 seeds 0 and 1, exp 2 seed 2 with one round less (so the last
     round of the lockstep run trains two of its three)."""
     d = tmp_path_factory.mktemp("alone")
     out = []
     for seed, exp, total in ((0, "1", T), (1, "1", T), (2, "2", T - ROUND)):
-        g = _gail(matrix, demos, d, seed=seed, exp=exp, total=total, per_round=ROUND)
+        g = _gail(matrix, demos, d, seed=seed, exp=exp, total=total, per_round=ROUND, trainer=generator)
         stats = []
         while g.gen.num_timesteps + ROUND <= total:
             stats.append(g.round())
@@ -291,22 +298,27 @@ def learners_alone(matrix, demos, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def learners_lockstep(matrix, demos, tmp_path_factory):
+def learners_lockstep(matrix, demos, tmp_path_factory, generator):
     d = tmp_path_factory.mktemp("lockstep")
     gs, rngs, totals = [], [], []
     for seed, exp, total in ((0, "1", T), (1, "1", T), (2, "2", T - ROUND)):
-        gs.append(_gail(matrix, demos, d, seed=seed, exp=exp, total=total, per_round=ROUND))
+        gs.append(_gail(matrix, demos, d, seed=seed, exp=exp, total=total, per_round=ROUND, trainer=generator))
         rngs.append(capture_rng())  # the streams the single learner goes on drawing from
         totals.append(total)
     stats: dict[int, list] = {i: [] for i in range(3)}
     episodes: dict[int, list] = {i: [] for i in range(3)}
-    LockstepGAIL(gs, totals, rngs).learn(
+    lock = LockstepGAIL(gs, totals, rngs)
+    assert lock.lock.per_tensor == (generator == "lean-sb3adam")  # the Adam the models' optimizers are
+    lock.learn(
         on_episode=[lambda step, vals, i=i: episodes[i].append(step) for i in range(3)],
         on_round=lambda i, step, st: stats[i].append((step, st)))
     return gs, stats, episodes
 
 
-def test_lockstep_learners_equal_single_learners(learners_alone, learners_lockstep):
+def test_lockstep_learners_equal_single_learners(learners_alone, learners_lockstep, generator):
+    """Lockstep learners of ``lean`` generators (``lockstep``) or of ``lean-sb3adam`` ones
+    (``lockstep-sb3adam``) equal the single learners of that generator; their Adam stays the single
+    run's (fused or SB3's per-tensor), moments and step counts included."""
     gs, stats, _ = learners_lockstep
     for i, ((alone, alone_stats), g) in enumerate(zip(learners_alone, gs)):
         assert g.gen.num_timesteps == alone.gen.num_timesteps and g.gen._n_updates == alone.gen._n_updates > 0
@@ -325,6 +337,13 @@ def test_lockstep_learners_equal_single_learners(learners_alone, learners_lockst
         assert rb.pos == n
         np.testing.assert_allclose(rb.observations[:n], ra.observations[:n], atol=1e-4)
         np.testing.assert_array_equal(rb.dones[:n], ra.dones[:n])
+        for oa, ob in ((alone.gen.actor.optimizer, g.gen.actor.optimizer),
+                       (alone.gen.critic.optimizer, g.gen.critic.optimizer)):
+            assert bool(ob.param_groups[0]["fused"]) == bool(oa.param_groups[0]["fused"]) == (generator == "lean")
+            sa, sb = oa.state_dict()["state"], ob.state_dict()["state"]
+            assert sa.keys() == sb.keys() and all(sb[k]["step"] == sa[k]["step"] for k in sa)
+            for k in sa:
+                torch.testing.assert_close(sb[k]["exp_avg_sq"], sa[k]["exp_avg_sq"], rtol=1e-4, atol=1e-9)
     a, b = (_params(g.gen) for g in gs[:2])
     assert not torch.equal(a["actor.mu.weight"], b["actor.mu.weight"])  # different seeds differ
 
@@ -464,7 +483,7 @@ def test_lean_sb3adam_and_sb3_learners_save_identical_checkpoints(results):
     (["--learner", "ppo", "--trainer", "lean", "--timesteps", "2048"], "GAIL-PPO trains with SB3's own PPO"),
     (["--method", "bc", "--trainer", "sb3"], "BC trains with imitation's BC"),
     (["--exp", "1,2"], "only with --lockstep"),
-    (["--lockstep", "--trainer", "lean"], "leave --trainer out"),
+    (["--lockstep", "--trainer", "lean"], "--lockstep trains with its own trainer: lockstep"),
     (["--lockstep", "--learner", "ppo"], "GAIL-SAC learners"),
     (["--exp", "1,2", "--lockstep", "--rollout", "2"], "give one --exp"),
     (["--seeds", "0,0", "--lockstep"], "repeated item"),
@@ -502,21 +521,28 @@ def test_cli_lockstep_records_each_learner(results):
         assert ev is not None and ev[0] == "finished"
 
 
-def test_queue_groups_ready_learner_jobs_in_lockstep(results):
+@pytest.mark.parametrize(("trainer", "seeds"), [("lockstep", (7, 8)), ("lockstep-sb3adam", (9, 10))])
+def test_queue_groups_ready_learner_jobs_in_lockstep(results, trainer, seeds):
+    """Ready learner jobs of one lockstep trainer train as one lockstep call: ``lockstep`` (fused Adam)
+    or ``lockstep-sb3adam`` (SB3's per-tensor Adam, kept in the zips it saves), never the two together."""
     store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
     (rid,) = _db(results).execute("select id from runs where kind='rollout'").fetchone()
     ro, _ = queue.add_job(store, "rollout", "1", "rollout exp 1", {"exp": "1", "seed": 90}, done_run=rid)
     jobs = []
-    for seed in (7, 8):
+    for seed in seeds:
         spec = {"exp": "1", "method": "gail", "learner": "sac", "expert_buffer": None, "seed": seed,
-                "profile": "smoke", "trainer": "lockstep"}
+                "profile": "smoke", "trainer": trainer}
         jobs.append(queue.add_job(store, "imitate", "1", f"gail-sac exp 1 seed {seed}", spec, deps=[ro])[0])
+    other = {**spec, "trainer": {"lockstep": "lockstep-sb3adam"}.get(trainer, "lockstep")}
+    other_job, _ = queue.add_job(store, "imitate", "1", "the other lockstep trainer's", other, deps=[ro])
     expert_job, _ = queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None,
                                                                    "seed": 0, "profile": "smoke"})
     by_id = {j.id: j for j in queue.jobs(store)}
     assert queue._lockstep_key(by_id[jobs[0]]) == queue._lockstep_key(by_id[jobs[1]]) is not None
     assert queue._lockstep_key(by_id[jobs[0]]) != queue._lockstep_key(by_id[expert_job])
     assert queue._lockstep_key(by_id[expert_job]) is None  # queued with its default trainer (lean): alone
+    assert None is not queue._lockstep_key(by_id[other_job]) != queue._lockstep_key(by_id[jobs[0]])
+    queue.dequeue(store, load_matrix(), job_ids=[other_job])
     events = []
     queue.work(store, load_matrix(), worker="t", poll_s=0.05, lockstep=3,
                on_event=lambda what, job, detail: events.append((what, job.id, detail)))
@@ -525,8 +551,24 @@ def test_queue_groups_ready_learner_jobs_in_lockstep(results):
     assert all(done[j].status == "done" for j in jobs)
     for j in jobs:
         run = repo.get_run(store, done[j].run_id)
-        assert run.config["trainer"] == "lockstep" and run.status == "finished" and run.parent_run_id == rid
+        assert run.config["trainer"] == trainer and run.status == "finished" and run.parent_run_id == rid
+        (model,) = repo.artifacts_of(store, run.id, "model")
+        gen = SAC.load(repo.verified_artifact_path(store, model), device="cpu")
+        assert all(bool(opt.param_groups[0]["fused"]) == (trainer == "lockstep")
+                   for opt in (gen.actor.optimizer, gen.critic.optimizer, gen.ent_coef_optimizer))
     store.dispose()
+
+
+def test_cli_lockstep_sb3adam_alone_and_with_lockstep(results):
+    """``capctl imitate --trainer lockstep-sb3adam`` trains a lockstep group of one, and ``--lockstep
+    --trainer lockstep-sb3adam`` several: that trainer's identity, SB3's Adam in the zips."""
+    for args in (["--exp", "1", "--seed", "5"], ["--exp", "1", "--seeds", "13,14", "--lockstep"]):
+        r = _cli(results, "imitate", *args, "--trainer", "lockstep-sb3adam", "--profile", "smoke",
+                 "--timesteps", "400", "--no-evaluate")
+        assert r.exit_code == 0 and "finished" in r.output, r.output
+    rows = _db(results).execute("select seed, status from runs where kind='learner' and "
+                                "json_extract(config, '$.trainer') = 'lockstep-sb3adam' order by seed").fetchall()
+    assert [tuple(x) for x in rows if x[0] in (5, 13, 14)] == [(5, "finished"), (13, "finished"), (14, "finished")]
 
 
 def test_queued_lean_sb3adam_learner_trains_with_sb3s_adam(results, matrix):

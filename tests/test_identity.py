@@ -95,7 +95,8 @@ def current_configs(tmp_dir: Path) -> dict[str, dict]:
             name = f"learner/{profile}/{key}/{method}-{learner}/buffer{expert_buffer or 'all'}/rollout{rid}"
             # a GAIL-SAC learner under its plain name is the lean (fused Adam) one, the default until
             # issue 19's session 19; the default since (lean-sb3adam) and the others pinned beside it
-            trainers = ({"": "lean", "/trainer-lean-sb3adam": "lean-sb3adam", "/trainer-sb3": "sb3", "/default": None}
+            trainers = ({"": "lean", "/trainer-lean-sb3adam": "lean-sb3adam", "/trainer-sb3": "sb3", "/default": None,
+                         "/trainer-lockstep": "lockstep", "/trainer-lockstep-sb3adam": "lockstep-sb3adam"}
                         if (method, learner) == ("gail", "sac") else {"": None})
             for suffix, trainer in trainers.items():
                 lcfg, _ = pipeline.learner_config(store, m, exp=key, method=method, learner=learner,

@@ -12,7 +12,8 @@ computed as :class:`~capctl.agents.lean_sac.LeanSAC` computes it, run by run:
 * each run's losses are its own batch means; the sum over runs is back-propagated, which gives
   every run exactly its own gradient (the runs share no parameter);
 * Adam is PyTorch's fused Adam applied to each run's slices with that run's learning rate (the
-  linear 1e-3 -> 1e-4 schedule of its own budget);
+  linear 1e-3 -> 1e-4 schedule of its own budget), or, for models whose optimizers are SB3's own
+  per-tensor Adam (``lockstep-sb3adam`` learners), that Adam on each run's slices;
 * every random draw a single run takes (its policy's action noise, the replay-buffer indices,
   the actor's reparameterisation noise) comes from that run's own generators, in the single
   run's order, so a run trained in lockstep draws what it would have drawn alone.
@@ -185,19 +186,23 @@ class _Stack:
 
 
 class _Adam:
-    """PyTorch's fused Adam on each run's slices of stacked parameters, with per-run learning rates.
+    """PyTorch's fused Adam on each run's slices of stacked parameters, with per-run learning rates;
+    with ``per_tensor``, SB3's own per-tensor Adam instead (``lockstep-sb3adam`` learners).
 
     The moments live stacked like the parameters; runs that share a learning rate and a step count
-    (normally all of them) are updated by one fused call.
+    (normally all of them) are updated by one call. ``per_tensor`` runs the operations of SB3's Adam
+    (torch's single-tensor Adam on the CPU) on the stacked tensors whole, or on some runs' slices when
+    the runs' learning rates or step counts part (:meth:`_per_tensor_step`).
     """
 
     def __init__(self, params: list[th.Tensor], moments: list[tuple[th.Tensor, th.Tensor]], steps: list[float],
-                 betas: tuple[float, float], eps: float) -> None:
+                 betas: tuple[float, float], eps: float, per_tensor: bool = False, weight_decay: float = 0.0) -> None:
         self.params = params
         self.exp_avg = [m[0] for m in moments]
         self.exp_avg_sq = [m[1] for m in moments]
         self.steps = list(steps)  # per run
         self.betas, self.eps = betas, eps
+        self.per_tensor, self.weight_decay = per_tensor, weight_decay
         # per tensor, its N per-run views, made once (unbinding every step cost ~1.5 % of an N = 8
         # update); the gradients are new tensors every step (zero_grad sets them to None)
         self._views = [[t.unbind(0) for t in ts] for ts in ([p.data for p in params], self.exp_avg, self.exp_avg_sq)]
@@ -217,10 +222,39 @@ class _Adam:
             gs = [v for views in g_views for v in pick(views)]
             ms = [v for views in m_views for v in pick(views)]
             vs = [v for views in v_views for v in pick(views)]
-            st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
-            fused_adam_(ps, gs, ms, vs, st, lr=lr, betas=self.betas, eps=self.eps)
+            if self.per_tensor:
+                if len(idx) == n:  # the stacked tensors whole: the same operations on every element
+                    ps, gs = [p.data for p in self.params], [p.grad for p in self.params]
+                    ms, vs = self.exp_avg, self.exp_avg_sq
+                self._per_tensor_step(ps, gs, ms, vs, lr, step + 1.0)
+            else:
+                st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
+                fused_adam_(ps, gs, ms, vs, st, lr=lr, betas=self.betas, eps=self.eps)
             for i in idx:
                 self.steps[i] = step + 1.0
+
+    def _per_tensor_step(self, ps: list[th.Tensor], gs: list[th.Tensor], ms: list[th.Tensor], vs: list[th.Tensor],
+                         lr: float, step: float) -> None:
+        """``torch.optim.adam._single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable:
+        SB3's Adam on the CPU) on these tensors at step ``step``: each element goes through the
+        operations, with the scalars, that its own run's Adam applies to it, whether the tensors are
+        one run's slices or the stacked tensors whole (each operation is element-wise and computes an
+        element alike in its kernel's vectorised body and its scalar tail, as
+        :class:`~capctl.agents.lean_adam._Flat` relies on; ``tests/test_lockstep.py`` checks the
+        result against torch's Adam bit for bit, on whatever CPU runs the suite)."""
+        beta1, beta2 = self.betas
+        bias_correction1 = 1 - beta1**step
+        bias_correction2 = 1 - beta2**step
+        step_size = lr / bias_correction1
+        bias_correction2_sqrt = bias_correction2**0.5
+        with th.no_grad():
+            for p, g, m, v in zip(ps, gs, ms, vs, strict=True):
+                if self.weight_decay != 0:
+                    g = g.add(p, alpha=self.weight_decay)
+                m.lerp_(g, 1 - beta1)
+                v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+                denom = (v.sqrt() / bias_correction2_sqrt).add_(self.eps)
+                p.addcdiv_(m, denom, value=-step_size)
 
     def zero_grad(self) -> None:
         """As ``Optimizer.zero_grad()`` (set_to_none, what SB3 gets): backward then hands over its
@@ -257,6 +291,16 @@ class _RunView:
         return {k: v[i] for k, v in self.losses.items()}
 
 
+def per_tensor_adam(models: Sequence[SAC]) -> bool:
+    """Whether the models' optimizers are SB3's per-tensor Adam (``fused`` unset or False: a
+    ``lean-sb3adam`` learner's) rather than the fused kernel (LeanSAC's); all alike, or ValueError."""
+    kinds = {not opt.param_groups[0].get("fused") for m in models
+             for opt in (m.actor.optimizer, m.critic.optimizer, m.ent_coef_optimizer)}
+    if len(kinds) != 1:
+        raise ValueError("lockstep runs must share their Adam: all fused (LeanSAC's) or all SB3's per-tensor Adam")
+    return kinds.pop()
+
+
 class LockstepSAC:
     """Train N SB3 SAC models in lockstep (see the module docstring).
 
@@ -287,6 +331,7 @@ class LockstepSAC:
 
     def _stack(self) -> None:
         ms = self.models
+        self.per_tensor = per_tensor_adam(ms)
         self.actor = _Stack([[*_mlp_layers(m.actor.latent_pi), m.actor.mu, m.actor.log_std] for m in ms], True)
         self.n_latent = len(_mlp_layers(ms[0].actor.latent_pi))
         self.critic = [_Stack([_mlp_layers(m.critic.q_networks[q]) for m in ms], True) for q in range(2)]
@@ -303,7 +348,8 @@ class LockstepSAC:
                        for k in range(len(stack_tensors))]
             opt = get_opt(ms[0])
             g = opt.param_groups[0]
-            return _Adam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"])
+            return _Adam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"],
+                         per_tensor=self.per_tensor, weight_decay=g["weight_decay"])
 
         self._actor_params = lambda m: [*self._linear_params([*_mlp_layers(m.actor.latent_pi), m.actor.mu,
                                                               m.actor.log_std])]
@@ -316,7 +362,8 @@ class LockstepSAC:
         self.ent_opt = _Adam([self.log_alpha],
                              [(th.stack([e[0][0][0].reshape(()) for e in ent]), th.stack([e[0][0][1].reshape(())
                                                                                           for e in ent]))],
-                             [e[1] for e in ent], tuple(g["betas"]), g["eps"])
+                             [e[1] for e in ent], tuple(g["betas"]), g["eps"], per_tensor=self.per_tensor,
+                             weight_decay=g["weight_decay"])
         self._targets = [t for c in self.target for t in c.tensors()]
         self._critic_tensors = [t.data for c in self.critic for t in c.tensors()]
 

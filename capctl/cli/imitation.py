@@ -79,7 +79,9 @@ def imitate_cmd(
                                                                    "SB3's SAC update with less overhead, SB3's "
                                                                    "per-tensor Adam: SB3's learner bit for bit; "
                                                                    "the default) | lean (LeanSAC with fused Adam) "
-                                                                   "| sb3 (SB3's own SAC.train)")] = None,
+                                                                   "| sb3 (SB3's own SAC.train) | lockstep "
+                                                                   "| lockstep-sb3adam (stacked, fused or "
+                                                                   "SB3's Adam; with --lockstep too)")] = None,
     lockstep: Annotated[bool, typer.Option("--lockstep", help="train every --exp x --seeds GAIL-SAC learner in "
                                                               "one process, generators stacked (docs/lockstep.md)")
                         ] = False,
@@ -137,8 +139,10 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
 
     if not lockstep:
         raise UserError("several experiments or --seeds train together only with --lockstep")
-    if trainer is not None:
-        raise UserError("--lockstep is its own trainer: leave --trainer out")
+    if trainer not in (None, "lockstep", "lockstep-sb3adam"):
+        raise UserError("--lockstep trains with its own trainer: lockstep (fused Adam, the default) or "
+                        f"lockstep-sb3adam (SB3's Adam), not {trainer!r}")
+    trainer = trainer or "lockstep"
     if method != "gail" or learner != "sac":
         raise UserError("--lockstep trains GAIL-SAC learners (--method gail --learner sac)")
     exps = split_items(exp, "--exp")
@@ -154,8 +158,8 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
     for x in learners:  # validate every config before writing anything
         pipeline.learner_config(st, m, exp=x["exp"], method="gail", learner="sac", expert_buffer=expert_buffer,
                                 seed=x["seed"], profile=profile, timesteps=timesteps, rollout_run=rollout,
-                                trainer="lockstep")
+                                trainer=trainer)
     outs = with_progress(f"imitating {len(pairs)} learners in lockstep / gail-sac", lambda update:
                          pipeline.imitate_lockstep(st, m, learners=learners, profile=profile, timesteps=timesteps,
-                                                   resume=resume, force=force, progress=update))
+                                                   resume=resume, force=force, progress=update, trainer=trainer))
     return [(f"exp {e} seed {s}: ", out) for (e, s), out in zip(pairs, outs)]

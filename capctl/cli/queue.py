@@ -39,7 +39,7 @@ _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean, lockstep (w
                  "DDPG experts train alone: sb3 under sb3, else lean (SB3's DDPG bit for bit)")
 _LEARNER_TRAINER_HELP = ("the GAIL-SAC learners' trainer, if not --trainer's: lean-sb3adam (the lean update with "
                          "SB3's Adam: SB3's learner bit for bit, docs/imitation.md; the default), lean, lockstep, "
-                         "sb3")
+                         "lockstep-sb3adam (SB3's Adam, stacked: what run --lockstep N groups), sb3")
 
 
 @app.command("queue")

@@ -15,6 +15,10 @@ from capctl.store.db import Store
 if TYPE_CHECKING:
     from capctl.pipeline.learners import _LearnerRow
 
+#: a lockstep learner's trainer -> the single run's generator it builds (whose models
+#: :class:`~capctl.agents.lockstep.LockstepSAC` stacks; their optimizers say its Adam)
+LOCKSTEP_GENERATOR = {"lockstep": "lean", "lockstep-sb3adam": "lean-sb3adam"}
+
 
 @dataclass
 class _GailRun:
@@ -85,7 +89,7 @@ def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:
     algo_spec, trainer = lspec.algo, lspec.trainer
     g = build_gail(algo_spec, cfg["learner"], row.spec, row.demos, row.icfg, seed=cfg["seed"],
                    total_timesteps=total, log_dir=row.rdir / "log", buffer_size=algo_spec.buffer_size,
-                   learning_starts=algo_spec.learning_starts, trainer="lean" if trainer == "lockstep" else trainer)
+                   learning_starts=algo_spec.learning_starts, trainer=LOCKSTEP_GENERATOR.get(trainer, trainer))
     run_id = row.run_id
     if row.resumed:
         _resume_gail(store, run_id, g)

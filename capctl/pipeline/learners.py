@@ -12,14 +12,14 @@ from typing import Any
 
 from capctl.config import Matrix, env_spec_from_dict
 from capctl.errors import UserError
-from capctl.pipeline.gail import _gail_run, _GailRun
+from capctl.pipeline.gail import LOCKSTEP_GENERATOR, _gail_run, _GailRun
 from capctl.pipeline.rollouts import restore_rollout_files
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run
 from capctl.runs import ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
-LEARNER_TRAINERS = {"sac": ("lean", "sb3", "lockstep", "lean-sb3adam"), "ppo": ("sb3",)}
+LEARNER_TRAINERS = {"sac": ("lean", "sb3", "lockstep", "lean-sb3adam", "lockstep-sb3adam"), "ppo": ("sb3",)}
 
 
 def default_learner_trainer(method: str, learner: str) -> str | None:
@@ -158,16 +158,18 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
 
     ``trainer``: the GAIL-SAC generator's update, ``"lean-sb3adam"`` (the default: the lean update with
     SB3's per-tensor Adam, SB3's learner bit for bit), ``"lean"`` (fused Adam) or ``"sb3"``; ``"lockstep"``
-    trains it as a lockstep group of one (:func:`imitate_lockstep`).
+    (fused Adam) and ``"lockstep-sb3adam"`` (SB3's Adam) train it as a lockstep group of one
+    (:func:`imitate_lockstep`).
     """
     from capctl.agents.bc import save_bc_policy, train_bc
 
     cfg, ro = learner_config(store, matrix, exp=exp, method=method, learner=learner, expert_buffer=expert_buffer,
                              seed=seed, profile=profile, timesteps=timesteps, rollout_run=rollout_run, trainer=trainer)
-    if cfg.get("trainer") == "lockstep":
+    if cfg.get("trainer") in LOCKSTEP_GENERATOR:
         return imitate_lockstep(store, matrix, learners=[{"exp": exp, "seed": seed, "expert_buffer": expert_buffer,
                                                           "rollout_run": ro.id}], profile=profile,
-                                timesteps=timesteps, resume=resume, force=force, progress=progress)[0]
+                                timesteps=timesteps, resume=resume, force=force, progress=progress,
+                                trainer=cfg["trainer"])[0]
     row = _open_learner(store, matrix, cfg, ro, resume=resume, force=force)
     if isinstance(row, TrainOutcome):
         return row
@@ -196,20 +198,24 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
 
 def imitate_lockstep(store: Store, matrix: Matrix, *, learners: list[dict[str, Any]], profile: str = "quick",
                      timesteps: int | None = None, resume: bool | str = False, force: bool = False,
-                     progress: Progress | None = None) -> list[TrainOutcome]:
+                     progress: Progress | None = None, trainer: str = "lockstep") -> list[TrainOutcome]:
     """Train GAIL-SAC learners in one process, their generators in lockstep (``capctl.agents.gail_lockstep``).
 
     ``learners``: one dict per learner, ``{"exp", "seed", "expert_buffer" (None: all), "rollout_run"
     (None: the experiment's newest expert rollouts)}``. Each is recorded as :func:`imitate` records one
     (its row, curve, checkpoints with discriminator and replay buffer, final SAC zip), with
     ``"trainer": "lockstep"`` in its config. Learners that already finished are reported, not retrained.
+    ``trainer``: ``"lockstep"`` (the generators' Adam fused, as ``lean``'s) or ``"lockstep-sb3adam"``
+    (SB3's own per-tensor Adam, as ``lean-sb3adam``'s: the update of the campaign's learners, stacked).
     """
+    if trainer not in LOCKSTEP_GENERATOR:
+        raise UserError(f"unknown lockstep trainer {trainer!r}; known: {', '.join(LOCKSTEP_GENERATOR)}")
     from capctl.agents.gail_lockstep import LockstepGAIL
     from capctl.agents.lockstep import capture_rng
 
     cfgs = [learner_config(store, matrix, exp=x["exp"], method="gail", learner="sac",
                            expert_buffer=x.get("expert_buffer"), seed=x["seed"], profile=profile,
-                           timesteps=timesteps, rollout_run=x.get("rollout_run"), trainer="lockstep")
+                           timesteps=timesteps, rollout_run=x.get("rollout_run"), trainer=trainer)
             for x in learners]
     hashes = [repo.config_hash(c) for c, _ in cfgs]
     if len(set(hashes)) != len(hashes):

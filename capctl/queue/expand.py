@@ -20,9 +20,10 @@ from capctl.store.db import Store
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 TRAINERS = ("lean", "lockstep", "sb3")
-#: a GAIL-SAC learner's trainers in a job: the experts' and ``lean-sb3adam`` (the lean update with SB3's
-#: per-tensor Adam: SB3's learner bit for bit, docs/imitation.md), which experts do not have
-LEARNER_TRAINERS = (*TRAINERS, "lean-sb3adam")
+#: a GAIL-SAC learner's trainers in a job: the experts', ``lean-sb3adam`` (the lean update with SB3's
+#: per-tensor Adam: SB3's learner bit for bit, docs/imitation.md) and ``lockstep-sb3adam`` (that
+#: update stacked, as ``lockstep`` stacks the fused one), which experts do not have
+LEARNER_TRAINERS = (*TRAINERS, "lean-sb3adam", "lockstep-sb3adam")
 #: what a GAIL-SAC learner job that names no trainer trains with: the learners' default when the
 #: trainer became part of a job. Jobs record any other trainer, the learners' default since issue 19
 #: (``lean-sb3adam``) included, so a job queued before that change means what it meant then.

@@ -71,15 +71,15 @@ class _Beat(threading.Thread):
 def _lockstep_key(job: Job) -> tuple | None:
     """Jobs with the same key train together in lockstep: SAC expert jobs of the same algorithm preset,
     reward, profile and budget override (the same network shapes and update rule), and GAIL-SAC
-    learner jobs of the same profile and budget override (their generators' preset is their experts',
-    the profile's SAC; any expert buffer: the discriminators stay separate). Only jobs queued with
-    the lockstep trainer: any other job trains alone, as its trainer says."""
+    learner jobs of the same profile, budget override and lockstep trainer (``lockstep``: fused Adam,
+    ``lockstep-sb3adam``: SB3's; their generators' preset is their experts', the profile's SAC; any
+    expert buffer: the discriminators stay separate). Only jobs queued with a lockstep trainer: any
+    other job trains alone, as its trainer says."""
     sp = job.spec
-    if sp.get("trainer") != "lockstep":
-        return None
-    if job.stage == "imitate" and sp.get("method") == "gail" and sp.get("learner") == "sac":
-        return ("imitate", sp["profile"], sp.get("timesteps"))
-    if job.stage != "expert" or sp.get("algo") != "sac":
+    if job.stage == "imitate" and sp.get("method") == "gail" and sp.get("learner") == "sac" and \
+            sp.get("trainer") in ("lockstep", "lockstep-sb3adam"):
+        return ("imitate", sp["profile"], sp.get("timesteps"), sp["trainer"])
+    if sp.get("trainer") != "lockstep" or job.stage != "expert" or sp.get("algo") != "sac":
         return None
     return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
 
@@ -153,7 +153,7 @@ def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbe
                 store, matrix, learners=[{"exp": j.spec["exp"], "seed": j.spec["seed"],
                                           "expert_buffer": j.spec["expert_buffer"],
                                           "rollout_run": _dep_run(store, j)} for j in group],
-                profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto")
+                profile=sp["profile"], timesteps=sp.get("timesteps"), resume="auto", trainer=sp["trainer"])
             return [o.run_id for o in outs]
 
         return _recorded(store, group, heartbeat_s, learners)

@@ -263,10 +263,11 @@ class RolloutSpec(_Spec):
         return cls(**cls._read(d))
 
 
-#: a learner's generator trainer -> the Adam its update is computed with: SB3's own (per tensor) or
-#: PyTorch's fused kernel (LeanSAC's, alone or in lockstep). GAIL-PPO and BC learners record no trainer
-#: (SB3's / imitation's own: per tensor).
-ADAM_OF_LEARNER_TRAINER = {"sb3": "per-tensor", "lean-sb3adam": "per-tensor", "lean": "fused", "lockstep": "fused"}
+#: a learner's generator trainer -> the Adam its update is computed with: SB3's own (per tensor, alone
+#: or in lockstep) or PyTorch's fused kernel (LeanSAC's, alone or in lockstep). GAIL-PPO and BC
+#: learners record no trainer (SB3's / imitation's own: per tensor).
+ADAM_OF_LEARNER_TRAINER = {"sb3": "per-tensor", "lean-sb3adam": "per-tensor", "lockstep-sb3adam": "per-tensor",
+                           "lean": "fused", "lockstep": "fused"}
 
 
 @dataclass(frozen=True)
@@ -313,9 +314,9 @@ class LearnerSpec(_Spec):
     @property
     def adam(self) -> str:
         """The Adam the generator's update is computed with (``ADAM_OF_LEARNER_TRAINER``): learners of
-        one Adam compute one update (SB3's and ``lean-sb3adam`` bit for bit; ``lean`` and ``lockstep``
-        the same fused update, stacked or alone), those of the two differ in rounding from the first
-        update on (docs/imitation.md)."""
+        one Adam compute one update (SB3's and ``lean-sb3adam`` bit for bit, ``lockstep-sb3adam`` the
+        same update stacked; ``lean`` and ``lockstep`` the same fused update, stacked or alone), those
+        of the two differ in rounding from the first update on (docs/imitation.md)."""
         return ADAM_OF_LEARNER_TRAINER.get(self.trainer, self.trainer)
 
     @classmethod
