@@ -191,8 +191,9 @@ class _Adam:
 
     The moments live stacked like the parameters; runs that share a learning rate and a step count
     (normally all of them) are updated by one call. ``per_tensor`` runs the operations of SB3's Adam
-    (torch's single-tensor Adam on the CPU) on the stacked tensors whole, or on some runs' slices when
-    the runs' learning rates or step counts part (:meth:`_per_tensor_step`).
+    (torch's single-tensor Adam on the CPU) on all runs' parameters laid out in one flat buffer
+    (:meth:`_lay_out_flat`), or on some runs' slices when the runs' learning rates or step counts
+    part (:meth:`_per_tensor_step`).
     """
 
     def __init__(self, params: list[th.Tensor], moments: list[tuple[th.Tensor, th.Tensor]], steps: list[float],
@@ -203,9 +204,31 @@ class _Adam:
         self.steps = list(steps)  # per run
         self.betas, self.eps = betas, eps
         self.per_tensor, self.weight_decay = per_tensor, weight_decay
+        self._flat: tuple[th.Tensor, ...] | None = None
+        if per_tensor:
+            self._lay_out_flat()
         # per tensor, its N per-run views, made once (unbinding every step cost ~1.5 % of an N = 8
         # update); the gradients are new tensors every step (zero_grad sets them to None)
         self._views = [[t.unbind(0) for t in ts] for ts in ([p.data for p in params], self.exp_avg, self.exp_avg_sq)]
+
+    def _lay_out_flat(self) -> None:
+        """SB3's Adam over all runs at once on one buffer each for the parameters, the two moments,
+        the gradients and the denominator (the stacked tensors become views of them), so that a step
+        is its six element-wise operations once, not once per tensor (as
+        :class:`~capctl.agents.lean_adam._Flat` lays out one run's optimizer)."""
+        sizes = [p.numel() for p in self.params]
+
+        def flat(tensors: list[th.Tensor]) -> tuple[th.Tensor, list[th.Tensor]]:
+            with th.no_grad():
+                buf = th.cat([t.detach().reshape(-1) for t in tensors])
+            return buf, [v.view_as(t) for v, t in zip(buf.split(sizes), tensors, strict=True)]
+
+        p_buf, p_views = flat(self.params)
+        for p, v in zip(self.params, p_views, strict=True):
+            p.data = v  # the same tensor objects (the stacks hold them), their values on the buffer
+        m_buf, self.exp_avg = flat(self.exp_avg)
+        v_buf, self.exp_avg_sq = flat(self.exp_avg_sq)
+        self._flat = (p_buf, m_buf, v_buf, th.empty_like(p_buf), th.empty_like(p_buf))
 
     def step(self, lrs: Sequence[float], runs: Sequence[int]) -> None:
         groups: dict[tuple[float, float], list[int]] = {}
@@ -213,6 +236,14 @@ class _Adam:
             groups.setdefault((float(lrs[i]), self.steps[i]), []).append(i)
         n = self.params[0].shape[0]
         p_views, m_views, v_views = self._views
+        if self._flat is not None and len(groups) == 1 and len(next(iter(groups.values()))) == n:
+            # every run at one learning rate and step count (the normal case): the buffers whole
+            (lr, step), = groups
+            p_buf, m_buf, v_buf, g_buf, d_buf = self._flat
+            th.cat([p.grad.reshape(-1) for p in self.params], out=g_buf)
+            self._per_tensor_step([p_buf], [g_buf], [m_buf], [v_buf], lr, step + 1.0, out=d_buf)
+            self.steps = [step + 1.0] * n
+            return
         g_views = [p.grad.unbind(0) for p in self.params]
         for (lr, step), idx in groups.items():
             # each run's own slices, tensor by tensor, exactly the tensors a single run's fused Adam
@@ -222,10 +253,7 @@ class _Adam:
             gs = [v for views in g_views for v in pick(views)]
             ms = [v for views in m_views for v in pick(views)]
             vs = [v for views in v_views for v in pick(views)]
-            if self.per_tensor:
-                if len(idx) == n:  # the stacked tensors whole: the same operations on every element
-                    ps, gs = [p.data for p in self.params], [p.grad for p in self.params]
-                    ms, vs = self.exp_avg, self.exp_avg_sq
+            if self.per_tensor:  # some runs' slices (their learning rates or step counts part)
                 self._per_tensor_step(ps, gs, ms, vs, lr, step + 1.0)
             else:
                 st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
@@ -234,14 +262,15 @@ class _Adam:
                 self.steps[i] = step + 1.0
 
     def _per_tensor_step(self, ps: list[th.Tensor], gs: list[th.Tensor], ms: list[th.Tensor], vs: list[th.Tensor],
-                         lr: float, step: float) -> None:
+                         lr: float, step: float, out: th.Tensor | None = None) -> None:
         """``torch.optim.adam._single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable:
         SB3's Adam on the CPU) on these tensors at step ``step``: each element goes through the
         operations, with the scalars, that its own run's Adam applies to it, whether the tensors are
-        one run's slices or the stacked tensors whole (each operation is element-wise and computes an
+        one run's slices or all runs' flat buffers (each operation is element-wise and computes an
         element alike in its kernel's vectorised body and its scalar tail, as
         :class:`~capctl.agents.lean_adam._Flat` relies on; ``tests/test_lockstep.py`` checks the
-        result against torch's Adam bit for bit, on whatever CPU runs the suite)."""
+        result against torch's Adam bit for bit, on whatever CPU runs the suite). ``out``: a buffer
+        for the denominator (one tensor given)."""
         beta1, beta2 = self.betas
         bias_correction1 = 1 - beta1**step
         bias_correction2 = 1 - beta2**step
@@ -253,7 +282,10 @@ class _Adam:
                     g = g.add(p, alpha=self.weight_decay)
                 m.lerp_(g, 1 - beta1)
                 v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-                denom = (v.sqrt() / bias_correction2_sqrt).add_(self.eps)
+                if out is None:
+                    denom = (v.sqrt() / bias_correction2_sqrt).add_(self.eps)
+                else:  # the same operations, into the buffer
+                    denom = th.sqrt(v, out=out).div_(bias_correction2_sqrt).add_(self.eps)
                 p.addcdiv_(m, denom, value=-step_size)
 
     def zero_grad(self) -> None:
