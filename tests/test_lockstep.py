@@ -221,20 +221,22 @@ def test_cli_lockstep_bad_input_exit_2_nothing_written(tmp_path, monkeypatch, ar
 
 @pytest.mark.parametrize("fused", [False, True])
 def test_stacked_adam_is_each_runs_own_adam_bit_for_bit(fused):
-    """The stacked Adam (``lockstep._Adam``) on each run's slices is that run's own torch Adam, bit for
+    """The stacked Adam (``lean_adam.StackedAdam``) on each run's slices is that run's own torch Adam, bit for
     bit: SB3's per-tensor Adam (``per_tensor``: ``lockstep-sb3adam``) or the fused kernel (LeanSAC's),
     with per-run learning rates, over several steps; the two Adams differ in the last bit."""
-    from capctl.agents.lockstep import _Adam
+    from capctl.agents.lean_adam import StackedAdam
 
     g = torch.Generator().manual_seed(0)
     n, shapes, lrs = 3, [(64, 64), (64,), (1,)], [1e-3, 1e-3, 5e-4]  # vectorised bodies and scalar tails
     stacked = [torch.randn((n, *s), generator=g).requires_grad_(True) for s in shapes]
     own = [[torch.nn.Parameter(t[i].detach().clone()) for t in stacked] for i in range(n)]
     opts = [torch.optim.Adam(ps, lr=lr, fused=fused) for ps, lr in zip(own, lrs)]
-    adam = _Adam(stacked, [(torch.zeros_like(t), torch.zeros_like(t)) for t in stacked], [0.0] * n,
-                 (0.9, 0.999), 1e-8, per_tensor=not fused)
-    other = _Adam([t.detach().clone() for t in stacked], [(torch.zeros_like(t), torch.zeros_like(t)) for t in stacked],
-                  [0.0] * n, (0.9, 0.999), 1e-8, per_tensor=fused)
+    def zeros():
+        return [(torch.zeros_like(t), torch.zeros_like(t)) for t in stacked]
+
+    adam = StackedAdam(stacked, zeros(), [0.0] * n, (0.9, 0.999), 1e-8, per_tensor=not fused)
+    other = StackedAdam([t.detach().clone() for t in stacked], zeros(), [0.0] * n, (0.9, 0.999), 1e-8,
+                        per_tensor=fused)
     for k in range(6):
         runs = [0, 2] if k == 3 else list(range(n))  # run 1 sits one step out: its step count parts
         grads = [torch.randn(t.shape, generator=g) * 1e-2 for t in stacked]

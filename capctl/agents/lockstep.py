@@ -40,7 +40,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 
 from capctl.agents.experts import HookDispatcher, TrainHooks
-from capctl.agents.lean_adam import fused_adam_
+from capctl.agents.lean_adam import StackedAdam, per_tensor_adam
 from capctl.agents.lean_sac import denormals_flushed
 
 __all__ = ["LockstepSAC", "RunRNG", "capture_rng", "compatible"]
@@ -185,116 +185,6 @@ class _Stack:
         return x
 
 
-class _Adam:
-    """PyTorch's fused Adam on each run's slices of stacked parameters, with per-run learning rates;
-    with ``per_tensor``, SB3's own per-tensor Adam instead (``lockstep-sb3adam`` learners).
-
-    The moments live stacked like the parameters; runs that share a learning rate and a step count
-    (normally all of them) are updated by one call. ``per_tensor`` runs the operations of SB3's Adam
-    (torch's single-tensor Adam on the CPU) on all runs' parameters laid out in one flat buffer
-    (:meth:`_lay_out_flat`), or on some runs' slices when the runs' learning rates or step counts
-    part (:meth:`_per_tensor_step`).
-    """
-
-    def __init__(self, params: list[th.Tensor], moments: list[tuple[th.Tensor, th.Tensor]], steps: list[float],
-                 betas: tuple[float, float], eps: float, per_tensor: bool = False, weight_decay: float = 0.0) -> None:
-        self.params = params
-        self.exp_avg = [m[0] for m in moments]
-        self.exp_avg_sq = [m[1] for m in moments]
-        self.steps = list(steps)  # per run
-        self.betas, self.eps = betas, eps
-        self.per_tensor, self.weight_decay = per_tensor, weight_decay
-        self._flat: tuple[th.Tensor, ...] | None = None
-        if per_tensor:
-            self._lay_out_flat()
-        # per tensor, its N per-run views, made once (unbinding every step cost ~1.5 % of an N = 8
-        # update); the gradients are new tensors every step (zero_grad sets them to None)
-        self._views = [[t.unbind(0) for t in ts] for ts in ([p.data for p in params], self.exp_avg, self.exp_avg_sq)]
-
-    def _lay_out_flat(self) -> None:
-        """SB3's Adam over all runs at once on one buffer each for the parameters, the two moments,
-        the gradients and the denominator (the stacked tensors become views of them), so that a step
-        is its six element-wise operations once, not once per tensor (as
-        :class:`~capctl.agents.lean_adam._Flat` lays out one run's optimizer)."""
-        sizes = [p.numel() for p in self.params]
-
-        def flat(tensors: list[th.Tensor]) -> tuple[th.Tensor, list[th.Tensor]]:
-            with th.no_grad():
-                buf = th.cat([t.detach().reshape(-1) for t in tensors])
-            return buf, [v.view_as(t) for v, t in zip(buf.split(sizes), tensors, strict=True)]
-
-        p_buf, p_views = flat(self.params)
-        for p, v in zip(self.params, p_views, strict=True):
-            p.data = v  # the same tensor objects (the stacks hold them), their values on the buffer
-        m_buf, self.exp_avg = flat(self.exp_avg)
-        v_buf, self.exp_avg_sq = flat(self.exp_avg_sq)
-        self._flat = (p_buf, m_buf, v_buf, th.empty_like(p_buf), th.empty_like(p_buf))
-
-    def step(self, lrs: Sequence[float], runs: Sequence[int]) -> None:
-        groups: dict[tuple[float, float], list[int]] = {}
-        for i in runs:
-            groups.setdefault((float(lrs[i]), self.steps[i]), []).append(i)
-        n = self.params[0].shape[0]
-        p_views, m_views, v_views = self._views
-        if self._flat is not None and len(groups) == 1 and len(next(iter(groups.values()))) == n:
-            # every run at one learning rate and step count (the normal case): the buffers whole
-            (lr, step), = groups
-            p_buf, m_buf, v_buf, g_buf, d_buf = self._flat
-            th.cat([p.grad.reshape(-1) for p in self.params], out=g_buf)
-            self._per_tensor_step([p_buf], [g_buf], [m_buf], [v_buf], lr, step + 1.0, out=d_buf)
-            self.steps = [step + 1.0] * n
-            return
-        g_views = [p.grad.unbind(0) for p in self.params]
-        for (lr, step), idx in groups.items():
-            # each run's own slices, tensor by tensor, exactly the tensors a single run's fused Adam
-            # gets (one call over the stacked tensors would vectorise across runs and round differently)
-            pick = (lambda views: views) if len(idx) == n else (lambda views, idx=idx: [views[i] for i in idx])
-            ps = [v for views in p_views for v in pick(views)]
-            gs = [v for views in g_views for v in pick(views)]
-            ms = [v for views in m_views for v in pick(views)]
-            vs = [v for views in v_views for v in pick(views)]
-            if self.per_tensor:  # some runs' slices (their learning rates or step counts part)
-                self._per_tensor_step(ps, gs, ms, vs, lr, step + 1.0)
-            else:
-                st = [th.tensor(step + 1.0)] * len(ps)  # read, not written, by the kernel
-                fused_adam_(ps, gs, ms, vs, st, lr=lr, betas=self.betas, eps=self.eps)
-            for i in idx:
-                self.steps[i] = step + 1.0
-
-    def _per_tensor_step(self, ps: list[th.Tensor], gs: list[th.Tensor], ms: list[th.Tensor], vs: list[th.Tensor],
-                         lr: float, step: float, out: th.Tensor | None = None) -> None:
-        """``torch.optim.adam._single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable:
-        SB3's Adam on the CPU) on these tensors at step ``step``: each element goes through the
-        operations, with the scalars, that its own run's Adam applies to it, whether the tensors are
-        one run's slices or all runs' flat buffers (each operation is element-wise and computes an
-        element alike in its kernel's vectorised body and its scalar tail, as
-        :class:`~capctl.agents.lean_adam._Flat` relies on; ``tests/test_lockstep.py`` checks the
-        result against torch's Adam bit for bit, on whatever CPU runs the suite). ``out``: a buffer
-        for the denominator (one tensor given)."""
-        beta1, beta2 = self.betas
-        bias_correction1 = 1 - beta1**step
-        bias_correction2 = 1 - beta2**step
-        step_size = lr / bias_correction1
-        bias_correction2_sqrt = bias_correction2**0.5
-        with th.no_grad():
-            for p, g, m, v in zip(ps, gs, ms, vs, strict=True):
-                if self.weight_decay != 0:
-                    g = g.add(p, alpha=self.weight_decay)
-                m.lerp_(g, 1 - beta1)
-                v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-                if out is None:
-                    denom = (v.sqrt() / bias_correction2_sqrt).add_(self.eps)
-                else:  # the same operations, into the buffer
-                    denom = th.sqrt(v, out=out).div_(bias_correction2_sqrt).add_(self.eps)
-                p.addcdiv_(m, denom, value=-step_size)
-
-    def zero_grad(self) -> None:
-        """As ``Optimizer.zero_grad()`` (set_to_none, what SB3 gets): backward then hands over its
-        gradients instead of adding them to zeroed ones (that add and zeroing cost ~4 % of an update)."""
-        for p in self.params:
-            p.grad = None
-
-
 def _opt_moments(opt: th.optim.Optimizer, params: Sequence[th.Tensor]) -> tuple[list[tuple], float]:
     """Adam's (exp_avg, exp_avg_sq) per parameter and its step count (zeros before the first step)."""
     out, step = [], 0.0
@@ -321,16 +211,6 @@ class _RunView:
 
     def last_losses(self, i: int) -> dict[str, th.Tensor]:
         return {k: v[i] for k, v in self.losses.items()}
-
-
-def per_tensor_adam(models: Sequence[SAC]) -> bool:
-    """Whether the models' optimizers are SB3's per-tensor Adam (``fused`` unset or False: a
-    ``lean-sb3adam`` learner's) rather than the fused kernel (LeanSAC's); all alike, or ValueError."""
-    kinds = {not opt.param_groups[0].get("fused") for m in models
-             for opt in (m.actor.optimizer, m.critic.optimizer, m.ent_coef_optimizer)}
-    if len(kinds) != 1:
-        raise ValueError("lockstep runs must share their Adam: all fused (LeanSAC's) or all SB3's per-tensor Adam")
-    return kinds.pop()
 
 
 class LockstepSAC:
@@ -373,14 +253,14 @@ class LockstepSAC:
         self._gamma = th.tensor([float(m.gamma) for m in ms]).reshape(-1, 1, 1)  # each run's own discount
         self._tau = [float(m.tau) for m in ms]
 
-        def adam(get_opt, stack_tensors, model_params) -> _Adam:
+        def adam(get_opt, stack_tensors, model_params) -> StackedAdam:
             per_run = [_opt_moments(get_opt(m), model_params(m)) for m in ms]
             moments = [(th.stack([_stored(pr[0][k][0]) for pr in per_run]).contiguous(),
                         th.stack([_stored(pr[0][k][1]) for pr in per_run]).contiguous())
                        for k in range(len(stack_tensors))]
             opt = get_opt(ms[0])
             g = opt.param_groups[0]
-            return _Adam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"],
+            return StackedAdam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"],
                          per_tensor=self.per_tensor, weight_decay=g["weight_decay"])
 
         self._actor_params = lambda m: [*self._linear_params([*_mlp_layers(m.actor.latent_pi), m.actor.mu,
@@ -391,7 +271,7 @@ class LockstepSAC:
                                self._critic_params)
         ent = [_opt_moments(m.ent_coef_optimizer, [m.log_ent_coef]) for m in ms]
         g = ms[0].ent_coef_optimizer.param_groups[0]
-        self.ent_opt = _Adam([self.log_alpha],
+        self.ent_opt = StackedAdam([self.log_alpha],
                              [(th.stack([e[0][0][0].reshape(()) for e in ent]), th.stack([e[0][0][1].reshape(())
                                                                                           for e in ent]))],
                              [e[1] for e in ent], tuple(g["betas"]), g["eps"], per_tensor=self.per_tensor,
