@@ -21,7 +21,7 @@ from torch.optim.adam import adam as functional_adam
 if TYPE_CHECKING:
     from stable_baselines3 import SAC
 
-__all__ = ["StackedAdam", "flat_targets", "fused_adam_", "per_tensor_adam"]
+__all__ = ["StackedAdam", "flat_targets", "fused_adam_", "per_tensor_adam", "single_tensor_adam_"]
 
 
 def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[th.Tensor],
@@ -32,6 +32,29 @@ def fused_adam_(params: list[th.Tensor], grads: list[th.Tensor], exp_avgs: list[
     th._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=lr, beta1=betas[0],
                     beta2=betas[1], weight_decay=weight_decay, eps=eps, maximize=False, grad_scale=None,
                     found_inf=None)
+
+
+def single_tensor_adam_(p: th.Tensor, g: th.Tensor, m: th.Tensor, v: th.Tensor, *, lr: float, beta1: float,
+                        beta2: float, eps: float, weight_decay: float, step: float,
+                        out: th.Tensor | None = None) -> None:
+    """``torch.optim.adam._single_tensor_adam``'s update of one tensor at step ``step`` (no amsgrad,
+    maximize, capturable or differentiable: SB3's Adam on the CPU), in place: each element goes
+    through its operations (``lerp_``, ``mul_``/``addcmul_``, ``sqrt``, ``div``, ``add_``,
+    ``addcdiv_``, each element-wise, and each computing an element the same way in its kernel's
+    vectorised body and its scalar tail; torch's own ``sqrt``, which is not correctly rounded on every
+    CPU, so no other ``sqrt`` would do) with its scalars, whatever tensor holds it: one parameter, a
+    flat buffer of several (:class:`_Flat`), N runs' stacked slices (:class:`StackedAdam`).
+    ``out``: a buffer for the denominator (else a new tensor)."""
+    if weight_decay != 0:
+        g = g.add(p, alpha=weight_decay)
+    m.lerp_(g, 1 - beta1)
+    v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+    bias_correction1 = 1 - beta1**step
+    bias_correction2 = 1 - beta2**step
+    step_size = lr / bias_correction1
+    bias_correction2_sqrt = bias_correction2**0.5
+    denom = th.sqrt(v, out=out).div_(bias_correction2_sqrt).add_(eps)  # (v.sqrt() / c).add_(eps)
+    p.addcdiv_(m, denom, value=-step_size)
 
 
 def _flat_views(tensors: list[th.Tensor]) -> tuple[th.Tensor, list[th.Tensor]]:
@@ -48,15 +71,13 @@ class _Flat:
     ~1.5 ms of a ~5 ms learner step on one core went to their Python and dispatch overhead).
 
     Each element goes through the same operations with the same scalars as in
-    ``torch.optim.adam._single_tensor_adam`` (``lerp_``, ``mul_``/``addcmul_``, ``sqrt``, ``div``,
-    ``add_``, ``addcdiv_``, each element-wise, and each computing an element the same way in its
-    kernel's vectorised body and its scalar tail; torch's own ``sqrt``, which is not correctly
-    rounded on every CPU, so no other ``sqrt`` would do), so the result is the per-tensor update's bit
-    for bit: ``tests/test_gail_trainers.py`` checks it against SB3's learner, on whatever CPU runs the
-    suite. The parameters stay the same ``nn.Parameter`` objects (their ``.data`` becomes a view),
-    the optimizer's state keeps one ``exp_avg`` / ``exp_avg_sq`` / ``step`` per parameter (the views),
-    so ``state_dict``, saving and loading are SB3's. Checked before each use (:meth:`valid`): a
-    loaded optimizer state or anything else that replaced a tensor is flattened afresh."""
+    ``torch.optim.adam._single_tensor_adam`` (:func:`single_tensor_adam_` on the buffers), so the
+    result is the per-tensor update's bit for bit: ``tests/test_gail_trainers.py`` checks it against
+    SB3's learner, on whatever CPU runs the suite. The parameters stay the same ``nn.Parameter``
+    objects (their ``.data`` becomes a view), the optimizer's state keeps one ``exp_avg`` /
+    ``exp_avg_sq`` / ``step`` per parameter (the views), so ``state_dict``, saving and loading are
+    SB3's. Checked before each use (:meth:`valid`): a loaded optimizer state or anything else that
+    replaced a tensor is flattened afresh."""
 
     __slots__ = ("params", "p", "m", "v", "t", "g", "d", "pviews", "mviews", "vviews", "steps", "__weakref__")
 
@@ -108,17 +129,8 @@ class _Flat:
         """``_single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable) on the buffers."""
         self.t.add_(1)  # each parameter's ``step_t += 1``
         g = th.cat([x.reshape(-1) for x in grads], out=self.g)
-        if weight_decay != 0:
-            g = g.add(self.p, alpha=weight_decay)
-        self.m.lerp_(g, 1 - beta1)
-        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-        step = self.t[0].item()
-        bias_correction1 = 1 - beta1**step
-        bias_correction2 = 1 - beta2**step
-        step_size = lr / bias_correction1
-        bias_correction2_sqrt = bias_correction2**0.5
-        denom = th.sqrt(self.v, out=self.d).div_(bias_correction2_sqrt).add_(eps)  # (v.sqrt() / c).add_(eps)
-        self.p.addcdiv_(self.m, denom, value=-step_size)
+        single_tensor_adam_(self.p, g, self.m, self.v, lr=lr, beta1=beta1, beta2=beta2, eps=eps,
+                            weight_decay=weight_decay, step=self.t[0].item(), out=self.d)
 
 
 def flat_targets(cache: tuple | None, flat: _Flat | None, params: list[th.Tensor],
@@ -289,7 +301,6 @@ class StackedAdam:
         for i in runs:
             groups.setdefault((float(lrs[i]), self.steps[i]), []).append(i)
         n = self.params[0].shape[0]
-        p_views, m_views, v_views = self._views
         if self._flat is not None and len(groups) == 1 and len(next(iter(groups.values()))) == n:
             # every run at one learning rate and step count (the normal case): the buffers whole
             (lr, step), = groups
@@ -298,6 +309,7 @@ class StackedAdam:
             self._per_tensor_step([p_buf], [g_buf], [m_buf], [v_buf], lr, step + 1.0, out=d_buf)
             self.steps = [step + 1.0] * n
             return
+        p_views, m_views, v_views = self._views
         g_views = [p.grad.unbind(0) for p in self.params]
         for (lr, step), idx in groups.items():
             # each run's own slices, tensor by tensor, exactly the tensors a single run's fused Adam
@@ -317,30 +329,15 @@ class StackedAdam:
 
     def _per_tensor_step(self, ps: list[th.Tensor], gs: list[th.Tensor], ms: list[th.Tensor], vs: list[th.Tensor],
                          lr: float, step: float, out: th.Tensor | None = None) -> None:
-        """``torch.optim.adam._single_tensor_adam`` (no amsgrad, maximize, capturable or differentiable:
-        SB3's Adam on the CPU) on these tensors at step ``step``: each element goes through the
-        operations, with the scalars, that its own run's Adam applies to it, whether the tensors are
-        one run's slices or all runs' flat buffers (each operation is element-wise and computes an
-        element alike in its kernel's vectorised body and its scalar tail, as
-        :class:`~capctl.agents.lean_adam._Flat` relies on; ``tests/test_lockstep.py`` checks the
-        result against torch's Adam bit for bit, on whatever CPU runs the suite). ``out``: a buffer
-        for the denominator (one tensor given)."""
+        """SB3's Adam (:func:`single_tensor_adam_`) on these tensors at step ``step``: each element goes
+        through what its own run's Adam does to it, whether the tensors are some runs' slices or all
+        runs' flat buffers (``tests/test_lockstep.py`` checks the result against torch's Adam bit for
+        bit, on whatever CPU runs the suite). ``out``: a buffer for the denominator (one tensor given)."""
         beta1, beta2 = self.betas
-        bias_correction1 = 1 - beta1**step
-        bias_correction2 = 1 - beta2**step
-        step_size = lr / bias_correction1
-        bias_correction2_sqrt = bias_correction2**0.5
         with th.no_grad():
             for p, g, m, v in zip(ps, gs, ms, vs, strict=True):
-                if self.weight_decay != 0:
-                    g = g.add(p, alpha=self.weight_decay)
-                m.lerp_(g, 1 - beta1)
-                v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-                if out is None:
-                    denom = (v.sqrt() / bias_correction2_sqrt).add_(self.eps)
-                else:  # the same operations, into the buffer
-                    denom = th.sqrt(v, out=out).div_(bias_correction2_sqrt).add_(self.eps)
-                p.addcdiv_(m, denom, value=-step_size)
+                single_tensor_adam_(p, g, m, v, lr=lr, beta1=beta1, beta2=beta2, eps=self.eps,
+                                    weight_decay=self.weight_decay, step=step, out=out)
 
     def zero_grad(self) -> None:
         """As ``Optimizer.zero_grad()`` (set_to_none, what SB3 gets): backward then hands over its

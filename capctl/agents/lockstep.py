@@ -13,7 +13,7 @@ computed as :class:`~capctl.agents.lean_sac.LeanSAC` computes it, run by run:
   every run exactly its own gradient (the runs share no parameter);
 * Adam is PyTorch's fused Adam applied to each run's slices with that run's learning rate (the
   linear 1e-3 -> 1e-4 schedule of its own budget), or, for models whose optimizers are SB3's own
-  per-tensor Adam (``lockstep-sb3adam`` learners), that Adam on each run's slices;
+  per-tensor Adam (``lockstep-sb3adam`` learners), that Adam (:class:`~capctl.agents.lean_adam.StackedAdam`);
 * every random draw a single run takes (its policy's action noise, the replay-buffer indices,
   the actor's reparameterisation noise) comes from that run's own generators, in the single
   run's order, so a run trained in lockstep draws what it would have drawn alone.
@@ -261,7 +261,7 @@ class LockstepSAC:
             opt = get_opt(ms[0])
             g = opt.param_groups[0]
             return StackedAdam(stack_tensors, moments, [pr[1] for pr in per_run], tuple(g["betas"]), g["eps"],
-                         per_tensor=self.per_tensor, weight_decay=g["weight_decay"])
+                               per_tensor=self.per_tensor, weight_decay=g["weight_decay"])
 
         self._actor_params = lambda m: [*self._linear_params([*_mlp_layers(m.actor.latent_pi), m.actor.mu,
                                                               m.actor.log_std])]
@@ -272,10 +272,10 @@ class LockstepSAC:
         ent = [_opt_moments(m.ent_coef_optimizer, [m.log_ent_coef]) for m in ms]
         g = ms[0].ent_coef_optimizer.param_groups[0]
         self.ent_opt = StackedAdam([self.log_alpha],
-                             [(th.stack([e[0][0][0].reshape(()) for e in ent]), th.stack([e[0][0][1].reshape(())
-                                                                                          for e in ent]))],
-                             [e[1] for e in ent], tuple(g["betas"]), g["eps"], per_tensor=self.per_tensor,
-                             weight_decay=g["weight_decay"])
+                                   [(th.stack([e[0][0][0].reshape(()) for e in ent]),
+                                     th.stack([e[0][0][1].reshape(()) for e in ent]))],
+                                   [e[1] for e in ent], tuple(g["betas"]), g["eps"], per_tensor=self.per_tensor,
+                                   weight_decay=g["weight_decay"])
         self._targets = [t for c in self.target for t in c.tensors()]
         self._critic_tensors = [t.data for c in self.critic for t in c.tensors()]
 

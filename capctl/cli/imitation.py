@@ -10,6 +10,7 @@ import typer
 from capctl.cli._common import check_positive, evaluate_and_show, split_items, with_globals
 from capctl.cli.app import TENSORBOARD_HELP, app, console, int_list, matrix, store, tensorboard, with_progress
 from capctl.errors import UserError
+from capctl.runs import LOCKSTEP_GENERATOR
 
 
 @app.command("rollout")
@@ -139,7 +140,7 @@ def _lockstep(m, exp, method, learner, expert_buffer, seed, seeds, profile, time
 
     if not lockstep:
         raise UserError("several experiments or --seeds train together only with --lockstep")
-    if trainer not in (None, "lockstep", "lockstep-sb3adam"):
+    if trainer is not None and trainer not in LOCKSTEP_GENERATOR:
         raise UserError("--lockstep trains with its own trainer: lockstep (fused Adam, the default) or "
                         f"lockstep-sb3adam (SB3's Adam), not {trainer!r}")
     trainer = trainer or "lockstep"

@@ -8,16 +8,12 @@ from typing import TYPE_CHECKING, Any
 
 from capctl.errors import CapctlError, UserError
 from capctl.pipeline.runs import RunRecorder, warn
-from capctl.runs import LearnerSpec
+from capctl.runs import LOCKSTEP_GENERATOR, LearnerSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
 if TYPE_CHECKING:
     from capctl.pipeline.learners import _LearnerRow
-
-#: a lockstep learner's trainer -> the single run's generator it builds (whose models
-#: :class:`~capctl.agents.lockstep.LockstepSAC` stacks; their optimizers say its Adam)
-LOCKSTEP_GENERATOR = {"lockstep": "lean", "lockstep-sb3adam": "lean-sb3adam"}
 
 
 @dataclass

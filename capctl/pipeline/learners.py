@@ -12,10 +12,10 @@ from typing import Any
 
 from capctl.config import Matrix, env_spec_from_dict
 from capctl.errors import UserError
-from capctl.pipeline.gail import LOCKSTEP_GENERATOR, _gail_run, _GailRun
+from capctl.pipeline.gail import _gail_run, _GailRun
 from capctl.pipeline.rollouts import restore_rollout_files
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run
-from capctl.runs import ExpertSpec, LearnerSpec, RolloutSpec
+from capctl.runs import LOCKSTEP_GENERATOR, ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -204,7 +204,7 @@ def imitate_lockstep(store: Store, matrix: Matrix, *, learners: list[dict[str, A
     ``learners``: one dict per learner, ``{"exp", "seed", "expert_buffer" (None: all), "rollout_run"
     (None: the experiment's newest expert rollouts)}``. Each is recorded as :func:`imitate` records one
     (its row, curve, checkpoints with discriminator and replay buffer, final SAC zip), with
-    ``"trainer": "lockstep"`` in its config. Learners that already finished are reported, not retrained.
+    ``trainer`` in its config. Learners that already finished are reported, not retrained.
     ``trainer``: ``"lockstep"`` (the generators' Adam fused, as ``lean``'s) or ``"lockstep-sb3adam"``
     (SB3's own per-tensor Adam, as ``lean-sb3adam``'s: the update of the campaign's learners, stacked).
     """

@@ -13,6 +13,7 @@ from capctl.errors import TrainingElsewhere
 from capctl.queue.claiming import JOB_STALE_AFTER_S, check_timing, claim, fail, finish, hand_back, job_heartbeat
 from capctl.queue.expand import job_expert_trainer, job_learner_trainer
 from capctl.queue.status import drained, queued_ids
+from capctl.runs import LOCKSTEP_GENERATOR
 from capctl.store import jobs as _jobs
 from capctl.store import repo
 from capctl.store.db import Store
@@ -77,7 +78,7 @@ def _lockstep_key(job: Job) -> tuple | None:
     other job trains alone, as its trainer says."""
     sp = job.spec
     if job.stage == "imitate" and sp.get("method") == "gail" and sp.get("learner") == "sac" and \
-            sp.get("trainer") in ("lockstep", "lockstep-sb3adam"):
+            sp.get("trainer") in LOCKSTEP_GENERATOR:
         return ("imitate", sp["profile"], sp.get("timesteps"), sp["trainer"])
     if sp.get("trainer") != "lockstep" or job.stage != "expert" or sp.get("algo") != "sac":
         return None

@@ -3,6 +3,7 @@ config, and what the queue and the reports read back by attribute. No database, 
 
 from capctl.runs.specs import (
     ADAM_OF_LEARNER_TRAINER,
+    LOCKSTEP_GENERATOR,
     SPECS,
     EnvRecord,
     EvaluationSpec,
@@ -17,6 +18,6 @@ from capctl.runs.specs import (
     spec_of,
 )
 
-__all__ = ["ADAM_OF_LEARNER_TRAINER", "SPECS", "EnvRecord",
+__all__ = ["ADAM_OF_LEARNER_TRAINER", "LOCKSTEP_GENERATOR", "SPECS", "EnvRecord",
            "EvaluationSpec", "ExpertSpec", "LearnerSpec", "RecordError", "RolloutSpec",
            "RunSpec", "Selection", "algo_record", "imitation_record", "spec_of"]

@@ -268,6 +268,9 @@ class RolloutSpec(_Spec):
 #: learners record no trainer (SB3's / imitation's own: per tensor).
 ADAM_OF_LEARNER_TRAINER = {"sb3": "per-tensor", "lean-sb3adam": "per-tensor", "lockstep-sb3adam": "per-tensor",
                            "lean": "fused", "lockstep": "fused"}
+#: a lockstep learner's trainer -> the single run's generator it builds (whose models
+#: :class:`~capctl.agents.lockstep.LockstepSAC` stacks; their optimizers say its Adam)
+LOCKSTEP_GENERATOR = {"lockstep": "lean", "lockstep-sb3adam": "lean-sb3adam"}
 
 
 @dataclass(frozen=True)
