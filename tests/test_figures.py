@@ -26,7 +26,8 @@ def _matrix():
 def synthetic_db(results: Path) -> dict[str, int]:
     """Experts (seeds 0-2) and GAIL-SAC learners (seeds 0-2) of experiment 1 with learning curves, their
     evaluations at T = 20 s, and PD evaluations of experiments 2-4 at T = 2500 s, all at the smoke
-    profile, each evaluation with a trace artifact."""
+    profile, each evaluation with a trace artifact. Duty cycles: expert seed s 0.9 - 0.2 s, learner
+    seed s 0.5 + 0.1 s, PD 0 (each the mean of six states'); RMS 22 + s."""
     from run_records import record
 
     from capctl.store import repo
@@ -49,7 +50,7 @@ def synthetic_db(results: Path) -> dict[str, int]:
         repo.end_run(st, rid, "finished")
         return rid
 
-    def evaluation(key, parent, horizon, label, controller=None):
+    def evaluation(key, parent, horizon, label, controller=None, duty=0.0):
         rid = run("evaluation", key, f"{m.experiment(key).label}__eval__{label}", parent=parent,
                   horizon_s=horizon, controller=controller, t=horizon)
         t = np.arange(0.0, horizon + 1e-9, 1.0 if horizon > 100 else 0.1)
@@ -60,9 +61,15 @@ def synthetic_db(results: Path) -> dict[str, int]:
         np.savez_compressed(d / "trace.npz", time_s=t, alpha_deg=alpha.astype(np.float32))
         repo.add_artifact(st, rid, "trace", d / "trace.npz")
         repo.add_eval_results(st, rid, [{"state_index": i, "initial_error_deg": float(start[i, 0]),
-                                         "rms_deg": 22.0, "duty_cycle": 0.0, "max_deg": float(start[i, 0]),
+                                         "rms_deg": 22.0 + seed_of(parent), "duty_cycle": duty + 0.01 * (i - 2.5),
+                                         "max_deg": float(start[i, 0]),
                                          "min_deg": 21.0, "episode_return": 0.0} for i in range(6)])
         return rid
+
+    seeds: dict[int, int] = {}
+
+    def seed_of(parent):
+        return seeds.get(parent, 0)
 
     for seed in (0, 1, 2):
         ex = run("expert", "1", f"exp01__sac__refined__seed{seed}__smoke", seed=seed, algo={"kind": "sac"},
@@ -71,13 +78,15 @@ def synthetic_db(results: Path) -> dict[str, int]:
         repo.add_metrics(st, ex, [(s, "train/episode_reward", -500 + s / 10 + 20 * rng.standard_normal())
                                   for s in steps])
         ids[f"expert{seed}"] = ex
-        ids[f"expert{seed}_eval"] = evaluation("1", ex, 20.0, f"run{ex}")
+        seeds[ex] = seed
+        ids[f"expert{seed}_eval"] = evaluation("1", ex, 20.0, f"run{ex}", duty=0.9 - 0.2 * seed)
         ln = run("learner", "1", f"exp01__gail-sac__bufall__seed{seed}__smoke", seed=seed, method="gail",
                  learner="sac", expert_buffer=None, expert_run=ex)
         repo.add_metrics(st, ln, [(s, "train/true_episode_reward", -520 + s / 12 + 20 * rng.standard_normal())
                                   for s in steps])
         ids[f"learner{seed}"] = ln
-        ids[f"learner{seed}_eval"] = evaluation("1", ln, 20.0, f"run{ln}")
+        seeds[ln] = seed
+        ids[f"learner{seed}_eval"] = evaluation("1", ln, 20.0, f"run{ln}", duty=0.5 + 0.1 * seed)
     for key in ("2", "3", "4"):
         ids[f"pd{key}"] = evaluation(key, None, 2500.0, "pd", controller="pd")
     st.dispose()
@@ -251,3 +260,53 @@ def test_a_figure_saved_twice_is_the_same_bytes(tmp_path):
     b = figures.plot_trace(t, alpha, tmp_path / "b", title="one")
     for x, y in zip(a, b, strict=True):
         assert x.read_bytes() == y.read_bytes(), x.name
+
+
+def test_bars_are_the_tables_rows_each_seed_and_the_papers_value(synth, tmp_path):
+    """The bars figure takes its rows from the tables: a bar is the seeds' mean, each seed's value is
+    kept (a dot), the paper's value of Tables 2-6 rides beside, and a row with no run is missing, not 0."""
+    from capctl.report import bars, tables
+    from capctl.store.db import Store
+
+    results, ids = synth
+    st = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results, create=False)
+    try:
+        data = bars.bar_data(st, _matrix(), "tables", "smoke")
+        table2 = tables.paper_table(st, _matrix(), 2, profile="smoke", paper=True)
+        quick = bars.bar_data(st, _matrix(), "tables", "quick")  # the PD evaluations at T = 2500 s only
+    finally:
+        st.dispose()
+    assert data.exps[:2] == ["1", "8"] and data.series == ["PD controller", "SAC expert", "GAIL-SAC learner"]
+    ex, ln = data.bars[("1", "SAC expert")], data.bars[("1", "GAIL-SAC learner")]
+    assert ex.values["duty cycle"] == pytest.approx([0.9, 0.7, 0.5])
+    assert ln.values["duty cycle"] == pytest.approx([0.5, 0.6, 0.7]) and ex.values["RMS"] == pytest.approx([22, 23, 24])
+    row = table2.set_index("row").loc["expert"]
+    assert ex.mean("duty cycle") == pytest.approx(row["duty cycle"])
+    assert ex.paper["duty cycle"] == row["duty cycle paper"]
+    assert ("1", "PD controller") not in data.bars and ("5", "SAC expert") not in data.bars
+    assert any(mi.exp == "5" and mi.row == "expert" for mi in data.missing)
+    assert set(quick.bars) == {("2", "PD controller"), ("3", "PD controller"), ("4", "PD controller")}
+    assert quick.bars[("2", "PD controller")].values["duty cycle"] == pytest.approx([0.0])  # a zero, not a gap
+
+    r = _cli(results, "plot", "bars", "--profile", "smoke", "--out", str(tmp_path))
+    p = _figure(r.output)
+    assert p.name == "bars_tables_smoke.png"
+    w, h = _png_size(p)
+    assert w > h  # ten experiments side by side
+    assert "panels or lines not drawn" in r.output and "experiment 5" in r.output.replace("\n", " ")
+
+
+def test_bars_of_an_ablation_and_clear_errors(synth, tmp_path):
+    results, _ids = synth
+    r = _cli(results, "plot", "bars", "--of", "learner", "--profile", "smoke", "--out", str(tmp_path))
+    assert _figure(r.output).name == "bars_learner_smoke.png"
+    bad = CliRunner().invoke(app, ["--results", str(results), "plot", "bars", "--of", "tables2"])
+    assert bad.exit_code == 2 and "unknown --of 'tables2'" in bad.output
+    from capctl.store.db import Store
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    Store(f"sqlite:///{empty / 'capctl.db'}", results_dir=empty).dispose()  # a database with no run
+    none = CliRunner().invoke(app, ["--results", str(empty), "plot", "bars", "--of", "algo", "--profile", "smoke"])
+    assert none.exit_code == 1 and "no bar to draw for algo" in none.output, none.output
+    assert "train expert --exp 2 --algo ddpg" in none.output.replace("\n", " ")

@@ -18,7 +18,7 @@ from capctl.cli._common import print_missing, show_frame, write_report_dir
 from capctl.cli.app import app, console, int_list, matrix, results_dir, store
 from capctl.errors import UserError
 
-plot_app = typer.Typer(help="Figures: alpha(t) traces and learning curves.", no_args_is_help=True)
+plot_app = typer.Typer(help="Figures: alpha(t) traces, learning curves, the tables as bars.", no_args_is_help=True)
 app.add_typer(plot_app, name="plot")
 
 
@@ -170,6 +170,27 @@ def plot_trace_cmd(
             return traces.trace_figure(st, m, run, _figure_out(out))
         else:
             return groups.group_figure(st, m, exp_group, role, profile, _figure_out(out))
+
+    _draw(build)
+
+
+@plot_app.command("bars")
+def plot_bars_cmd(
+    of: Annotated[str, typer.Option("--of", help="tables (the experiments of Tables 2-6: PD, expert, learner) | "
+                                                 "algo | reward | learner | expert-buffer (an ablation)")] = "tables",
+    profile: Annotated[str | None, typer.Option("--profile", "-p", help="runs of this profile")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="directory (default <results>/figures)")] = None,
+) -> None:
+    """Duty cycle and RMS per experiment as bars: each seed a dot, the paper's value beside (Tables 2-6)."""
+    from capctl.report import bars
+
+    def build():
+        if of not in bars.SETS:
+            raise UserError(f"unknown --of {of!r}; known: {', '.join(bars.SETS)}")
+        m = matrix()
+        if profile is not None:
+            m.profile(profile)
+        return bars.bars_figure(store(create=False), m, of, profile, _figure_out(out))
 
     _draw(build)
 

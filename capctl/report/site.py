@@ -98,7 +98,7 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
     """Every table (markdown + csv), every figure the database supports, ``outdir/missing.md`` and
     ``outdir/index.md`` (returned). ``profile=None``: the reports' default profile."""
     from capctl import __version__
-    from capctl.report import curves, figbase, groups, tables, traces
+    from capctl.report import bars, curves, figbase, groups, tables, traces
 
     cat = tables.Catalog(st, m)
     prof, how = tables.resolve_profile(cat, profile)
@@ -147,6 +147,11 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
 
     figures: list[tuple[str, figbase.Figure]] = []
     skipped: list[str] = []
+    for of in bars.SETS:  # the tables at a glance first
+        try:
+            figures.append(("At a glance: the tables as bars", bars.bars_figure(cat, m, of, prof, fdir)))
+        except tables.NothingToReport:
+            skipped.append(f"bars ({of})")
     for eid in dict.fromkeys(eval_ids):
         try:
             figures.append(("Evaluations: alpha(t) from the six initial states",

@@ -42,14 +42,14 @@ from capctl.store.queries import EvalMeans, RunRow
 __all__ = [
     "METRICS", "PAPER_TABLES", "ABLATIONS", "FORMATS", "Missing", "NothingToReport", "Role", "Catalog",
     "paper_table", "table1", "baseline_table", "ablation_table", "render", "rich_table", "missing_lines",
-    "paper_values", "resolve_profile", "suggested_buffer", "check_table", "LEARNER_EXPERIMENTS",
+    "paper_values", "ablation_roles", "resolve_profile", "suggested_buffer", "check_table", "LEARNER_EXPERIMENTS",
     "EXPERT", "LEARNER", "PD", "DEFAULT_PROFILE", "reports_at", "report_missing",
 ]
 
 PAPER_TOML = Path(__file__).with_name("paper.toml")
 
 
-def _ablation_roles(kind: str) -> list[Role]:
+def ablation_roles(kind: str) -> list[Role]:
     if kind == "algo":
         return [Role("SAC expert", "expert"), Role("DDPG expert", "expert", algo="ddpg")]
     if kind == "reward":
@@ -243,7 +243,7 @@ def baseline_table(store: Store | Catalog, matrix: Matrix, profile: str | None =
 def ablation_table(store: Store | Catalog, matrix: Matrix, kind: str, profile: str | None = None,
                    exps: Sequence[str] | None = None) -> pd.DataFrame:
     """One of the paper's ablations: ``algo``, ``reward``, ``learner`` or ``expert-buffer``."""
-    roles = _ablation_roles(kind)
+    roles = ablation_roles(kind)
     cat = _catalog(store, matrix)
     prof, how = resolve_profile(cat, profile)
     default_exps, what, where = ABLATIONS[kind]
