@@ -22,9 +22,11 @@ whose steps are counted at the run's median rate instead.
 Core time: each interval divided by the number of runs of one lockstep process, which checkpoint
 the same step at the same moment (within ``--together`` s): the runs of a lockstep group share one
 core. The steps before a run's first checkpoint are counted at its median rate too. Evaluations and
-rollouts count ``ended_at - started_at``, one core each. "Of them timed" counts the runs whose
-time is known: an expert or learner that none of the databases holds a clock of (trained on a
-machine whose working database is gone) counts 0 hours, so the hours are a lower bound. Every
+rollouts count ``ended_at - started_at``, one core each. Wall hours: how long any of a phase's
+runs was in flight (the union of its trainings' kept intervals and its evaluations' and rollouts'
+spans), the hours of the machine's calendar the phase took, whatever ran beside it. "Of them
+timed" counts the runs whose time is known: an expert or learner that none of the databases holds
+a clock of (trained on a machine whose working database is gone) counts 0 hours, so the hours are a lower bound. Every
 process ran on one torch thread, one process per core, so core time is what the campaign took from
 the machine; while the machine was shared (other work on the same cores) a run's rate, and so its core time, is worse
 than the machine alone would give.
@@ -36,6 +38,7 @@ import argparse
 import json
 import statistics
 from collections import defaultdict
+from datetime import UTC
 from pathlib import Path
 
 from long_run_rate import kept_intervals
@@ -114,6 +117,28 @@ def training_cost(run, lst, sizes, train_s: float | None = None) -> tuple[float,
     return wall + extra, core + extra * share, rate
 
 
+def spans(lst: list[tuple[int, float]]) -> list[tuple[float, float]]:
+    """(start, end) unix seconds of a training's kept intervals (``kept_intervals``' rule)."""
+    at = dict(lst)
+    return [(at[s], at[s] + dt) for s, _, dt in kept_intervals(lst)]
+
+
+def _unix(t) -> float:
+    """Unix seconds of a stored time (stored naive, in UTC, as ``queries.run_clock`` reads them)."""
+    return (t.replace(tzinfo=UTC) if t.tzinfo is None else t).timestamp()
+
+
+def union_seconds(intervals: list[tuple[float, float]]) -> float:
+    """The length of the union of (start, end) intervals."""
+    total, end = 0.0, float("-inf")
+    for a, b in sorted(intervals):
+        if b <= end:
+            continue
+        total += b - max(a, end)
+        end = b
+    return total
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, action="append", help="a working results directory (repeat)")
@@ -149,11 +174,13 @@ def main() -> None:
 
     rows = defaultdict(lambda: {"runs": 0, "timed": 0, "steps": 0, "wall": 0.0, "core": 0.0})
     rates = defaultdict(list)
+    in_flight = defaultdict(list)  # phase -> (start, end) of its runs' work
     for r, by_id, lst, own, train_s in best.values():
         ph = phase_of(r, by_id)
         row = rows[ph, r.kind]
         row["runs"] += 1
         if r.kind in TRAINED:
+            in_flight[ph] += spans(lst)
             wall, core, rate = training_cost(r, lst, own, train_s)
             row["steps"] += r.timesteps_done or 0
             if rate is not None:
@@ -161,12 +188,14 @@ def main() -> None:
                 rates[r.kind, trainer, max(own.values(), default=1)].append(rate)
         else:
             wall = core = (r.ended_at - r.started_at).total_seconds() if r.ended_at and r.started_at else 0.0
+            if wall > 0:
+                in_flight[ph].append((_unix(r.started_at), _unix(r.ended_at)))
         row["wall"] += wall
         row["core"] += core
         row["timed"] += wall > 0 or r.kind not in TRAINED  # a run no database holds a clock of counts 0 h
 
-    print("| phase | kind | runs | of them timed | steps trained | run hours | core-hours |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    print("| phase | kind | runs | of them timed | steps trained | run hours | core-hours | wall hours |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for ph in sorted({p for p, _ in rows}):
         tot = {"runs": 0, "timed": 0, "steps": 0, "wall": 0.0, "core": 0.0}
         for kind in ("expert", "learner", "rollout", "evaluation"):
@@ -176,9 +205,9 @@ def main() -> None:
             for k in tot:
                 tot[k] += row[k]
             print(f"| {ph} | {kind} | {row['runs']} | {row['timed']} | {row['steps']:,} | {row['wall'] / 3600:.1f} | "
-                  f"{row['core'] / 3600:.1f} |")
+                  f"{row['core'] / 3600:.1f} | |")
         print(f"| {ph} | **all** | {tot['runs']} | {tot['timed']} | {tot['steps']:,} | {tot['wall'] / 3600:.1f} | "
-              f"**{tot['core'] / 3600:.1f}** |")
+              f"**{tot['core'] / 3600:.1f}** | {union_seconds(in_flight[ph]) / 3600:.1f} |")
     print()
     print("| kind | trainer | runs per process (most seen) | runs | steps/s per run (median of run medians) | range |")
     print("| --- | --- | ---: | ---: | ---: | --- |")
