@@ -596,6 +596,31 @@ def test_queued_lean_sb3adam_learner_trains_with_sb3s_adam(results, matrix):
     store.dispose()
 
 
+@pytest.mark.parametrize("trainer", ["lean-sb3adam", "lean", "sb3"])
+def test_a_loaded_checkpoint_is_the_generator_that_saved_it(matrix, demos, tmp_path, trainer):
+    """What a resume loads into a freshly built learner (``GailLearner.load_generator``) is the saved
+    generator: networks, optimizer moments, the tuned entropy coefficient (a torch variable of the
+    zip, which SB3's ``set_parameters`` alone leaves at the fresh model's 1.0) and the update count;
+    the entropy coefficient's optimizer still steps the model's own tensor."""
+    torch.set_num_threads(1)
+    g = _gail(matrix, demos, tmp_path, seed=0, trainer=trainer, per_round=200)
+    g.round()
+    g.round()
+    path = tmp_path / f"gen-{trainer}.zip"
+    g.gen.save(path)
+    h = _gail(matrix, demos, tmp_path, seed=1, trainer=trainer, per_round=200)
+    assert float(h.gen.log_ent_coef) == 0.0 != float(g.gen.log_ent_coef)  # the saved one has moved
+    h.load_generator(path, 400)
+    want, got = _params(g.gen), _params(h.gen)
+    assert want.keys() == got.keys() and all(torch.equal(want[k], got[k]) for k in want)
+    assert h.gen.num_timesteps == 400 and h.gen._n_updates == g.gen._n_updates == 300
+    assert h.gen.ent_coef_optimizer.param_groups[0]["params"][0] is h.gen.log_ent_coef
+    for a, b in ((g.gen.ent_coef_optimizer, h.gen.ent_coef_optimizer),
+                 (g.gen.critic.optimizer, h.gen.critic.optimizer)):
+        sa, sb = a.state_dict()["state"], b.state_dict()["state"]
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+
+
 @pytest.mark.slow  # ~35 s on the 2-core machine with a training on the other core
 def test_killed_learner_resumes_with_the_default_generator(results):
     """SIGKILL a learner of the default generator (``lean-sb3adam``: SB3's Adam on flat buffers, laid
@@ -642,3 +667,64 @@ def test_killed_learner_resumes_with_the_default_generator(results):
     assert steps == list(range(200, 1201, 200))  # every round once: the killed rounds after the checkpoint redone
     (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (run["id"],)).fetchone()
     assert SAC.load(results / path, device="cpu").num_timesteps == 1200
+
+
+@pytest.mark.slow  # ~60 s on the 2-core machine with a training on the other core
+def test_killed_lockstep_sb3adam_learners_resume_from_their_checkpoints(results):
+    """SIGKILL a ``lockstep-sb3adam`` pair (phase 3's learners, three to a process, outlast a working
+    session) after both checkpointed; ``--resume`` goes on from the checkpoints: the same runs, every
+    round once, and SB3's Adam moments carried on (each optimizer's step count is the run's number of
+    updates: moments laid out afresh from zero would count only the updates after the resume)."""
+    args = ["imitate", "--exp", "1", "--profile", "smoke", "--seeds", "31,32", "--lockstep", "--trainer",
+            "lockstep-sb3adam", "--timesteps", "1200", "--no-evaluate"]
+    env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "capctl", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+
+    def checkpoints() -> dict[int, int]:  # seed -> its newest checkpoint's step (a replay buffer is saved last)
+        try:
+            con = sqlite3.connect(results / "capctl.db", timeout=1)
+            got = dict(con.execute("select r.seed, max(a.step) from artifacts a join runs r on r.id = a.run_id "
+                                   "where a.kind='replay_buffer' and r.seed in (31, 32) and r.kind='learner' "
+                                   "group by r.seed").fetchall())
+            con.close()
+            return got
+        except sqlite3.OperationalError:
+            return {}
+
+    try:
+        t0 = time.monotonic()
+        while len(checkpoints()) < 2 and time.monotonic() - t0 < 180:
+            time.sleep(0.1)
+        assert len(checkpoints()) == 2, "no checkpoint of both"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    con = _db(results)
+    before = con.execute("select id, seed, status, config from runs where kind='learner' and seed in (31, 32) "
+                         "order by seed").fetchall()
+    assert [(x["seed"], x["status"], json.loads(x["config"])["trainer"]) for x in before] == [
+        (31, "running", "lockstep-sb3adam"), (32, "running", "lockstep-sb3adam")]
+    at_kill = checkpoints()
+    assert max(at_kill.values()) < 1200, "the learners finished before they were killed"
+    r = _cli(results, *args, "--resume")
+    assert r.exit_code == 0, r.output
+    rows = con.execute("select id, status, timesteps_done from runs where kind='learner' and seed in (31, 32) "
+                       "order by seed").fetchall()
+    assert [tuple(x) for x in rows] == [(x["id"], "finished", 1200) for x in before]
+    for x in before:
+        steps = [s for (s,) in con.execute("select step from metrics where run_id=? and name='disc/disc_loss' "
+                                           "order by id", (x["id"],))]
+        assert steps == list(range(200, 1201, 200))  # every round once: the killed rounds after the checkpoint redone
+        resumed = [s for (s,) in con.execute("select step from metrics where run_id=? and name='resume/from_step'",
+                                             (x["id"],))]
+        assert resumed == [at_kill[x["seed"]]]  # the resume is on the record, at the step it went on from
+        (path,) = con.execute("select path from artifacts where run_id=? and kind='model'", (x["id"],)).fetchone()
+        gen = SAC.load(results / path, device="cpu")
+        assert gen.num_timesteps == 1200 and gen._n_updates == 1200 - gen.learning_starts
+        for opt in (gen.actor.optimizer, gen.critic.optimizer, gen.ent_coef_optimizer):
+            assert opt.param_groups[0]["fused"] is False  # SB3's per-tensor Adam, kept through the resume
+            assert {float(s["step"]) for s in opt.state.values()} == {float(gen._n_updates)}

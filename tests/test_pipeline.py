@@ -100,10 +100,16 @@ def test_train_kill_resume_evaluate(tmp_path, sig):
     assert json.loads(cfg)["policy_step"] == first
     con.close()
 
+    con = _db(tmp_path)
+    (last,) = con.execute("select max(step) from artifacts where run_id=? and kind='checkpoint'",
+                          (run["id"],)).fetchone()
+    con.close()
     r = _cli(tmp_path, "train", "expert", "--exp", "1", "--profile", "smoke", "--timesteps", "1200",
              "--seed", "3", "--resume")
     assert r.exit_code == 0, r.output
     assert f"run {run['id']} finished" in r.output
+    shown = _cli(tmp_path, "runs", "show", str(run["id"]), "--no-config")  # the resume is on the record
+    assert shown.exit_code == 0 and f"resumed from     step {last:,}" in shown.output, shown.output
     con = _db(tmp_path)
     rows = con.execute("select id, status, timesteps_done from runs where kind='expert'").fetchall()
     assert [tuple(x) for x in rows] == [(run["id"], "finished", 1200)]  # same run id, no second run

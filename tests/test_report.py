@@ -625,6 +625,13 @@ def test_a_learner_row_holds_learners_of_one_adam(tmp_path):
                      "learner's per-tensor (a row holds one update))"], notes
     sb3_2 = run("learner", seed=2, duty=0.6, **learner)  # SB3's own learner: the same Adam as lean-sb3adam
     assert row()[:2] == (f"{sb3adam0} {sb3_2}", pytest.approx(0.7))
+    # seed 0 trained again (another trainer of the same update, as session 24's re-trains): one run per
+    # seed, the newest; the older one is named, never averaged in as another seed
+    again0 = run("learner", seed=0, duty=0.5, trainer="lockstep-sb3adam", **learner)
+    runs, duty, notes = row()
+    assert (runs, duty) == (f"{again0} {sb3_2}", pytest.approx(0.55))
+    assert (f"experiment 1, learner: left out run(s) {sb3adam0} (an older run of its seed (the newest run of each "
+            "seed makes the row))") in notes, notes
     # the missing list and the CLI agree: nothing is missing, the note is printed
     out = CliRunner().invoke(app, ["--db", f"sqlite:///{tmp_path / 'capctl.db'}", "report", "--table", "2",
                                    "--profile", "smoke"])

@@ -38,7 +38,7 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, load_from_zip_file, recursive_setattr, save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from capctl.agents.experts import linear_schedule
@@ -169,8 +169,23 @@ class GailLearner:
         self.trainer._disc_opt.load_state_dict(state["disc_opt"])
 
     def load_generator(self, path: Path, step: int) -> None:
-        """The generator's weights from its checkpoint zip, its step count set back to ``step``."""
-        self.gen.set_parameters(str(path), exact_match=True, device="cpu")
+        """The generator's state from its checkpoint zip, as ``SAC.load`` would restore it into the
+        model imitation already wraps: its networks' and optimizers' state dicts (``set_parameters``),
+        the torch variables saved beside them, its update count, and its step count set to ``step``.
+
+        ``set_parameters`` alone loads the state dicts only (``get_parameters``' contents): SAC's
+        tuned entropy coefficient (``log_ent_coef``, a torch variable of the zip) would stay at the
+        fresh model's 1.0 while its Adam moments came back, so a resumed learner restarted its
+        entropy coefficient at every resume (until session 24; ``docs/results.md``). Variables are
+        set through ``.data``, as SB3's ``load`` sets them: the optimizer that steps one keeps its tensor.
+        """
+        data, params, variables = load_from_zip_file(str(path), device="cpu")
+        self.gen.set_parameters(params, exact_match=True, device="cpu")
+        for name, value in (variables or {}).items():
+            if value is not None:
+                recursive_setattr(self.gen, f"{name}.data", value.data)
+        if data is not None and "_n_updates" in data:
+            self.gen._n_updates = int(data["_n_updates"])
         self.gen.num_timesteps = step
 
     def save_replay_buffer(self, path: Path) -> None:

@@ -102,11 +102,13 @@ def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
             console.print(f"  {k:16s} {v}", highlight=False, soft_wrap=k != "error")
     console.print(f"  {'experiment':16s} {r.experiment.key}: {r.experiment.description}", highlight=False)
     console.print(f"  {'versions':16s} " + ", ".join(f"{k} {v}" for k, v in r.versions.items()), highlight=False)
-    from capctl.store.queries import CLOCK_TRAIN
+    from capctl.store.queries import CLOCK_TRAIN, resumes
 
     trained = next((last for name, _, last in metrics if name == CLOCK_TRAIN), None)
     if trained is not None:
         console.print(f"  {'trained for':16s} {_clock_text(trained)} (its clock, over the steps kept)", highlight=False)
+    if r.kind in ("expert", "learner") and (at := resumes(st, run_id)):
+        console.print(f"  {'resumed from':16s} " + ", ".join(f"step {s:,}" for s in at), highlight=False)
     if r.artifacts:
         from rich import box
 

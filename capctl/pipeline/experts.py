@@ -204,7 +204,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         model, start = _resume_expert(store, run_id, algo_spec, env, progress_note=warn, trainer=model_trainer)
         if model is None:
             model = build()
-        repo.delete_metrics_after(store, run_id, start)
+        repo.resume_from(store, run_id, start)
         _drop_artifacts_after(store, run_id, "validation_best", start)  # their scores went with the metrics
         repo.reopen_run(store, run_id)
     else:

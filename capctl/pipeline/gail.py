@@ -122,8 +122,8 @@ def _resume_gail(store: Store, run_id: int, g) -> int:
         except CapctlError as exc:
             if hasattr(g.gen, "replay_buffer"):
                 warn(f"checkpoint at step {step} resumes with an empty replay buffer: {exc}")
-        repo.delete_metrics_after(store, run_id, step)
+        repo.resume_from(store, run_id, step)
         return step
     warn(f"run {run_id}: no usable checkpoint, restarting from scratch")
-    repo.delete_metrics_after(store, run_id, 0)
+    repo.resume_from(store, run_id, 0)
     return 0

@@ -224,7 +224,9 @@ class Catalog:
           and a learner of such an expert;
         * a learner whose generator computes another update than the row's newest learner: a row
           holds learners of one Adam (:attr:`capctl.runs.LearnerSpec.adam`), so seeds of SB3's update
-          and of the fused kernel are never averaged into one mean (docs/imitation.md).
+          and of the fused kernel are never averaged into one mean (docs/imitation.md);
+        * an older run of a seed that a newer run of the row has too (a learner trained again under
+          another trainer, say): a row holds one run per seed, the newest.
         """
         return self._row_runs(role, exp, profile)[1]
 
@@ -267,6 +269,10 @@ class Catalog:
             out += [(r, f"trainer {self.spec(r).trainer}: {self.spec(r).adam} Adam, not the newest learner's "
                         f"{adam} (a row holds one update)") for r in kept if self.spec(r).adam != adam]
             kept = [r for r in kept if self.spec(r).adam == adam]
+        newest = {r.seed: r for r in kept}  # oldest first: the newest of each seed wins
+        out += [(r, "an older run of its seed (the newest run of each seed makes the row)")
+                for r in kept if newest[r.seed] is not r]
+        kept = [r for r in kept if newest[r.seed] is r]
         out.sort(key=lambda x: x[0].id)
         return kept, out
 

@@ -20,7 +20,7 @@ from capctl.store.models import Artifact, EvalResult, Metric, Run
 from capctl.store.records import RunRecord, load_runs
 
 __all__ = ["RunRow", "EvalMeans", "runs", "eval_means", "eval_rows", "metric_series", "artifact_of", "METRIC_COLUMNS",
-           "CLOCK_UNIX", "CLOCK_TRAIN", "run_clock", "train_seconds"]
+           "CLOCK_UNIX", "CLOCK_TRAIN", "RESUMED_AT", "run_clock", "train_seconds", "resumes"]
 
 #: eval_results column -> report column.
 METRIC_COLUMNS = {"rms_deg": "RMS", "duty_cycle": "duty cycle", "max_deg": "max", "min_deg": "min"}
@@ -33,6 +33,11 @@ METRIC_COLUMNS = {"rms_deg": "RMS", "duty_cycle": "duty cycle", "max_deg": "max"
 #: it). They travel with the curve into a bundle, which leaves the checkpoints behind, so what a
 #: run cost outlives the machine that trained it (``docs/results.md``, "What the campaign cost").
 CLOCK_UNIX, CLOCK_TRAIN = "clock/unix_s", "clock/train_s"
+
+#: A training's resumes (since session 24): at each, a point at the step it went on from (the value
+#: is that step too; 0 for a restart from scratch), written after its curve is cut back to that
+#: step, so a curve records every resume its kept steps went through (in a bundle too).
+RESUMED_AT = "resume/from_step"
 
 
 #: the reports' name of a run record
@@ -106,6 +111,13 @@ def run_clock(store: Store, run_id: int) -> list[tuple[int, float]]:
         points = {int(st): t.replace(tzinfo=UTC).timestamp() for st, t in s.execute(q)}  # stored naive, in UTC
     points.update(zip(*metric_series(store, run_id, CLOCK_UNIX)))
     return sorted(points.items())
+
+
+def resumes(store: Store, run_id: int) -> list[int]:
+    """The steps a training resumed from (:data:`RESUMED_AT`), in order; [] for one never resumed
+    or resumed before session 24 recorded it."""
+    steps, _ = metric_series(store, run_id, RESUMED_AT)
+    return [int(x) for x in steps]
 
 
 def train_seconds(store: Store, run_id: int) -> float | None:

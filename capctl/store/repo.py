@@ -267,6 +267,15 @@ def delete_metrics_after(store: Store, run_id: int, step: int) -> None:
         s.execute(delete(Metric).where(Metric.run_id == run_id, Metric.step > step))
 
 
+def resume_from(store: Store, run_id: int, step: int) -> None:
+    """A training resumes from ``step`` (0: from scratch): its curve cut back to it, and the resume
+    recorded there (``capctl.store.queries.RESUMED_AT``)."""
+    from capctl.store.queries import RESUMED_AT
+
+    delete_metrics_after(store, run_id, step)
+    add_metrics(store, run_id, [(step, RESUMED_AT, float(step))])
+
+
 def run_counts(store: Store) -> dict[str, dict[str, dict[str, int]]]:
     """{experiment key: {kind: {status: count}}}."""
     out: dict[str, dict[str, dict[str, int]]] = {}
