@@ -209,12 +209,8 @@ class Catalog:
         return used, missing
 
     def finished_per_seed(self, role: Role, exp: str, profile: str) -> list[RunRow]:
-        """The newest finished run of each seed that makes this row, by seed (of the runs
-        :meth:`left_out` does not leave out)."""
-        per_seed: dict[int | None, RunRow] = {}
-        for r in self._row_runs(role, exp, profile)[0]:
-            per_seed[r.seed] = r  # runs are oldest first: the newest of each seed wins
-        return [per_seed[s] for s in sorted(per_seed, key=lambda s: (s is None, s or 0))]
+        """The finished run of each seed that makes this row (its newest: :meth:`left_out` names others), by seed."""
+        return sorted(self._row_runs(role, exp, profile)[0], key=lambda r: (r.seed is None, r.seed or 0))
 
     def left_out(self, role: Role, exp: str, profile: str) -> list[tuple[RunRow, str]]:
         """Finished runs of this row's role that the row leaves out, each with why:
@@ -225,8 +221,7 @@ class Catalog:
         * a learner whose generator computes another update than the row's newest learner: a row
           holds learners of one Adam (:attr:`capctl.runs.LearnerSpec.adam`), so seeds of SB3's update
           and of the fused kernel are never averaged into one mean (docs/imitation.md);
-        * an older run of a seed that a newer run of the row has too (a learner trained again under
-          another trainer, say): a row holds one run per seed, the newest.
+        * an older run of a seed (trained again under another trainer, say): one run per seed, the newest.
         """
         return self._row_runs(role, exp, profile)[1]
 
