@@ -67,6 +67,16 @@ def wait_for(pred, what: str, timeout: float = 300.0, procs=()):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def kill_when(proc: subprocess.Popen, ready, what: str, timeout: float = 180.0) -> None:
+    """SIGKILL ``proc`` once ``ready()`` holds (a checkpoint saved, say); it must not end first."""
+    try:
+        wait_for(ready, what, timeout, procs=(proc,))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        stop(proc)
+
+
 def _held_run_with_checkpoint(store: Store, stage: str):
     """(job, run, newest checkpoint step) for a running job of ``stage`` whose worker's run has a checkpoint."""
     with store.session() as s:

@@ -6,12 +6,9 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import os
-import signal
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -626,10 +623,10 @@ def test_killed_learner_resumes_with_the_default_generator(results):
     """SIGKILL a learner of the default generator (``lean-sb3adam``: SB3's Adam on flat buffers, laid
     out afresh from the loaded optimizer state) after a checkpoint; ``--resume`` goes on from it
     (same run, unbroken curve)."""
+    from recovery import capctl, kill_when
+
     args = ["imitate", "--exp", "1", "--profile", "smoke", "--seed", "11", "--timesteps", "1200", "--no-evaluate"]
-    env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "capctl", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
+    proc = capctl(results, *args)
 
     def checkpoints() -> list[int]:  # a checkpoint's last file is its replay buffer
         try:
@@ -641,17 +638,7 @@ def test_killed_learner_resumes_with_the_default_generator(results):
         except sqlite3.OperationalError:
             return []
 
-    try:
-        t0 = time.monotonic()
-        while not checkpoints() and time.monotonic() - t0 < 120:
-            time.sleep(0.1)
-        assert checkpoints(), "no checkpoint"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    kill_when(proc, checkpoints, "a checkpoint", timeout=120)
     con = _db(results)
     run = con.execute("select * from runs where kind='learner' and seed=11").fetchone()
     assert run["status"] == "running" and json.loads(run["config"])["trainer"] == "lean-sb3adam"
@@ -675,11 +662,11 @@ def test_killed_lockstep_sb3adam_learners_resume_from_their_checkpoints(results)
     session) after both checkpointed; ``--resume`` goes on from the checkpoints: the same runs, every
     round once, and SB3's Adam moments carried on (each optimizer's step count is the run's number of
     updates: moments laid out afresh from zero would count only the updates after the resume)."""
+    from recovery import capctl, kill_when
+
     args = ["imitate", "--exp", "1", "--profile", "smoke", "--seeds", "31,32", "--lockstep", "--trainer",
             "lockstep-sb3adam", "--timesteps", "1200", "--no-evaluate"]
-    env = {**os.environ, "CAPCTL_RESULTS": str(results), "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "capctl", *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
+    proc = capctl(results, *args)
 
     def checkpoints() -> dict[int, int]:  # seed -> its newest checkpoint's step (a replay buffer is saved last)
         try:
@@ -692,17 +679,7 @@ def test_killed_lockstep_sb3adam_learners_resume_from_their_checkpoints(results)
         except sqlite3.OperationalError:
             return {}
 
-    try:
-        t0 = time.monotonic()
-        while len(checkpoints()) < 2 and time.monotonic() - t0 < 180:
-            time.sleep(0.1)
-        assert len(checkpoints()) == 2, "no checkpoint of both"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    kill_when(proc, lambda: len(checkpoints()) == 2, "a checkpoint of both learners")
     con = _db(results)
     before = con.execute("select id, seed, status, config from runs where kind='learner' and seed in (31, 32) "
                          "order by seed").fetchall()
