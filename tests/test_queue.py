@@ -56,6 +56,31 @@ def test_expansion_has_dependencies_and_is_idempotent(store):
     assert ready == {"evaluate pd", "expert sac", "expert ddpg"}
 
 
+def test_variants_only_queues_an_ablations_variant_runs_and_what_they_read(store):
+    """``--variants-only``: the ablations' variants (here the smaller-buffer learner, with another
+    learner trainer; the DDPG expert), not the matrix's own runs beside them (the all-transitions
+    learner, the SAC expert's evaluation, PD); the SAC expert and rollouts a learner variant reads are
+    the same jobs as the full expansion's. Without --ablations, a clear error and nothing queued."""
+    m = load_matrix()
+    full = queue.expand(store, m, experiments=["1"], profile="smoke")
+    before = {j.id for j in queue.jobs(store)}
+    out = queue.expand(store, m, experiments=["1", "2"], stages=["imitate", "evaluate"], profile="smoke",
+                       ablations=["expert-buffer", "algo"], variants_only=True, learner_trainer="lockstep-sb3adam")
+    new = {j.label for j in queue.jobs(store) if j.id not in before}
+    buf = m.imitation_for("smoke").ablation_expert_buffer
+    assert new == {f"gail-sac buffer {buf} exp 1 seed 0 (lockstep-sb3adam)",
+                   f"evaluate gail-sac buffer {buf} exp 1 seed 0 (lockstep-sb3adam)",
+                   "expert ddpg exp 2 seed 0 (lean)", "evaluate expert ddpg exp 2 seed 0 (lean)"}, new
+    jobs = {j.label: j.id for j in queue.jobs(store)}
+    assert jobs["expert sac exp 1 seed 0"] in full.jobs and jobs["rollout exp 1 seed 0"] in out.jobs
+    assert out.created == 4
+    with pytest.raises(UserError, match="--variants-only queues the ablations' variant runs"):
+        queue.expand(store, m, experiments=["3"], profile="smoke", variants_only=True)
+    assert not any(j.label.endswith("exp 3 seed 0") for j in queue.jobs(store))
+    r = CliRunner().invoke(app, ["--results", str(store.results_dir), "queue", "--exp", "3", "--variants-only"])
+    assert r.exit_code == 2 and "name them with --ablations" in r.output, r.output
+
+
 def test_finished_expert_is_not_queued_again(store, results):
     r = CliRunner().invoke(app, ["--results", str(results), "train", "expert", "--exp", "1", "--profile", "smoke"])
     assert r.exit_code == 0, r.output

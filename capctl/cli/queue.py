@@ -24,14 +24,14 @@ def _list(text: str | None, default: tuple[str, ...] = ()) -> list[str]:
 
 def _queue(m, st, exp: str, stages: str | None, ablations: str | None, seeds: str, profile: str,
            max_attempts: int, trainer: str | None = None, learner_trainer: str | None = None,
-           timesteps: int | None = None):
+           timesteps: int | None = None, variants_only: bool = False):
     from capctl import queue
 
     keys = queue.parse_experiments(m, exp)
     return queue.expand(st, m, experiments=keys, stages=_list(stages, queue.STAGES),
                         ablations=_list(ablations), seeds=int_list(seeds, "--seeds"), profile=profile,
                         max_attempts=max_attempts, trainer=trainer, learner_trainer=learner_trainer,
-                        timesteps=timesteps)
+                        timesteps=timesteps, variants_only=variants_only)
 
 
 _TRAINER_HELP = ("how SAC experts and GAIL-SAC learners train: lean, lockstep (what run --lockstep N groups), "
@@ -68,6 +68,10 @@ def queue_cmd(
     timesteps: Annotated[int | None, typer.Option("--timesteps", help="the experts' budget instead of the "
                                                                       "profile's (runs of their own identity; "
                                                                       "learners keep the profile's)")] = None,
+    variants_only: Annotated[bool, typer.Option("--variants-only", help="with --ablations: only the ablations' "
+                                                                        "variant runs, not the matrix's own beside "
+                                                                        "them (e.g. a smaller-buffer learner again)")
+                             ] = False,
 ) -> None:
     """Expand the matrix into jobs with their dependencies (queuing twice adds nothing); with --missing,
     the jobs of the runs a report lacks."""
@@ -79,6 +83,8 @@ def queue_cmd(
         raise UserError("--max-attempts must be >= 1")
     if missing and timesteps is not None:
         raise UserError("--timesteps goes without --missing: a report's missing runs are the profile's")
+    if missing and variants_only:
+        raise UserError("--variants-only goes without --missing: a report's missing runs are its own")
     if missing:
         out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
                                    baseline, ablation, learner_trainer)
@@ -88,7 +94,7 @@ def queue_cmd(
                             "queue); --ablations adds ablations to the matrix's jobs")
         st = store()
         out = _queue(m, st, exp or "all", stages, ablations, seeds, profile or "quick", max_attempts, trainer,
-                     learner_trainer, timesteps)
+                     learner_trainer, timesteps, variants_only)
         what = ""
     if missing and not out.jobs:
         console.print(f"{what}nothing to queue", highlight=False)

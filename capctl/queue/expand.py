@@ -76,7 +76,8 @@ class Expansion:
 def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
            ablations: Sequence[str] = (), seeds: Sequence[int] = (0,), profile: str = "quick",
            baseline: bool = True, max_attempts: int = 3, trainer: str | None = None,
-           learner_trainer: str | None = None, timesteps: int | None = None) -> Expansion:
+           learner_trainer: str | None = None, timesteps: int | None = None,
+           variants_only: bool = False) -> Expansion:
     """Queue the pipeline for these experiments (idempotent: queuing twice adds nothing).
 
     ``trainer`` fixes how the SAC experts and GAIL-SAC learners train (``lean``, ``lockstep``,
@@ -88,8 +89,13 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     (default: ``trainer``) is the GAIL-SAC learners' alone, and may also be ``lean-sb3adam``.
     ``timesteps`` overrides the experts' budget (not the learners': a learner of such an expert trains
     the profile's); it is part of each expert job and of its run's config, so those experts are runs of
-    their own identity beside the profile's.
+    their own identity beside the profile's. ``variants_only``: the ablations' variant runs only (DDPG
+    and previous-reward experts, PPO and smaller-buffer learners, their evaluations), not the matrix's
+    own runs beside them; the jobs a variant reads (the SAC expert and its rollouts of a learner
+    variant) are still found, or queued.
     """
+    if variants_only and not ablations:
+        raise UserError("--variants-only queues the ablations' variant runs: name them with --ablations")
     if timesteps is not None and timesteps <= 0:
         raise UserError(f"timesteps must be > 0, got {timesteps}")
     lt = _check_trainer(trainer, learner_trainer)
@@ -106,8 +112,10 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
 
     for key in experiments:
         e = matrix.experiment(key)
-        if baseline and "evaluate" in stages:
+        if baseline and "evaluate" in stages and not variants_only:
             _pd_job(add, store, matrix, e.key, profile)
+        learner_variants = e.key in LEARNER_EXPERIMENTS and any(
+            a in ablations and e.key in PAPER_ABLATIONS[a].experiments for a in ("learner", "expert-buffer"))
         for seed in seeds:
             variants = [("sac", None)]  # the paper's rules (capctl.paper) say which experiment gets which run
             if "algo" in ablations and e.key in PAPER_ABLATIONS["algo"].experiments:
@@ -117,8 +125,12 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
             for algo, reward in variants:
                 if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
                     continue
+                own = (algo, reward) == ("sac", None)  # the matrix's own expert, not a variant
+                if own and variants_only and not (learner_variants and "imitate" in stages):
+                    continue
                 ex, label = _expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer, timesteps)
-                evaluate(ex, e.key, label)
+                if not (own and variants_only):
+                    evaluate(ex, e.key, label)
                 if algo != "sac" or reward is not None or e.key not in LEARNER_EXPERIMENTS:
                     continue
                 if not ({"rollout", "imitate"} & set(stages)):
@@ -131,7 +143,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                     learners.append(("ppo", None))
                 if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
                     learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
-                for learner, buf in learners:
+                for learner, buf in learners[1:] if variants_only else learners:
                     lj, llabel = _learner_job(add, matrix, e.key, learner, buf, seed, profile, lt, ro)
                     evaluate(lj, e.key, llabel)
     return add.expansion()
