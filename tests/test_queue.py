@@ -74,7 +74,7 @@ def test_variants_only_queues_an_ablations_variant_runs_and_what_they_read(store
     jobs = {j.label: j.id for j in queue.jobs(store)}
     assert jobs["expert sac exp 1 seed 0"] in full.jobs and jobs["rollout exp 1 seed 0"] in out.jobs
     assert out.created == 4
-    with pytest.raises(UserError, match="--variants-only queues the ablations' variant runs"):
+    with pytest.raises(UserError, match="variants only: the ablations' variant runs, and no ablation is named"):
         queue.expand(store, m, experiments=["3"], profile="smoke", variants_only=True)
     assert not any(j.label.endswith("exp 3 seed 0") for j in queue.jobs(store))
     r = CliRunner().invoke(app, ["--results", str(store.results_dir), "queue", "--exp", "3", "--variants-only"])

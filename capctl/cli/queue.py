@@ -85,6 +85,8 @@ def queue_cmd(
         raise UserError("--timesteps goes without --missing: a report's missing runs are the profile's")
     if missing and variants_only:
         raise UserError("--variants-only goes without --missing: a report's missing runs are its own")
+    if variants_only and not ablations:
+        raise UserError("--variants-only queues the ablations' variant runs: name them with --ablations")
     if missing:
         out, what = _queue_missing(m, exp, stages, ablations, seeds, profile, max_attempts, trainer, table,
                                    baseline, ablation, learner_trainer)

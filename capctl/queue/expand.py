@@ -95,7 +95,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
     variant) are still found, or queued.
     """
     if variants_only and not ablations:
-        raise UserError("--variants-only queues the ablations' variant runs: name them with --ablations")
+        raise UserError("variants only: the ablations' variant runs, and no ablation is named")
     if timesteps is not None and timesteps <= 0:
         raise UserError(f"timesteps must be > 0, got {timesteps}")
     lt = _check_trainer(trainer, learner_trainer)
