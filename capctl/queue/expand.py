@@ -114,10 +114,15 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
         e = matrix.experiment(key)
         if baseline and "evaluate" in stages and not variants_only:
             _pd_job(add, store, matrix, e.key, profile)
-        learner_variants = e.key in LEARNER_EXPERIMENTS and any(
-            a in ablations and e.key in PAPER_ABLATIONS[a].experiments for a in ("learner", "expert-buffer"))
+        # the paper's rules (capctl.paper) say which experiment gets which run
+        learner_variants = []
+        if "learner" in ablations and e.key in PAPER_ABLATIONS["learner"].experiments:
+            learner_variants.append(("ppo", None))
+        if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
+            learner_variants.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
+        learners = learner_variants if variants_only else [("sac", None), *learner_variants]
         for seed in seeds:
-            variants = [("sac", None)]  # the paper's rules (capctl.paper) say which experiment gets which run
+            variants = [("sac", None)]
             if "algo" in ablations and e.key in PAPER_ABLATIONS["algo"].experiments:
                 variants.append(("ddpg", None))
             if "reward" in ablations and e.key in PAPER_ABLATIONS["reward"].experiments:
@@ -126,7 +131,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 if not ({"expert", "rollout", "imitate"} & set(stages)) and "evaluate" not in stages:
                     continue
                 own = (algo, reward) == ("sac", None)  # the matrix's own expert, not a variant
-                if own and variants_only and not (learner_variants and "imitate" in stages):
+                if own and variants_only and not (learners and e.key in LEARNER_EXPERIMENTS and "imitate" in stages):
                     continue
                 ex, label = _expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer, timesteps)
                 if not (own and variants_only):
@@ -138,12 +143,7 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 ro = _rollout_job(add, e.key, seed, ex)
                 if "imitate" not in stages:
                     continue
-                learners = [("sac", None)]
-                if "learner" in ablations and e.key in PAPER_ABLATIONS["learner"].experiments:
-                    learners.append(("ppo", None))
-                if "expert-buffer" in ablations and e.key in PAPER_ABLATIONS["expert-buffer"].experiments:
-                    learners.append(("sac", matrix.imitation_for(profile).ablation_expert_buffer))
-                for learner, buf in learners[1:] if variants_only else learners:
+                for learner, buf in learners:
                     lj, llabel = _learner_job(add, matrix, e.key, learner, buf, seed, profile, lt, ro)
                     evaluate(lj, e.key, llabel)
     return add.expansion()
