@@ -276,6 +276,27 @@ def test_a_config_training_in_another_live_process_is_refused(results, store):
     assert repo.get_run(store, rid).status == "stale" and len(repo.list_runs(store, kind="expert")) == 2
 
 
+def test_a_run_whose_process_died_after_the_resume_decision_is_not_replaced_by_a_second(results, store):
+    """The pipeline marks dead runs stale once, then decides whether to resume; a process that dies
+    after that (here: gone, its run still marked running) must not make ``start_run`` mark it stale and
+    open a second run of its config beside it (the queue asked for its resume: CI once saw that race
+    end in a second run). It is refused as training elsewhere, and the queue's next claim resumes it."""
+    from capctl import pipeline
+    from capctl.errors import TrainingElsewhere
+    from capctl.pipeline.runs import start_run
+
+    m = load_matrix()
+    cfg = pipeline.expert_config(m, "1", "sac", None, 44, "smoke", 200, None)
+    rid, sleeper = _training_elsewhere(store, cfg, 44)
+    sleeper.kill()
+    sleeper.wait()  # gone, as after the caller's liveness check
+    with pytest.raises(TrainingElsewhere, match=f"run {rid} "):
+        start_run(store, m.experiment("1"), name="second", kind="expert", config=cfg, seed=44)
+    assert [r.id for r in repo.list_runs(store)] == [rid]
+    out = pipeline.train_expert(store, m, exp="1", seed=44, profile="smoke", timesteps=200, resume="auto")  # next claim
+    assert out.run_id == rid and repo.get_run(store, rid).status == "finished"
+
+
 def test_a_queued_job_whose_config_trains_elsewhere_waits_uncounted_then_makes_its_run(results, store):
     """A worker that claims a job whose config a live process is training (a ``capctl train`` or
     ``imitate`` beside the queue) hands it back without counting an attempt and leaves it for

@@ -77,9 +77,12 @@ def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], 
 
     A training (an expert or a learner) is refused while a live run of the same kind and config is
     running (another process training it: two runs of one identity would race for its checkpoints
-    and rows); a dead one was marked stale first, and is what a resume continues."""
+    and rows). The caller marks dead runs stale once (:func:`capctl.store.repo.mark_stale_runs`),
+    before it decides whether to resume one, and this check reads the same statuses: were they marked
+    again here, a process that died between the two would leave its run stale and this call would
+    start a second run beside it instead of the resume the queue asks for; it is refused instead,
+    and the queue's next claim resumes it."""
     if kind in ("expert", "learner"):
-        repo.mark_stale_runs(store)
         live = repo.find_run(store, repo.config_hash(config), kind, ["running"])
         if live is not None:
             raise TrainingElsewhere(f"run {live.id} ({live.name}) of this config is already training, in process "
