@@ -321,6 +321,26 @@ def test_import_twice_adds_nothing(full, tmp_path):
     assert "0 run(s) added" in r.output
 
 
+def test_queuing_an_imported_bundles_pipeline_leaves_no_work(full, tmp_path):
+    """On a new machine the campaign imports its bundle and queues its commands again: every run the
+    bundle holds (expert, its rollouts, its learner, their evaluations, PD's) is a job added as done,
+    rollouts and learners included, so ``capctl status`` counts only the work left (before, the
+    rollout and learner jobs were queued, and a worker found their runs one by one)."""
+    dest = tmp_path / "machine2"
+    _ok(_cli(dest, "import", str(full)))
+    r = _ok(_cli(dest, "queue", "--exp", "1", "--profile", "smoke"))
+    assert "0 already there" in r.output, r.output
+    status = dict((stage, st) for stage, st in _q(dest, "select stage, status from jobs"))
+    assert set(status) == {"expert", "rollout", "imitate", "evaluate"}
+    assert _q(dest, "select stage, label from jobs where status != 'done'") == []
+    runs = {k: n for k, n in _q(dest, "select kind, count(*) from runs group by kind")}
+    made = {k: n for k, n in _q(dest, "select r.kind, count(*) from jobs j join runs r on r.id = j.run_id "
+                                       "group by r.kind")}
+    assert made == runs, (made, runs)  # each job's run is the bundle's own: nothing new to make
+    r = _ok(_cli(dest, "queue", "--exp", "1", "--profile", "smoke"))
+    assert "0 new job(s) queued" in r.output, r.output
+
+
 def test_overlapping_bundles_merge(source, full, ids, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     _ok(_cli(source, "export", "--out", str(a), "--run", str(ids["expert"])))  # the expert and its evaluation

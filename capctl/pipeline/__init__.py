@@ -27,8 +27,9 @@ from capctl.pipeline.learners import (
     imitate,
     imitate_lockstep,
     learner_config,
+    learner_identity,
 )
-from capctl.pipeline.rollouts import rollout, rollout_config
+from capctl.pipeline.rollouts import rollout, rollout_config, rollout_identity
 from capctl.pipeline.runs import (
     EvalOutcome,
     Progress,
@@ -49,6 +50,7 @@ __all__ = [
     "EvalOutcome", "LEARNER_TRAINERS", "Progress", "RunRecorder", "TrainOutcome", "checkpoint_curve",
     "checkpoint_evaluations", "default_learner_trainer", "default_trainer", "env_spec_from_dict", "env_spec_to_dict",
     "evaluate", "evaluation_config", "evaluation_identity", "expert_config", "imitate", "imitate_lockstep",
-    "learner_config", "model_candidates", "ranked", "rollout", "rollout_config", "run_dir", "sigterm_as_interrupt",
+    "learner_config", "learner_identity", "model_candidates", "ranked", "rollout", "rollout_config",
+    "rollout_identity", "run_dir", "sigterm_as_interrupt",
     "start_run", "stored_evaluation", "train_expert", "train_experts_lockstep", "validate", "validation_scores", "warn",
 ]

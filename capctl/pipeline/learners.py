@@ -100,6 +100,19 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
     return spec.to_record(), ro
 
 
+def learner_identity(store: Store, matrix: Matrix, **args: Any) -> tuple[str | None, int | None]:
+    """``(config hash, stored id)`` of the learner :func:`imitate` trains for these
+    :func:`learner_config` arguments (the queue's learner job): the hash None where they do not
+    resolve (the rollouts are not finished), the id None where that learner is not stored."""
+    try:
+        cfg, _ = learner_config(store, matrix, **args)
+    except UserError:
+        return None, None
+    h = repo.config_hash(cfg)
+    done = repo.find_run(store, h, "learner", ["finished"])
+    return h, done.id if done is not None else None
+
+
 @dataclass
 class _LearnerRow:
     """A learner's run row, opened (created, or reopened to resume), and what its training reads."""

@@ -66,6 +66,22 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
     return rid, _record_rollout(store, rid, e, policy, spec, seed, episodes, timesteps), False
 
 
+def rollout_identity(store: Store, matrix: Matrix, *, exp: str, expert_run: int, seed: int = 0
+                     ) -> tuple[str | None, int | None]:
+    """``(config hash, stored id)`` of the rollouts :func:`rollout` makes of finished expert run
+    ``expert_run`` with its default episodes (the queue's rollout job): the hash None where the run is
+    no finished expert of ``exp``, the id None where those rollouts are not stored."""
+    expert = repo.get_run(store, expert_run)
+    if expert is None or expert.kind != "expert" or expert.status != "finished" or expert.experiment.key != exp:
+        return None, None
+    cfg = rollout_config(exp, expert.id, expert.config["env"],
+                         episodes=matrix.imitation_for(expert.profile or "quick").rollout_episodes,
+                         timesteps=None, seed=seed)
+    h = repo.config_hash(cfg)
+    done = repo.find_run(store, h, "rollout", ["finished"])
+    return h, done.id if done is not None else None
+
+
 def rollout_config(exp_key: str, expert_run: int, env: dict[str, Any], *, episodes: int | None,
                    timesteps: int | None, seed: int, checkpoint: int | None = None) -> dict[str, Any]:
     """The resolved config (the identity) of a rollout of expert run ``expert_run``."""

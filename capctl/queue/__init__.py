@@ -10,8 +10,9 @@ or the error. A job whose worker died (:func:`capctl.store.repo.dead_reason`: no
 had open marked stale, so that its next attempt resumes them from their newest valid checkpoint; a
 failing job is retried up to ``max_attempts`` times; its dependents wait, and ``blocked()`` says why.
 
-One module a part, each importing only those before it: :mod:`~capctl.queue.expand` (the matrix
-as jobs), :mod:`~capctl.queue.claiming` (who holds which job), :mod:`~capctl.queue.status` (counts,
+One module a part, each importing only those before it: :mod:`~capctl.queue.runjobs` (the job
+of one run: its key, its trainer, the run already stored that it makes), :mod:`~capctl.queue.expand`
+(the matrix as jobs), :mod:`~capctl.queue.claiming` (who holds which job), :mod:`~capctl.queue.status` (counts,
 blocked jobs), :mod:`~capctl.queue.worker` (running jobs through the pipeline),
 :mod:`~capctl.queue.pool` (local worker processes), :mod:`~capctl.queue.progress` (what ``capctl run``
 shows while it runs). ``capctl.queue.X`` re-exports their names as

@@ -4,19 +4,33 @@ what those arguments make now is superseded by the job of the new config)."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from capctl.config import Matrix, gail_round_steps
+from capctl.config import Matrix
 from capctl.errors import UserError
 from capctl.paper import ABLATIONS as PAPER_ABLATIONS
 from capctl.paper import LEARNER_EXPERIMENTS
+from capctl.queue.runjobs import (
+    JOB_DDPG_TRAINER,
+    JOB_LEARNER_TRAINER,
+    add_job,
+    evaluate_job,
+    expert_job,
+    job_expert_trainer,
+    job_learner_trainer,
+    learner_job,
+    pd_job,
+    rollout_job,
+)
 from capctl.runs import spec_of
 from capctl.store import jobs, repo
 from capctl.store.db import Store
+
+__all__ = ["ABLATIONS", "JOB_DDPG_TRAINER", "JOB_LEARNER_TRAINER", "LEARNER_TRAINERS", "STAGES", "TRAINERS",
+           "Expansion", "add_job", "dequeue", "expand", "job_expert_trainer", "job_learner_trainer",
+           "parse_experiments", "queue_missing"]
 
 STAGES = ("expert", "rollout", "imitate", "evaluate")
 TRAINERS = ("lean", "lockstep", "sb3")
@@ -24,30 +38,7 @@ TRAINERS = ("lean", "lockstep", "sb3")
 #: per-tensor Adam: SB3's learner bit for bit, docs/imitation.md) and ``lockstep-sb3adam`` (that
 #: update stacked, as ``lockstep`` stacks the fused one), which experts do not have
 LEARNER_TRAINERS = (*TRAINERS, "lean-sb3adam", "lockstep-sb3adam")
-#: what a GAIL-SAC learner job that names no trainer trains with: the learners' default when the
-#: trainer became part of a job. Jobs record any other trainer, the learners' default since issue 19
-#: (``lean-sb3adam``) included, so a job queued before that change means what it meant then.
-JOB_LEARNER_TRAINER = "lean"
-#: what a DDPG expert job that names no trainer trains with: SB3's own update, DDPG's only trainer
-#: until session 20. Jobs record the default since (``lean``: LeanDDPG, SB3's DDPG bit for bit), so a
-#: job queued before means what it meant then.
-JOB_DDPG_TRAINER = "sb3"
 ABLATIONS = ("algo", "reward", "learner", "expert-buffer")
-
-
-def _key(stage: str, spec: dict[str, Any], deps: Sequence[int]) -> str:
-    blob = json.dumps({"stage": stage, "spec": spec, "deps": sorted(deps)}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def add_job(store: Store, stage: str, experiment: str, label: str, spec: dict[str, Any],
-            deps: Sequence[int] = (), max_attempts: int = 3, done_run: int | None = None,
-            makes: str | None = None) -> tuple[int, bool]:
-    """Queue a job (or find the identical one); ``(id, created)``. ``done_run`` adds it as done;
-    ``makes`` (the config hash of the run it makes now) supersedes a done job of the same arguments
-    whose run is of another config (:func:`capctl.store.jobs.add_job`)."""
-    return jobs.add_job(store, _key(stage, spec, deps), stage, experiment, label, spec, deps=deps,
-                        max_attempts=max_attempts, done_run=done_run, makes=makes)
 
 
 def parse_experiments(matrix: Matrix, text: str) -> list[str]:
@@ -108,12 +99,12 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
 
     def evaluate(target: int, key: str, label: str) -> None:
         if "evaluate" in stages:
-            _evaluate_job(add, store, matrix, key, label, profile, target)
+            evaluate_job(add, store, matrix, key, label, profile, target)
 
     for key in experiments:
         e = matrix.experiment(key)
         if baseline and "evaluate" in stages and not variants_only:
-            _pd_job(add, store, matrix, e.key, profile)
+            pd_job(add, store, matrix, e.key, profile)
         # the paper's rules (capctl.paper) say which experiment gets which run
         learner_variants = []
         if "learner" in ablations and e.key in PAPER_ABLATIONS["learner"].experiments:
@@ -133,18 +124,18 @@ def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: 
                 own = (algo, reward) == ("sac", None)  # the matrix's own expert, not a variant
                 if own and variants_only and not (learners and e.key in LEARNER_EXPERIMENTS and "imitate" in stages):
                     continue
-                ex, label = _expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer, timesteps)
+                ex, label = expert_job(add, store, matrix, e.key, algo, reward, seed, profile, trainer, timesteps)
                 if not (own and variants_only):
                     evaluate(ex, e.key, label)
                 if algo != "sac" or reward is not None or e.key not in LEARNER_EXPERIMENTS:
                     continue
                 if not ({"rollout", "imitate"} & set(stages)):
                     continue
-                ro = _rollout_job(add, e.key, seed, ex)
+                ro = rollout_job(add, store, matrix, e.key, seed, ex)
                 if "imitate" not in stages:
                     continue
                 for learner, buf in learners:
-                    lj, llabel = _learner_job(add, matrix, e.key, learner, buf, seed, profile, lt, ro)
+                    lj, llabel = learner_job(add, store, matrix, e.key, learner, buf, seed, profile, lt, ro)
                     evaluate(lj, e.key, llabel)
     return add.expansion()
 
@@ -184,77 +175,6 @@ class _Adder:
         return Expansion(self.ids, self.created)
 
 
-# the jobs of one run each, as expand and queue_missing queue them (``add``: add_job less its store)
-# an evaluation job whose evaluation is stored is added as done (the run a worker would return at
-# once), so that ``capctl status`` counts only the work left, as it does for a finished expert
-def _pd_job(add, store: Store, matrix: Matrix, exp: str, profile: str) -> int:
-    from capctl import pipeline
-
-    makes, done = pipeline.evaluation_identity(store, matrix, exp=exp, controller="pd", profile=profile)
-    return add("evaluate", exp, f"evaluate pd exp {exp}", {"exp": exp, "profile": profile, "controller": "pd"},
-               done_run=done, makes=makes)
-
-
-def _evaluate_job(add, store: Store, matrix: Matrix, exp: str, label: str, profile: str, target: int) -> int:
-    from capctl import pipeline
-
-    dep = jobs.get_job(store, target)
-    makes, done = (pipeline.evaluation_identity(store, matrix, run_id=dep.run_id, profile=profile)
-                   if dep is not None and dep.status == "done" and dep.run_id is not None else (None, None))
-    return add("evaluate", exp, f"evaluate {label}", {"exp": exp, "profile": profile, "of": "dependency"},
-               deps=[target], done_run=done, makes=makes)
-
-
-def _expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: str | None, seed: int, profile: str,
-                trainer: str | None, timesteps: int | None = None) -> tuple[int, str]:
-    """The expert job of this config (added as done when a finished run of it exists); (id, label)."""
-    from capctl import pipeline
-
-    spec = {"exp": exp, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
-    if timesteps is not None:
-        spec["timesteps"] = timesteps
-    kind = matrix.algorithm(algo).kind
-    if kind == "sac":
-        t = _job_trainer(trainer, pipeline.default_trainer(kind))
-    else:  # DDPG trains alone: lean (its default; also where SAC's experts train in lockstep) or sb3
-        t = _job_trainer("sb3" if trainer == "sb3" else pipeline.default_trainer(kind), JOB_DDPG_TRAINER)
-    if t is not None:
-        spec["trainer"] = t
-    cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, timesteps, t)
-    makes = repo.config_hash(cfg)
-    done = repo.find_run(store, makes, "expert", ["finished"])
-    label = f"expert {algo}{'/' + reward if reward else ''} exp {exp} seed {seed}{f' ({t})' if t else ''}"
-    if timesteps is not None:
-        label += f" ({timesteps:,} steps)"
-    # the budget is not in the job's arguments (the matrix says it when the job runs), so a change of
-    # it reaches a done job through ``makes``: a job of the new budget, and new jobs downstream of it
-    return add("expert", exp, label, spec, done_run=done.id if done else None, makes=makes), label
-
-
-def _rollout_job(add, exp: str, seed: int, expert_job: int) -> int:
-    return add("rollout", exp, f"rollout exp {exp} seed {seed}", {"exp": exp, "seed": seed}, deps=[expert_job])
-
-
-def _learner_job(add, matrix: Matrix, exp: str, learner: str, buf: int | None, seed: int, profile: str,
-                 trainer: str | None, rollout_job: int) -> tuple[int, str]:
-    from capctl import pipeline
-
-    lspec = {"exp": exp, "method": "gail", "learner": learner, "expert_buffer": buf, "seed": seed,
-             "profile": profile}
-    lt = (_job_trainer(trainer or pipeline.default_learner_trainer("gail", learner), JOB_LEARNER_TRAINER)
-          if learner == "sac" else None)
-    if lt is not None:
-        lspec["trainer"] = lt
-    label = f"gail-{learner}{f' buffer {buf}' if buf else ''} exp {exp} seed {seed}{f' ({lt})' if lt else ''}"
-    round_steps = gail_round_steps(matrix.algorithm(learner), matrix.imitation_for(profile))
-    if matrix.budget(exp, profile) < round_steps:
-        # a profile whose budget is shorter than one GAIL round (smoke's 600 steps against a PPO
-        # rollout of 2048) trains one round, as the report's command for this row says
-        lspec["timesteps"] = round_steps
-        label += f" ({round_steps} steps)"
-    return add("imitate", exp, label, lspec, deps=[rollout_job]), label
-
-
 def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),
                   max_attempts: int = 3, trainer: str | None = None,
                   learner_trainer: str | None = None) -> Expansion:
@@ -279,7 +199,7 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
                 {"exp": m.exp, "profile": run.profile, "run": run.id})
             continue
         if role.kind == "pd":
-            _pd_job(add, store, matrix, m.exp, profile)
+            pd_job(add, store, matrix, m.exp, profile)
             continue
         # a broken run is resumed by the job of its own config (its seed and trainer: SB3's own, which
         # a run records as no trainer, is named in the job, since the queue's default is lean)
@@ -288,38 +208,14 @@ def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profi
             if role.kind == "expert":
                 algo = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
                 reward = None if role.reward == matrix.env.reward_name else role.reward
-                ex, label = _expert_job(add, store, matrix, m.exp, algo, reward, seed, profile, t)
-                _evaluate_job(add, store, matrix, m.exp, label, profile, ex)
+                ex, label = expert_job(add, store, matrix, m.exp, algo, reward, seed, profile, t)
+                evaluate_job(add, store, matrix, m.exp, label, profile, ex)
             else:
-                ex, _ = _expert_job(add, store, matrix, m.exp, "sac", None, seed, profile, trainer)
-                lj, label = _learner_job(add, matrix, m.exp, role.learner, role.expert_buffer, seed, profile, t,
-                                         _rollout_job(add, m.exp, seed, ex))
-                _evaluate_job(add, store, matrix, m.exp, label, profile, lj)
+                ex, _ = expert_job(add, store, matrix, m.exp, "sac", None, seed, profile, trainer)
+                lj, label = learner_job(add, store, matrix, m.exp, role.learner, role.expert_buffer, seed, profile,
+                                        t, rollout_job(add, store, matrix, m.exp, seed, ex))
+                evaluate_job(add, store, matrix, m.exp, label, profile, lj)
     return add.expansion()
-
-
-def job_expert_trainer(matrix: Matrix, spec: dict[str, Any]) -> str | None:
-    """The trainer an expert job's run trains with (``spec``: the job's): the one it names, else
-    :data:`JOB_DDPG_TRAINER` for a DDPG expert, else None (SAC's default, which has not changed)."""
-    if "trainer" in spec:
-        return spec["trainer"]
-    return None if matrix.algorithm(spec["algo"]).kind == "sac" else JOB_DDPG_TRAINER
-
-
-def job_learner_trainer(spec: dict[str, Any]) -> str | None:
-    """The trainer a learner job's run trains with (``spec``: the job's): the one it names, else
-    :data:`JOB_LEARNER_TRAINER` for a GAIL-SAC learner, else None (the learner's only one)."""
-    if "trainer" in spec:
-        return spec["trainer"]
-    return JOB_LEARNER_TRAINER if spec.get("method") == "gail" and spec.get("learner") == "sac" else None
-
-
-def _job_trainer(asked: str | None, default: str | None) -> str | None:
-    """The trainer a job records: none for its default (so that jobs queued before trainers were
-    part of a job keep their keys) or where the run has a single trainer (``default`` None)."""
-    if asked is None or default is None or asked == default:
-        return None
-    return asked
 
 
 def dequeue(store: Store, matrix: Matrix, *, job_ids: Sequence[int] | None = None,

@@ -11,7 +11,7 @@ from collections.abc import Callable, Container, Sequence
 from capctl.config import Matrix
 from capctl.errors import TrainingElsewhere
 from capctl.queue.claiming import JOB_STALE_AFTER_S, check_timing, claim, fail, finish, hand_back, job_heartbeat
-from capctl.queue.expand import job_expert_trainer, job_learner_trainer
+from capctl.queue.runjobs import job_expert_trainer, job_learner_trainer
 from capctl.queue.status import drained, queued_ids
 from capctl.runs import LOCKSTEP_GENERATOR
 from capctl.store import jobs as _jobs
