@@ -453,6 +453,8 @@ def test_cli_lean_sb3adam_is_its_own_identity_with_sb3s_adam_kept_on_resume(resu
             assert bool(opt.param_groups[0]["fused"]) is fused, trainer
 
 
+# 30 s: slow; the default suite keeps the unit check (test_lean_learner_with_sb3s_adam_is_sb3s_learner_bit_for_bit)
+@pytest.mark.slow
 def test_lean_sb3adam_and_sb3_learners_save_identical_checkpoints(results):
     """Through the whole pipeline (CLI, checkpoints, zips): a ``lean-sb3adam`` learner and an SB3
     learner of one seed save the same weights at every checkpoint (``studies/same_computation.py``,

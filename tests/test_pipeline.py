@@ -69,7 +69,9 @@ def _train_until_checkpoints(tmp_path, args, n, sig):
     return env, cmd
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+# SIGTERM's resume runs slow only: the default suite resumes after one in
+# test_corrupt_checkpoint_is_refused_and_the_previous_one_used
+@pytest.mark.parametrize("sig", [signal.SIGKILL, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
 def test_train_kill_resume_evaluate(tmp_path, sig):
     _train_until_checkpoints(tmp_path, ["--timesteps", "1200", "--seed", "3"], 1, sig)
     con = _db(tmp_path)

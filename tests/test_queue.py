@@ -199,7 +199,7 @@ def test_worker_trains_ready_experts_in_lockstep(store, results):
     lockstep group of three, then the fourth alone as a lockstep group of one (its trainer is the job's)."""
     m = load_matrix()
     queue.expand(store, m, experiments=["1", "2"], stages=["expert"], profile="smoke", seeds=[0, 1],
-                 trainer="lockstep")
+                 trainer="lockstep", timesteps=200)
     assert sum(j.stage == "expert" for j in queue.jobs(store)) == 4
     events = []
     n = queue.work(store, m, worker="w", lockstep=3, on_event=lambda ev, job, msg: events.append((ev, job.id, msg)))
@@ -243,7 +243,7 @@ def test_a_jobs_run_never_depends_on_the_worker_that_claims_it(tmp_path):
             d = tmp_path / f"{trainer}-{n}"
             st = Store(f"sqlite:///{d / 'capctl.db'}", results_dir=d)
             queue.expand(st, m, experiments=["1", "2"], stages=["expert"], profile="smoke", trainer=trainer,
-                         baseline=False)
+                         baseline=False, timesteps=200)  # past learning_starts (100): updates that could differ
             events: list[str] = []
             queue.work(st, m, worker="w", lockstep=n, on_event=lambda ev, job, msg, seen=events: seen.append(msg))
             made[trainer, n] = sorted(r.config_hash for r in repo.list_runs(st, kind="expert"))
@@ -252,7 +252,7 @@ def test_a_jobs_run_never_depends_on_the_worker_that_claims_it(tmp_path):
             st.dispose()
         assert made[trainer, 1] == made[trainer, 3]
     assert made[None, 1] != made["lockstep", 1]  # the trainer is part of the run's identity
-    expected = sorted(repo.config_hash(pipeline.expert_config(m, k, "sac", None, 0, "smoke", None, "lockstep"))
+    expected = sorted(repo.config_hash(pipeline.expert_config(m, k, "sac", None, 0, "smoke", 200, "lockstep"))
                       for k in ("1", "2"))
     assert made["lockstep", 3] == expected
 

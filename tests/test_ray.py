@@ -72,6 +72,7 @@ def _rows(results: Path):
     return runs, evals, jobs
 
 
+@pytest.mark.slow  # about 100 s on CI (a Ray head and two smoke pipelines): beyond the default suite's budget
 def test_smoke_pipeline_through_ray_matches_local_backend(tmp_path):
     if not _namespace_ok():
         pytest.skip("cannot create a network namespace (unshare -n) to keep Ray on loopback")
