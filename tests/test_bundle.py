@@ -329,7 +329,8 @@ def test_queuing_an_imported_bundles_pipeline_leaves_no_work(full, tmp_path):
     dest = tmp_path / "machine2"
     _ok(_cli(dest, "import", str(full)))
     r = _ok(_cli(dest, "queue", "--exp", "1", "--profile", "smoke"))
-    assert "0 already there" in r.output, r.output
+    n = _q(dest, "select count(*) from jobs")[0][0]
+    assert f"{n} new job(s) queued ({n} of them done: their runs are stored), 0 already there" in r.output, r.output
     status = dict((stage, st) for stage, st in _q(dest, "select stage, status from jobs"))
     assert set(status) == {"expert", "rollout", "imitate", "evaluate"}
     assert _q(dest, "select stage, label from jobs where status != 'done'") == []

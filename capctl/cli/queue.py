@@ -101,7 +101,8 @@ def queue_cmd(
     if missing and not out.jobs:
         console.print(f"{what}nothing to queue", highlight=False)
         return
-    console.print(f"{what}{out.created} new job(s) queued, {len(set(out.jobs)) - out.created} already there; "
+    done = f" ({out.created_done} of them done: their runs are stored)" if out.created_done else ""
+    console.print(f"{what}{out.created} new job(s) queued{done}, {len(set(out.jobs)) - out.created} already there; "
                   f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
 
 

@@ -62,6 +62,8 @@ def parse_experiments(matrix: Matrix, text: str) -> list[str]:
 class Expansion:
     jobs: list[int]
     created: int
+    #: of the jobs created, those added as done (their runs are stored: an imported bundle's)
+    created_done: int = 0
 
 
 def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
@@ -163,16 +165,17 @@ class _Adder:
     def __init__(self, store: Store, max_attempts: int) -> None:
         self.store, self.max_attempts = store, max_attempts
         self.ids: list[int] = []
-        self.created = 0
+        self.created = self.created_done = 0
 
     def __call__(self, *a, **k) -> int:
         jid, new = add_job(self.store, *a, max_attempts=self.max_attempts, **k)
         self.ids.append(jid)
         self.created += new
+        self.created_done += new and k.get("done_run") is not None
         return jid
 
     def expansion(self) -> Expansion:
-        return Expansion(self.ids, self.created)
+        return Expansion(self.ids, self.created, self.created_done)
 
 
 def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),
