@@ -520,10 +520,14 @@ def test_cli_lockstep_records_each_learner(results):
         assert ev is not None and ev[0] == "finished"
 
 
-@pytest.mark.parametrize(("trainer", "seeds"), [("lockstep", (7, 8)), ("lockstep-sb3adam", (9, 10))])
-def test_queue_groups_ready_learner_jobs_in_lockstep(results, trainer, seeds):
+@pytest.mark.parametrize(("trainer", "seeds", "learner_lockstep"),
+                         [("lockstep", (7, 8), None), ("lockstep-sb3adam", (9, 10), None),
+                          ("lockstep-sb3adam", (11, 12), 1)])
+def test_queue_groups_ready_learner_jobs_in_lockstep(results, trainer, seeds, learner_lockstep):
     """Ready learner jobs of one lockstep trainer train as one lockstep call: ``lockstep`` (fused Adam)
-    or ``lockstep-sb3adam`` (SB3's per-tensor Adam, kept in the zips it saves), never the two together."""
+    or ``lockstep-sb3adam`` (SB3's per-tensor Adam, kept in the zips it saves), never the two together;
+    under ``learner_lockstep=1`` (``capctl run --lockstep 3 --learner-lockstep 1``) each alone, as the
+    same runs (a lockstep group of one)."""
     store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
     (rid,) = _db(results).execute("select id from runs where kind='rollout'").fetchone()
     ro, _ = queue.add_job(store, "rollout", "1", "rollout exp 1", {"exp": "1", "seed": 90}, done_run=rid)
@@ -543,9 +547,10 @@ def test_queue_groups_ready_learner_jobs_in_lockstep(results, trainer, seeds):
     assert None is not queue._lockstep_key(by_id[other_job]) != queue._lockstep_key(by_id[jobs[0]])
     queue.dequeue(store, load_matrix(), job_ids=[other_job])
     events = []
-    queue.work(store, load_matrix(), worker="t", poll_s=0.05, lockstep=3,
+    queue.work(store, load_matrix(), worker="t", poll_s=0.05, lockstep=3, learner_lockstep=learner_lockstep,
                on_event=lambda what, job, detail: events.append((what, job.id, detail)))
-    assert ("start", jobs[0], "lockstep x2") in events and ("start", jobs[1], "lockstep x2") in events
+    group = "lockstep x2" if learner_lockstep is None else ""
+    assert ("start", jobs[0], group) in events and ("start", jobs[1], group) in events, events
     done = {j.id: j for j in queue.jobs(store)}
     assert all(done[j].status == "done" for j in jobs)
     for j in jobs:

@@ -233,6 +233,26 @@ def test_short_jobs_go_first_so_that_ready_learners_train_as_one_lockstep_group(
     assert {j.status for j in queue.jobs(store)} == {"done"}
 
 
+def test_learner_lockstep_sets_the_group_size_of_learners_alone(store, results):
+    """``capctl run --lockstep 3 --learner-lockstep 1``: experts three to a process, learners one
+    (a group of learners may outlast a working session where one alone does not, docs/lockstep.md).
+    Claims as such a worker makes them (nothing runs); a bad N is refused with nothing started."""
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1", "2", "3"], profile="smoke", trainer="lockstep", baseline=False)
+    taken = []
+    while (job := queue.claim(store, "w")) is not None:
+        group = queue.claim_lockstep(store, "w", job, queue.lockstep_limit(job, 3, 1))
+        taken.append([j.stage for j in group])
+        for j in group:
+            queue.finish(store, j.id, None, "w")
+    assert ["expert"] * 3 in taken and ["imitate"] in taken
+    assert sorted(len(g) for g in taken if g[0] == "imitate") == [1, 1, 1]
+    assert queue.lockstep_limit(job=next(j for j in queue.jobs(store) if j.stage == "imitate"), lockstep=3) == 3
+    for args in (["--learner-lockstep", "0"], ["--backend", "ray", "--learner-lockstep", "1"]):
+        r = CliRunner().invoke(app, ["--results", str(results), "run", *args])
+        assert r.exit_code == 2 and "--learner-lockstep" in r.output, r.output
+
+
 def test_a_jobs_run_never_depends_on_the_worker_that_claims_it(tmp_path):
     """The same queue drained by a worker with --lockstep 1 and by one with --lockstep 3 makes runs of
     the same identities; jobs queued with the default trainer are never grouped."""

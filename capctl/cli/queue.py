@@ -175,7 +175,8 @@ def worker_cmd(name: Annotated[str, typer.Option("--name", help="ignored (older 
                                                                 "named host:pid")] = "",
                stale_after: Annotated[float, typer.Option("--stale-after", callback=finite("--stale-after"))] = 120.0,
                heartbeat: Annotated[float, typer.Option("--heartbeat", callback=finite("--heartbeat"))] = 10.0,
-               lockstep: Annotated[int, typer.Option("--lockstep")] = 1) -> None:
+               lockstep: Annotated[int, typer.Option("--lockstep")] = 1,
+               learner_lockstep: Annotated[int | None, typer.Option("--learner-lockstep")] = None) -> None:
     """One worker process (what ``capctl run --workers N`` starts N of), named host:pid."""
     from capctl import queue
     from capctl.store import repo
@@ -186,6 +187,7 @@ def worker_cmd(name: Annotated[str, typer.Option("--name", help="ignored (older 
         check_timing(stale_after, heartbeat)
         m, st = matrix(), store()
         n = queue.work(st, m, stale_after_s=stale_after, heartbeat_s=heartbeat, lockstep=lockstep,
+                       learner_lockstep=learner_lockstep,
                        on_event=lambda ev, job, msg: err_console.print(f"{me}: {ev} job {job.id} {job.label} {msg}",
                                                                       highlight=False, markup=False))
     except KeyboardInterrupt:
@@ -214,6 +216,9 @@ def run_cmd(
                                                              "(or GAIL-SAC learner) jobs queued with --trainer "
                                                              "lockstep together in one process (docs/lockstep.md)")
                         ] = 1,
+    learner_lockstep: Annotated[int | None, typer.Option(
+        "--learner-lockstep", help="the N of --lockstep for GAIL-SAC learner jobs alone (default: --lockstep's): "
+                                   "experts three to a process and learners one, say (docs/lockstep.md)")] = None,
     trainer: Annotated[str | None, typer.Option("--trainer", help="for --exp: " + _TRAINER_HELP)] = None,
     learner_trainer: Annotated[str | None, typer.Option("--learner-trainer",
                                                         help="for --exp: " + _LEARNER_TRAINER_HELP)] = None,
@@ -230,13 +235,14 @@ def run_cmd(
         raise UserError(f"unknown backend {backend!r}; known: local, ray")
     if workers < 0:
         raise UserError(f"--workers must be >= 0 (0: one per core), got {workers}")
-    if lockstep < 1:
-        raise UserError("--lockstep must be >= 1")
+    for opt, n_ in (("--lockstep", lockstep), ("--learner-lockstep", learner_lockstep)):
+        if n_ is not None and n_ < 1:
+            raise UserError(f"{opt} must be >= 1, got {n_}")
     for opt, given in (("--trainer", trainer), ("--learner-trainer", learner_trainer)):
         if given is not None and exp is None:
             raise UserError(f"{opt} goes with --exp: it is part of the jobs it queues (queued jobs keep theirs)")
-    if lockstep > 1 and backend == "ray":
-        raise UserError("--lockstep is for local workers; Ray tasks train one run each")
+    if (lockstep > 1 or learner_lockstep is not None) and backend == "ray":
+        raise UserError("--lockstep and --learner-lockstep are for local workers; Ray tasks train one run each")
     check_timing(stale_after, heartbeat)
     _refuse_memory_db()
     st = store()
@@ -255,7 +261,7 @@ def run_cmd(
     else:
         n = workers or os.cpu_count() or 1
         try:
-            _drain(st, n, stale_after, lockstep, heartbeat)
+            _drain(st, n, stale_after, lockstep, heartbeat, learner_lockstep)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the workers have handed their jobs back
             err_console.print(f"stopped: every worker handed its job back to the queue "
                               f"({with_globals('capctl run')} again continues it)", highlight=False)
@@ -285,7 +291,8 @@ def _unfinished(st) -> str | None:
                                f"{with_globals('capctl run')} again continues the queue)")
 
 
-def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float = 10.0) -> None:
+def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float = 10.0,
+           learner_lockstep: int | None = None) -> None:
     """Run ``n`` local worker processes (:mod:`capctl.queue.pool`) under a live status table until every
     one has exited; then say which died and hand back their jobs."""
     from capctl import queue
@@ -298,7 +305,9 @@ def _drain(st, n: int, stale_after: float, lockstep: int = 1, heartbeat: float =
         base += ["--db", state.db]
     live = console.is_terminal  # a terminal: one live display; else the workers' lines only, as today
     procs = queue.start_workers([*base, "worker", "--stale-after", str(stale_after), "--heartbeat", str(heartbeat),
-                                 "--lockstep", str(lockstep)], n, capture_stderr=live)
+                                 "--lockstep", str(lockstep),
+                                 *(["--learner-lockstep", str(learner_lockstep)] if learner_lockstep else [])],
+                                n, capture_stderr=live)
     # under the live display the workers' lines go through its console, so they scroll above it
     pumps = [threading.Thread(target=_pump, args=(p.stderr,), daemon=True) for p in procs if p.stderr is not None]
     for t in pumps:

@@ -53,7 +53,7 @@ from capctl.queue.expand import (
 from capctl.queue.pool import reap_workers, start_workers, wait_workers
 from capctl.queue.progress import RUN_KIND, JobProgress, ProgressMeter, QueueProgress
 from capctl.queue.status import any_ready_later, blocked, drained, jobs, queued_ids, status_counts
-from capctl.queue.worker import DEFER_S, claim_lockstep, execute, execute_lockstep, run_job, work
+from capctl.queue.worker import DEFER_S, claim_lockstep, execute, execute_lockstep, lockstep_limit, run_job, work
 from capctl.queue.worker import _lockstep_key as _lockstep_key
 
 __all__ = [
@@ -61,7 +61,7 @@ __all__ = [
     "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES",
     "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked", "check_timing", "claim",
     "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep", "expand", "fail", "finish",
-    "hand_back", "job_heartbeat", "job_expert_trainer", "job_learner_trainer", "jobs", "next_ready",
+    "hand_back", "job_heartbeat", "job_expert_trainer", "job_learner_trainer", "jobs", "lockstep_limit", "next_ready",
     "parse_experiments", "queue_missing", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers",
     "status_counts", "wait_workers", "work",
 ]

@@ -85,6 +85,13 @@ def _lockstep_key(job: Job) -> tuple | None:
     return (sp["algo"], sp.get("reward"), sp["profile"], sp.get("timesteps"))
 
 
+def lockstep_limit(job: Job, lockstep: int, learner_lockstep: int | None = None) -> int:
+    """How many jobs a worker trains together with ``job``, the one it claimed first: ``lockstep``,
+    or for a learner job ``learner_lockstep`` where given (``capctl run --learner-lockstep``: experts
+    three to a process fit a working session, a group of learners may not, docs/lockstep.md)."""
+    return learner_lockstep if job.stage == "imitate" and learner_lockstep is not None else lockstep
+
+
 def claim_lockstep(store: Store, worker: str, first: Job, limit: int, exclude: Container[int] = ()) -> list[Job]:
     """``first`` plus up to ``limit - 1`` more ready jobs of its stage that can train in lockstep with it
     (none of ``exclude``)."""
@@ -171,12 +178,13 @@ def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbe
 def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after_s: float = JOB_STALE_AFTER_S,
          heartbeat_s: float = 10.0, poll_s: float = 1.0, until_idle: bool = True,
          on_event: Callable[[str, Job, str], None] | None = None, lockstep: int = 1,
-         defer_s: float = DEFER_S) -> int:
+         defer_s: float = DEFER_S, learner_lockstep: int | None = None) -> int:
     """A worker: claim and run ready jobs until none is left (and none is running); jobs done.
 
     ``lockstep > 1``: a claimed SAC expert job (or GAIL-SAC learner job) takes up to ``lockstep - 1``
     more ready compatible jobs of its stage with it, and they train together in one process
-    (:func:`execute_lockstep`). A job whose config is training in another live process (say a
+    (:func:`execute_lockstep`); ``learner_lockstep``, where given, is that N for learner jobs
+    (:func:`lockstep_limit`). A job whose config is training in another live process (say a
     ``capctl imitate`` beside the queue) is handed back uncounted and left for ``defer_s`` while
     the worker takes other jobs (event ``"wait"``); once that run has finished, the job finds it
     trained and is done with it.
@@ -190,11 +198,11 @@ def work(store: Store, matrix: Matrix, *, worker: str | None = None, stale_after
 
     with sigterm_as_interrupt():  # SIGTERM unwinds the worker like Ctrl-C: its job is handed back at once
         return _work_loop(store, matrix, worker, stale_after_s, heartbeat_s, poll_s, until_idle, on_event, lockstep,
-                          defer_s)
+                          defer_s, learner_lockstep)
 
 
 def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, heartbeat_s: float, poll_s: float,
-               until_idle: bool, on_event, lockstep: int, defer_s: float) -> int:
+               until_idle: bool, on_event, lockstep: int, defer_s: float, learner_lockstep: int | None) -> int:
     n = 0
     deferred: dict[int, float] = {}  # job id: the time.monotonic() before which this worker leaves it
     while True:
@@ -210,7 +218,8 @@ def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, 
                 return n
             time.sleep(poll_s)  # dependencies still running in other workers, or a job waiting
             continue
-        group = claim_lockstep(store, worker, job, lockstep, exclude=deferred) if lockstep > 1 else [job]
+        limit = lockstep_limit(job, lockstep, learner_lockstep)
+        group = claim_lockstep(store, worker, job, limit, exclude=deferred) if limit > 1 else [job]
         for j in group:
             if on_event:
                 on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
