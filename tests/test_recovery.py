@@ -528,6 +528,7 @@ def _unshare_ok() -> bool:
 
 
 @pytest.mark.skipif(not _unshare_ok(), reason="needs unshare -m (root) for a read-only bind mount")
+@pytest.mark.slow  # 21 s on CI: a read-only bind mount (unshare -m) and eleven CLI processes
 def test_read_only_results_are_readable_by_every_reading_command(tmp_path, results):
     """Results (and a bundle, read in place) on a read-only mount: runs, status, report, plot and
     experiments read them; a command that writes says so in one line."""
