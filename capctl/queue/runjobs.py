@@ -63,6 +63,12 @@ def _job_trainer(asked: str | None, default: str | None) -> str | None:
     return asked
 
 
+def _done_run(store: Store, job_id: int) -> int | None:
+    """The run of job ``job_id`` where it is done, else None (its dependents' identity is not known yet)."""
+    dep = jobs.get_job(store, job_id)
+    return dep.run_id if dep is not None and dep.status == "done" else None
+
+
 # an evaluation job whose evaluation is stored is added as done (the run a worker would return at
 # once), so that ``capctl status`` counts only the work left, as it does for a finished expert
 def pd_job(add, store: Store, matrix: Matrix, exp: str, profile: str) -> int:
@@ -76,9 +82,9 @@ def pd_job(add, store: Store, matrix: Matrix, exp: str, profile: str) -> int:
 def evaluate_job(add, store: Store, matrix: Matrix, exp: str, label: str, profile: str, target: int) -> int:
     from capctl import pipeline
 
-    dep = jobs.get_job(store, target)
-    makes, done = (pipeline.evaluation_identity(store, matrix, run_id=dep.run_id, profile=profile)
-                   if dep is not None and dep.status == "done" and dep.run_id is not None else (None, None))
+    run = _done_run(store, target)
+    makes, done = (pipeline.evaluation_identity(store, matrix, run_id=run, profile=profile)
+                   if run is not None else (None, None))
     return add("evaluate", exp, f"evaluate {label}", {"exp": exp, "profile": profile, "of": "dependency"},
                deps=[target], done_run=done, makes=makes)
 
@@ -107,12 +113,6 @@ def expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: s
     # the budget is not in the job's arguments (the matrix says it when the job runs), so a change of
     # it reaches a done job through ``makes``: a job of the new budget, and new jobs downstream of it
     return add("expert", exp, label, spec, done_run=done.id if done else None, makes=makes), label
-
-
-def _done_run(store: Store, job_id: int) -> int | None:
-    """The run of job ``job_id`` where it is done, else None (its dependents' identity is not known yet)."""
-    dep = jobs.get_job(store, job_id)
-    return dep.run_id if dep is not None and dep.status == "done" else None
 
 
 def rollout_job(add, store: Store, matrix: Matrix, exp: str, seed: int, expert_job: int) -> int:
