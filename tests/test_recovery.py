@@ -356,6 +356,57 @@ def test_learner_setup_failure_marks_the_run_failed(rollouts, results):
     assert bad.status == "failed" and "less than one GAIL round" in bad.error
 
 
+def test_runs_resume_continues_an_interrupted_run_by_its_id_as_itself(rollouts, results, tmp_path):
+    """``capctl runs resume ID``: an interrupted expert or learner continues from its newest checkpoint
+    with the arguments its config records (its exp, seed, budget, trainer, rollouts), as the same run,
+    the resume in its curve; what cannot be resumed as itself is refused in one line, nothing written."""
+    shutil.copytree(rollouts, results)
+    store = Store(f"sqlite:///{results / 'capctl.db'}", results_dir=results)
+    r = _cli(results, "imitate", "--exp", "1", "--profile", "smoke", "--timesteps", "600", "--seed", "3",
+             "--trainer", "lockstep-sb3adam", "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    (expert,) = repo.list_runs(store, kind="expert")
+    (learner,) = repo.list_runs(store, kind="learner")
+    for run in (expert, learner):
+        _set(store, Run, run.id, status="interrupted")
+    r = _cli(results, "runs", "resume", str(learner.id), "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    assert f"run {learner.id} finished: 600 steps" in r.output
+    again = repo.get_run(store, learner.id)
+    assert again.status == "finished" and again.config_hash == learner.config_hash
+    assert [x.id for x in repo.list_runs(store, kind="learner")] == [learner.id]  # no second run
+    from capctl.store import queries
+
+    assert queries.resumes(store, learner.id) == [400]  # from its newest checkpoint, on the record
+    # an expert whose config the matrix in use no longer makes is refused, nothing written
+    toml = tmp_path / "changed.toml"
+    changed = '[profiles.smoke]\nmodel_selection = "best_validation"\n'  # what a smoke expert records changes
+    toml.write_text((ROOT / "experiments.toml").read_text().replace("[profiles.smoke]\n", changed, 1))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+
+    def rows():
+        con = sqlite3.connect(results / "capctl.db")
+        try:
+            return [con.execute(f"select count(*) from {t}").fetchone() for t in ("runs", "metrics", "artifacts")], \
+                con.execute("select id, status from runs order by id").fetchall()
+        finally:
+            con.close()
+
+    before = rows()
+    r = CliRunner().invoke(app, ["--experiments", str(toml), "--results", str(results), "runs", "resume",
+                                 str(expert.id)])
+    line = _one_line_error(r)
+    assert f"run {expert.id} is not what its arguments make now" in line, line
+    assert rows() == before
+    r = _cli(results, "runs", "resume", str(expert.id), "--no-evaluate")  # with the matrix it started with
+    assert r.exit_code == 0, r.output
+    assert repo.get_run(store, expert.id).status == "finished"
+    for rid, msg in ((expert.id, "is finished: nothing to resume"), (999, "run 999 is not in"),
+                     (next(x.id for x in repo.list_runs(store, kind="rollout")), "is a rollout run")):
+        assert msg in _one_line_error(_cli(results, "runs", "resume", str(rid))), msg
+    store.dispose()
+
+
 def test_imitate_resume_falls_back_to_the_previous_checkpoint_or_afresh(rollouts, results):
     """``imitate --resume`` with its newest checkpoint corrupted continues from the one before, and with
     none left starts afresh, saying so (as ``train expert --resume``), instead of failing every retry."""

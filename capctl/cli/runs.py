@@ -1,4 +1,5 @@
-"""``capctl runs`` and ``capctl runs show ID``: what ran, with status, config, artifacts, metrics."""
+"""``capctl runs``, ``capctl runs show ID`` (what ran, with status, config, artifacts, metrics) and
+``capctl runs resume ID`` (an interrupted expert or learner, by its id)."""
 
 from __future__ import annotations
 
@@ -78,6 +79,28 @@ def _natural_width(t: Table) -> int:
     from rich.console import Console
 
     return Console(width=10_000).measure(t).maximum
+
+
+@runs_app.command("resume")
+def runs_resume(run_id: Annotated[int, typer.Argument(help="run id of an interrupted, failed or stale expert or "
+                                                           "learner")],
+                evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the model it hands "
+                                                                                      "on over T afterwards")] = True
+                ) -> None:
+    """Resume an interrupted expert or learner from its newest valid checkpoint, as itself: the
+    arguments it was started with are read from its recorded config (no --exp, --seed, --trainer to
+    repeat), and it is refused where they make another config now."""
+    from capctl import pipeline
+    from capctl.cli._common import evaluate_and_show
+    from capctl.cli.app import matrix, with_progress
+
+    m, st = matrix(), store(create=False)
+    kind, args = pipeline.resume_args(st, m, run_id)  # refused before anything is written
+    out = with_progress(f"resuming run {run_id} ({kind}, exp {args['exp']})",
+                        lambda update: pipeline.resume_run(st, m, run_id, progress=update))
+    console.print(f"run {out.run_id} finished: {out.timesteps:,} steps", highlight=False)
+    if evaluate:
+        evaluate_and_show(st, m, run=out.run_id, profile=args["profile"])
 
 
 @runs_app.command("show")

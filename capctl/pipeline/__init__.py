@@ -29,6 +29,7 @@ from capctl.pipeline.learners import (
     learner_config,
     learner_identity,
 )
+from capctl.pipeline.resume import resume_args, resume_run
 from capctl.pipeline.rollouts import rollout, rollout_config, rollout_identity
 from capctl.pipeline.runs import (
     EvalOutcome,
@@ -51,6 +52,6 @@ __all__ = [
     "checkpoint_evaluations", "default_learner_trainer", "default_trainer", "env_spec_from_dict", "env_spec_to_dict",
     "evaluate", "evaluation_config", "evaluation_identity", "expert_config", "imitate", "imitate_lockstep",
     "learner_config", "learner_identity", "model_candidates", "ranked", "rollout", "rollout_config",
-    "rollout_identity", "run_dir", "sigterm_as_interrupt",
+    "resume_args", "resume_run", "rollout_identity", "run_dir", "sigterm_as_interrupt",
     "start_run", "stored_evaluation", "train_expert", "train_experts_lockstep", "validate", "validation_scores", "warn",
 ]
