@@ -36,7 +36,7 @@ from capctl import queue
 from capctl.cli import app
 from capctl.config import load_matrix
 from capctl.errors import UserError
-from capctl.store import repo
+from capctl.store import queries, repo
 from capctl.store.db import Store, utcnow
 from capctl.store.models import SCHEMA_VERSION, Job, Run, SchemaInfo
 
@@ -375,8 +375,6 @@ def test_runs_resume_continues_an_interrupted_run_by_its_id_as_itself(rollouts, 
     again = repo.get_run(store, learner.id)
     assert again.status == "finished" and again.config_hash == learner.config_hash
     assert [x.id for x in repo.list_runs(store, kind="learner")] == [learner.id]  # no second run
-    from capctl.store import queries
-
     assert queries.resumes(store, learner.id) == [400]  # from its newest checkpoint, on the record
     # an expert whose config the matrix in use no longer makes is refused, nothing written
     toml = tmp_path / "changed.toml"

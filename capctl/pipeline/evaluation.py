@@ -10,7 +10,7 @@ from capctl.config import Matrix, env_spec_from_dict, env_spec_to_dict
 from capctl.errors import UserError
 from capctl.evaluation.batch import evaluate_policy, initial_errors_deg
 from capctl.evaluation.runner import make_controller
-from capctl.pipeline.runs import EvalOutcome, Progress, RunRecorder, run_dir, start_run
+from capctl.pipeline.runs import EvalOutcome, Progress, RunRecorder, run_dir, start_run, stored_identity
 from capctl.pipeline.weights import _load_policy
 from capctl.runs import EnvRecord, EvaluationSpec
 from capctl.store import repo
@@ -78,9 +78,7 @@ def evaluation_identity(store: Store, matrix: Matrix, *, exp: str | None = None,
                            horizon_s=horizon_s, step=None)
     except UserError:
         return None, None
-    h = repo.config_hash(cfg)
-    done = repo.find_run(store, h, "evaluation", ["finished"])
-    return h, done.id if done is not None else None
+    return stored_identity(store, cfg, "evaluation")
 
 
 def evaluate(store: Store, matrix: Matrix, *, exp: str | None = None, controller: str | None = None,

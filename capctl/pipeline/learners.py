@@ -14,7 +14,7 @@ from capctl.config import Matrix, env_spec_from_dict
 from capctl.errors import UserError
 from capctl.pipeline.gail import _gail_run, _GailRun
 from capctl.pipeline.rollouts import restore_rollout_files
-from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run
+from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run, stored_identity
 from capctl.runs import LOCKSTEP_GENERATOR, ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
@@ -108,9 +108,7 @@ def learner_identity(store: Store, matrix: Matrix, **args: Any) -> tuple[str | N
         cfg, _ = learner_config(store, matrix, **args)
     except UserError:
         return None, None
-    h = repo.config_hash(cfg)
-    done = repo.find_run(store, h, "learner", ["finished"])
-    return h, done.id if done is not None else None
+    return stored_identity(store, cfg, "learner")
 
 
 @dataclass

@@ -9,7 +9,7 @@ from typing import Any
 from capctl.config import Matrix, env_spec_from_dict, env_spec_to_dict
 from capctl.errors import CapctlError, UserError
 from capctl.evaluation.runner import make_controller
-from capctl.pipeline.runs import RunRecorder, run_dir, start_run, warn
+from capctl.pipeline.runs import RunRecorder, run_dir, start_run, stored_identity, warn
 from capctl.pipeline.weights import _load_policy
 from capctl.provenance import cpu
 from capctl.runs import EnvRecord, RolloutSpec
@@ -37,23 +37,7 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
     e = matrix.experiment(exp)
     if controller is not None:
         return _controller_rollout(store, matrix, e, controller, profile, episodes, timesteps, seed, force)
-    if run_id is not None:
-        expert = repo.get_run(store, run_id)
-        if expert.kind != "expert" or expert.status != "finished":
-            raise UserError(f"run {run_id} is a {expert.status} {expert.kind} run, not a finished expert")
-        if expert.experiment.key != e.key:
-            raise UserError(f"run {run_id} is an expert of experiment {expert.experiment.key}, not {e.key}")
-    else:
-        expert = _latest_finished(store, "expert", e.key, algo="sac", reward="refined")
-        if expert is None:
-            raise UserError(f"no finished SAC expert for experiment {e.key}: train one with "
-                            f"`capctl train expert --exp {e.key}`")
-    if episodes is None and timesteps is None:
-        episodes = matrix.imitation_for(expert.profile or "quick").rollout_episodes
-    if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
-        raise UserError("episodes and timesteps must be > 0")
-    cfg = rollout_config(e.key, expert.id, expert.config["env"], episodes=episodes, timesteps=timesteps, seed=seed,
-                         checkpoint=checkpoint)
+    expert, episodes, cfg = _expert_rollout(store, matrix, e.key, run_id, episodes, timesteps, seed, checkpoint)
     stored = None if force else _stored_rollout(store, cfg, matrix)
     if stored is not None:
         return stored
@@ -66,20 +50,40 @@ def rollout(store: Store, matrix: Matrix, *, exp: str, run_id: int | None = None
     return rid, _record_rollout(store, rid, e, policy, spec, seed, episodes, timesteps), False
 
 
+def _expert_rollout(store: Store, matrix: Matrix, exp_key: str, run_id: int | None, episodes: int | None,
+                    timesteps: int | None, seed: int, checkpoint: int | None):
+    """(expert run, episodes, config) of a rollout of expert ``run_id`` (None: the newest finished SAC
+    expert of ``exp_key``) with these arguments, the episodes defaulting to its profile's."""
+    if run_id is not None:
+        expert = repo.get_run(store, run_id)
+        if expert.kind != "expert" or expert.status != "finished":
+            raise UserError(f"run {run_id} is a {expert.status} {expert.kind} run, not a finished expert")
+        if expert.experiment.key != exp_key:
+            raise UserError(f"run {run_id} is an expert of experiment {expert.experiment.key}, not {exp_key}")
+    else:
+        expert = _latest_finished(store, "expert", exp_key, algo="sac", reward="refined")
+        if expert is None:
+            raise UserError(f"no finished SAC expert for experiment {exp_key}: train one with "
+                            f"`capctl train expert --exp {exp_key}`")
+    if episodes is None and timesteps is None:
+        episodes = matrix.imitation_for(expert.profile or "quick").rollout_episodes
+    if (episodes is not None and episodes <= 0) or (timesteps is not None and timesteps <= 0):
+        raise UserError("episodes and timesteps must be > 0")
+    cfg = rollout_config(exp_key, expert.id, expert.config["env"], episodes=episodes, timesteps=timesteps, seed=seed,
+                         checkpoint=checkpoint)
+    return expert, episodes, cfg
+
+
 def rollout_identity(store: Store, matrix: Matrix, *, exp: str, expert_run: int, seed: int = 0
                      ) -> tuple[str | None, int | None]:
     """``(config hash, stored id)`` of the rollouts :func:`rollout` makes of finished expert run
     ``expert_run`` with its default episodes (the queue's rollout job): the hash None where the run is
     no finished expert of ``exp``, the id None where those rollouts are not stored."""
-    expert = repo.get_run(store, expert_run)
-    if expert is None or expert.kind != "expert" or expert.status != "finished" or expert.experiment.key != exp:
+    try:
+        _, _, cfg = _expert_rollout(store, matrix, exp, expert_run, None, None, seed, None)
+    except UserError:
         return None, None
-    cfg = rollout_config(exp, expert.id, expert.config["env"],
-                         episodes=matrix.imitation_for(expert.profile or "quick").rollout_episodes,
-                         timesteps=None, seed=seed)
-    h = repo.config_hash(cfg)
-    done = repo.find_run(store, h, "rollout", ["finished"])
-    return h, done.id if done is not None else None
+    return stored_identity(store, cfg, "rollout")
 
 
 def rollout_config(exp_key: str, expert_run: int, env: dict[str, Any], *, episodes: int | None,

@@ -93,6 +93,14 @@ def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], 
                            versions=package_versions(), git_commit=git_commit(), **columns)
 
 
+def stored_identity(store: Store, config: dict[str, Any], kind: str) -> tuple[str, int | None]:
+    """``(config hash, id of its finished run or None)``: the identity a run of ``config`` has, and
+    the stored run a call of it would find and return (the queue adds such a job as done)."""
+    h = repo.config_hash(config)
+    done = repo.find_run(store, h, kind, ["finished"])
+    return h, done.id if done is not None else None
+
+
 def run_dir(store: Store, run_id: int, name: str) -> Path:
     d = store.results_dir / "runs" / f"{run_id:05d}-{name}"
     d.mkdir(parents=True, exist_ok=True)
