@@ -342,6 +342,28 @@ def test_queuing_an_imported_bundles_pipeline_leaves_no_work(full, tmp_path):
     assert "0 new job(s) queued" in r.output, r.output
 
 
+def test_queuing_again_after_an_import_marks_the_queued_jobs_of_its_runs_done(full, tmp_path):
+    """The other order: the pipeline queued first, the bundle imported after. Queuing it again marks
+    each queued job whose run the bundle holds done with that run (its rollouts and learner too, as
+    each one's expert job becomes done within the same expansion), so that ``capctl status`` counts
+    only the work left; before, they stayed queued until a worker claimed and found each one."""
+    dest = tmp_path / "machine2"
+    r = _ok(_cli(dest, "queue", "--exp", "1", "--profile", "smoke"))
+    n = _q(dest, "select count(*) from jobs")[0][0]
+    assert _q(dest, "select count(*) from jobs where status = 'done'") == [(0,)], r.output
+    _ok(_cli(dest, "import", str(full)))
+    r = _ok(_cli(dest, "queue", "--exp", "1", "--profile", "smoke"))
+    assert f"0 new job(s) queued, {n} already there ({n} of them queued, now done: their runs were stored since)" \
+        in r.output, r.output
+    assert _q(dest, "select stage, label from jobs where status != 'done'") == []
+    runs = {k: c for k, c in _q(dest, "select kind, count(*) from runs group by kind")}
+    made = {k: c for k, c in _q(dest, "select r.kind, count(*) from jobs j join runs r on r.id = j.run_id "
+                                       "group by r.kind")}
+    assert made == runs, (made, runs)  # each job's run is the bundle's own
+    r = _ok(_cli(dest, "queue", "--exp", "1", "--profile", "smoke"))
+    assert "now done" not in r.output and "0 new job(s) queued" in r.output, r.output
+
+
 def test_overlapping_bundles_merge(source, full, ids, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     _ok(_cli(source, "export", "--out", str(a), "--run", str(ids["expert"])))  # the expert and its evaluation

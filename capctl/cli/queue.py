@@ -102,8 +102,9 @@ def queue_cmd(
         console.print(f"{what}nothing to queue", highlight=False)
         return
     done = f" ({out.created_done} of them done: their runs are stored)" if out.created_done else ""
-    console.print(f"{what}{out.created} new job(s) queued{done}, {len(set(out.jobs)) - out.created} already there; "
-                  f"run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
+    found = f" ({out.found_done} of them queued, now done: their runs were stored since)" if out.found_done else ""
+    console.print(f"{what}{out.created} new job(s) queued{done}, {len(set(out.jobs)) - out.created} already "
+                  f"there{found}; run them with: {with_globals('capctl run')}", highlight=False, soft_wrap=True)
 
 
 @app.command("dequeue")

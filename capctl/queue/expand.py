@@ -64,6 +64,9 @@ class Expansion:
     created: int
     #: of the jobs created, those added as done (their runs are stored: an imported bundle's)
     created_done: int = 0
+    #: of the jobs already there, queued ones now done: their runs were stored since they were queued
+    #: (a bundle imported after them, a run trained outside the queue)
+    found_done: int = 0
 
 
 def expand(store: Store, matrix: Matrix, *, experiments: Sequence[str], stages: Sequence[str] = STAGES,
@@ -160,22 +163,29 @@ def _check_trainer(trainer: str | None, learner_trainer: str | None = None) -> s
 
 
 class _Adder:
-    """:func:`add_job` for one expansion: the jobs it queued or found, and how many were new."""
+    """:func:`add_job` for one expansion: the jobs it queued or found, and how many were new. A queued
+    job it finds whose run is stored now is marked done with it (:func:`capctl.store.jobs.found_done`),
+    so that its dependents' identities are known within this expansion and ``capctl status`` counts
+    only the work left."""
 
     def __init__(self, store: Store, max_attempts: int) -> None:
         self.store, self.max_attempts = store, max_attempts
         self.ids: list[int] = []
-        self.created = self.created_done = 0
+        self.created = self.created_done = self.found_done = 0
 
     def __call__(self, *a, **k) -> int:
         jid, new = add_job(self.store, *a, max_attempts=self.max_attempts, **k)
         self.ids.append(jid)
-        self.created += new
-        self.created_done += new and k.get("done_run") is not None
+        done_run = k.get("done_run")
+        if new:
+            self.created += 1
+            self.created_done += done_run is not None
+        elif done_run is not None and jobs.found_done(self.store, jid, done_run):
+            self.found_done += 1
         return jid
 
     def expansion(self) -> Expansion:
-        return Expansion(self.ids, self.created, self.created_done)
+        return Expansion(self.ids, self.created, self.created_done, self.found_done)
 
 
 def queue_missing(store: Store, matrix: Matrix, missing: Iterable[Any], *, profile: str, seeds: Sequence[int] = (0,),

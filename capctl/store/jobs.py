@@ -22,7 +22,7 @@ from capctl.store.models import Job, JobDep, Run
 __all__ = [
     "add_job", "get_job", "all_jobs", "running_jobs", "queued_ids", "ready_ids", "take", "requeue", "set_worker",
     "heartbeat", "finish", "fail", "hand_back", "status_counts", "failed_dependencies", "queued_dependencies",
-    "dependency_run_ids", "dependents", "remove_queued",
+    "dependency_run_ids", "dependents", "remove_queued", "found_done",
 ]
 
 
@@ -55,6 +55,16 @@ def add_job(store: Store, key: str, stage: str, experiment: str, label: str, spe
         for d in deps:
             s.add(JobDep(job_id=job.id, depends_on=d))
         return job.id, True
+
+
+def found_done(store: Store, job_id: int, run_id: int) -> bool:
+    """A queued job whose run is stored after all (imported, or trained outside the queue): done with
+    ``run_id``, as a worker that claimed it would find it. Only while it is queued (a job a worker
+    holds is left to it); whether it changed."""
+    with store.session() as s:
+        got = s.execute(update(Job).where(Job.id == job_id, Job.status == "queued").values(
+            status="done", run_id=run_id, finished_at=utcnow(), error=None))
+        return got.rowcount == 1
 
 
 def get_job(store: Store, job_id: int) -> Job | None:
