@@ -184,6 +184,46 @@ def test_failing_job_retried_recorded_and_dependents_wait(store, results):
     assert r.exit_code == 0 and "failed" in r.output and "waiting" in r.output
 
 
+def test_status_counts_the_training_left_from_each_jobs_budget(store, results):
+    """``capctl status`` sums the steps the queue's expert and learner jobs have left: a queued job's
+    whole budget (its own timesteps, else the matrix's for its experiment and profile), none for a
+    job that waits for a failed one (blocked: it will not run) or a done one."""
+    from sqlalchemy import update
+
+    from capctl.store.models import Job
+
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1"], profile="smoke")  # expert, rollout, learner, evaluations
+    queue.expand(store, m, experiments=["2"], stages=["expert"], profile="smoke", timesteps=5000)
+    bad, _ = queue.add_job(store, "expert", "3", "bad expert", {"exp": "3", "algo": "ppo", "reward": None,
+                                                                "seed": 0, "profile": "smoke"}, max_attempts=1)
+    queue.add_job(store, "evaluate", "3", "eval of bad", {"exp": "3", "profile": "smoke", "of": "dependency"},
+                  deps=[bad])
+    learner = next(j for j in queue.jobs(store) if j.stage == "imitate")
+    lsteps = learner.spec.get("timesteps") or m.budget("1", "smoke")
+
+    def left() -> str:
+        r = CliRunner().invoke(app, ["--results", str(results), "status"])
+        assert r.exit_code == 0, r.output
+        out = " ".join(r.output.split())
+        return out[out.index("training left:"):] if "training left:" in out else ""
+
+    want = m.budget("1", "smoke") + 5000 + m.budget("3", "smoke")
+    assert left().startswith(f"training left: {want:,} expert steps (3 job(s)), {lsteps:,} learner steps "
+                             f"(1 job(s)) (a queued job counts its whole budget"), left()
+    assert "at the rate" not in left()  # nothing runs: no rate to tell how long
+    with store.session() as s:  # the bad expert fails: it and the evaluation that waits for it are no work left
+        s.execute(update(Job).where(Job.id == bad).values(status="failed"))
+    assert left().startswith(f"training left: {want - m.budget('3', 'smoke'):,} expert steps (2 job(s)), "
+                             f"{lsteps:,} learner steps (1 job(s))"), left()
+    with store.session() as s:  # experiment 1's expert fails: its learner waits, blocked, and is no work left
+        s.execute(update(Job).where(Job.stage == "expert", Job.experiment == "1").values(status="failed"))
+    assert left().startswith("training left: 5,000 expert steps (1 job(s)) (a queued"), left()
+    with store.session() as s:
+        s.execute(update(Job).where(Job.stage.in_(["expert", "imitate"])).values(status="done"))
+    assert left() == ""
+
+
 def test_run_exp_smoke_prints_table_2(results):
     r = CliRunner().invoke(app, ["--results", str(results), "run", "--exp", "1", "--profile", "smoke",
                                  "--workers", "1"])
@@ -467,6 +507,10 @@ def test_status_shows_a_running_jobs_steps_rate_and_eta_from_its_checkpoints(res
 
     # claimed before both newest checkpoints: 15,000 steps in the 150 s from the one at 20,000
     assert status(300) == (100, 650)
+    # and the training left is that job's 65,000 steps, at its rate
+    r = CliRunner().invoke(app, ["--results", str(results), "status"])
+    assert ("training left: 65,000 expert steps (1 job(s)); at the rate the 1 running job(s) train now, 100 "
+            "steps/s together, about 0.2 h") in " ".join(r.output.split()), r.output
     # claimed (resumed from 30,000) after the newest checkpoint: 5,000 steps in the 40 s since the claim
     assert status(90) == (125, 520)
 

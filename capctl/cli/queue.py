@@ -423,6 +423,33 @@ def _print_status(st, stale_after: float = 120.0) -> None:
                       + (f"; {later - len(ready)} more queued" if later > len(ready) else ""), highlight=False)
     elif later:
         console.print(f"next: none ready; {later} queued job(s) wait for the running ones", highlight=False)
+    _print_work_left(st, list(progress.values()))
+
+
+def _print_work_left(st, running) -> None:
+    """``training left: ...``: the steps the queue's expert and learner jobs have left and, at the rate
+    the running jobs train now, how long that takes (nothing where no training is left, or where the
+    experiments file does not load: the rest of the status does not need it)."""
+    from capctl import queue
+    from capctl.errors import CapctlError
+
+    try:
+        m = matrix()
+    except CapctlError:
+        return
+    left = queue.work_left(st, m, running)
+    parts = [f"{left.steps[stage]:,} {what} steps ({left.jobs.get(stage, 0)} job(s))"
+             for stage, what in (("expert", "expert"), ("imitate", "learner")) if left.jobs.get(stage)]
+    if not parts:
+        return
+    out = "training left: " + ", ".join(parts)
+    if left.eta_s is not None:
+        out += (f"; at the rate the {left.measured} running job(s) train now, {left.rate:,.0f} steps/s together, "
+                f"about {left.eta_s / 3600:,.1f} h")
+    out += " (a queued job counts its whole budget; rollouts and evaluations take minutes each)"
+    if left.unknown:
+        out += f"; job(s) {', '.join(map(str, left.unknown))} not counted: the matrix no longer resolves their budget"
+    console.print(out, highlight=False)
 
 
 def _paper_table_for(m, st, exp: str, profile: str) -> None:

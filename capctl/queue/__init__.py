@@ -15,7 +15,7 @@ of one run: its key, its trainer, the run already stored that it makes), :mod:`~
 (the matrix as jobs), :mod:`~capctl.queue.claiming` (who holds which job), :mod:`~capctl.queue.status` (counts,
 blocked jobs), :mod:`~capctl.queue.worker` (running jobs through the pipeline),
 :mod:`~capctl.queue.pool` (local worker processes), :mod:`~capctl.queue.progress` (what ``capctl run``
-shows while it runs). ``capctl.queue.X`` re-exports their names as
+shows while it runs, and the training the queue has left). ``capctl.queue.X`` re-exports their names as
 the CLI, the Ray backend and the tests call them.
 """
 
@@ -51,7 +51,16 @@ from capctl.queue.expand import (
     queue_missing,
 )
 from capctl.queue.pool import reap_workers, start_workers, wait_workers
-from capctl.queue.progress import RUN_KIND, JobProgress, ProgressMeter, QueueProgress
+from capctl.queue.progress import (
+    RUN_KIND,
+    TRAINING,
+    JobProgress,
+    ProgressMeter,
+    QueueProgress,
+    WorkLeft,
+    job_budget,
+    work_left,
+)
 from capctl.queue.status import any_ready_later, blocked, drained, jobs, queued_ids, status_counts
 from capctl.queue.worker import DEFER_S, claim_lockstep, execute, execute_lockstep, lockstep_limit, run_job, work
 from capctl.queue.worker import _lockstep_key as _lockstep_key
@@ -59,9 +68,10 @@ from capctl.queue.worker import _lockstep_key as _lockstep_key
 __all__ = [
     "ABLATIONS", "DEFER_S", "Expansion", "HEARTBEAT_S", "JOB_DDPG_TRAINER", "JOB_LEARNER_TRAINER",
     "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES",
-    "STALE_HEARTBEATS", "TRAINERS", "add_job", "adopt", "any_ready_later", "blocked", "check_timing", "claim",
-    "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep", "expand", "fail", "finish",
-    "hand_back", "job_heartbeat", "job_expert_trainer", "job_learner_trainer", "jobs", "lockstep_limit", "next_ready",
-    "parse_experiments", "queue_missing", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers",
-    "status_counts", "wait_workers", "work",
+    "STALE_HEARTBEATS", "TRAINERS", "TRAINING", "WorkLeft", "add_job", "adopt", "any_ready_later", "blocked",
+    "check_timing", "claim", "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep",
+    "expand", "fail", "finish", "hand_back", "job_budget", "job_heartbeat", "job_expert_trainer",
+    "job_learner_trainer", "jobs", "lockstep_limit", "next_ready", "parse_experiments", "queue_missing", "queued_ids",
+    "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts", "wait_workers", "work",
+    "work_left",
 ]

@@ -1,12 +1,16 @@
-"""What ``capctl run``'s live display shows: the queue's jobs per status and each running job's
-run, its steps, rate and ETA, read from the database."""
+"""What ``capctl run``'s live display and ``capctl status`` show: the queue's jobs per status, each
+running job's run, its steps, rate and ETA, and the training the queue has left, read from the
+database."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
-from capctl.queue.status import status_counts
+from capctl.config import Matrix
+from capctl.errors import CapctlError
+from capctl.queue.status import blocked, status_counts
 from capctl.store import jobs, repo
 from capctl.store.db import Store
 from capctl.store.models import Job
@@ -101,3 +105,69 @@ def checkpoint_rate(store: Store, run_id: int, steps: int | None = None, beat=No
         return None
     dt = (beat - start_at).total_seconds()
     return (steps - start_step) / dt if dt >= 30 and steps > start_step else None
+
+
+#: the stages whose jobs train for a budget of steps (an expert, a GAIL learner); the others take minutes
+TRAINING = ("expert", "imitate")
+
+
+@dataclass(frozen=True)
+class WorkLeft:
+    """What the queue has still to do (:func:`work_left`): the jobs not done per stage, the steps the
+    training stages have left, and how fast the running jobs train now."""
+
+    jobs: dict[str, int]  # stage -> queued (not blocked) and running jobs
+    steps: dict[str, int]  # a training stage -> the steps its jobs have left
+    #: the running jobs' steps/s together, now (None: none is measured yet), and how many those are
+    rate: float | None = None
+    measured: int = 0
+    #: jobs whose budget the matrix no longer resolves (an experiment or profile gone from it)
+    unknown: list[int] = field(default_factory=list)
+
+    @property
+    def eta_s(self) -> float | None:
+        """The training left at :attr:`rate`: how long it takes if the mix of work stays as it runs now."""
+        total = sum(self.steps.values())
+        return total / self.rate if self.rate and total else None
+
+
+def job_budget(matrix: Matrix, job: Job) -> int:
+    """The steps a training job's run trains (its own ``timesteps``, else the matrix's budget for its
+    experiment and profile, as :func:`capctl.pipeline.expert_config` and
+    :func:`capctl.pipeline.learner_config` resolve it); 0 for a BC learner, which takes no steps."""
+    sp = job.spec
+    if job.stage == "imitate" and sp.get("method", "gail") != "gail":
+        return 0
+    if sp.get("timesteps") is not None:
+        return int(sp["timesteps"])
+    if "profile" not in sp:
+        raise CapctlError(f"job {job.id} names no profile")
+    return matrix.budget(sp["exp"], sp["profile"])
+
+
+def work_left(store: Store, matrix: Matrix, running: Sequence[JobProgress] = ()) -> WorkLeft:
+    """The jobs not done (a blocked one, which waits for a failed job, is not work left) and the steps
+    their trainings have left: a running job's from its run's steps (``running``, as
+    :meth:`ProgressMeter.sample` reads them), a queued one's its whole budget (one that will resume an
+    interrupted run has less); the rate is the running jobs' together."""
+    prog = {p.job_id: p for p in running}
+    stuck = blocked(store)
+    n: dict[str, int] = {}
+    steps: dict[str, int] = {st: 0 for st in TRAINING}
+    unknown = []
+    for j in jobs.all_jobs(store):
+        if j.status not in ("queued", "running") or j.id in stuck:
+            continue
+        n[j.stage] = n.get(j.stage, 0) + 1
+        if j.stage not in TRAINING:
+            continue
+        p = prog.get(j.id)
+        if p is not None and p.total is not None and p.steps is not None:
+            steps[j.stage] += max(0, p.total - p.steps)
+            continue
+        try:
+            steps[j.stage] += job_budget(matrix, j)
+        except CapctlError:
+            unknown.append(j.id)
+    rates = [p.steps_per_s for p in running if p.steps_per_s]
+    return WorkLeft(n, steps, sum(rates) if rates else None, len(rates), unknown)
