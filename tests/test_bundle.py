@@ -364,6 +364,57 @@ def test_queuing_again_after_an_import_marks_the_queued_jobs_of_its_runs_done(fu
     assert "now done" not in r.output and "0 new job(s) queued" in r.output, r.output
 
 
+def _files(d: Path) -> dict[str, str]:
+    """Every file of a directory and its sha256, less SQLite's -wal and -shm beside a database that is
+    open (a reader's, in this process; the bundle's .gitignore leaves them out)."""
+    return {str(f.relative_to(d)): _sha(f) for f in sorted(d.rglob("*"))
+            if f.is_file() and not f.name.endswith(("-wal", "-shm"))}
+
+
+def test_a_bundle_refuses_the_commands_that_write_runs_and_nothing_is_written(full, source, tmp_path):
+    """A results bundle is read in place and grows only through ``capctl export`` (its models written
+    once, no checkpoints or replay buffers, its bundle.json in step with its database): a command
+    that would write runs or jobs into it is refused in one line that says how (a working database
+    that imports it, then an export), exit 2, before anything is written. Before session 26,
+    ``capctl --results results/quick train expert ...`` trained into the shipped bundle, checkpoints
+    and replay buffers included, as the report's missing.md suggested."""
+    before = _files(full)
+    other = tmp_path / "other"
+    _ok(_cli(source, "export", "--out", str(other), "--run", "1"))
+    for args in (("train", "expert", "--exp", "1", "--profile", "smoke"),
+                 ("evaluate", "--exp", "1", "--controller", "pd", "--profile", "smoke", "--horizon", "1"),
+                 ("rollout", "--exp", "1"), ("imitate", "--exp", "1", "--profile", "smoke"),
+                 ("queue", "--exp", "1", "--profile", "smoke"), ("run", "--workers", "1"), ("runs", "resume", "1")):
+        line = _one_line_error(_cli(full, *args))
+        assert f"{full} is a results bundle" in line and "nothing was written" in line, (args, line)
+        assert f"`capctl --results WORKDIR import {full}`" in line and f"export --out {full} --run ID" in line, line
+    line = _one_line_error(_cli(full, "import", str(other)))  # a bundle into another: by export, which keeps
+    assert f"`capctl --results {other} export --out {full}`" in line, line  # the bundle.json in step
+    assert _files(full) == before
+    # the reading commands read it as they did
+    _ok(_cli(full, "report", "--table", "2"))
+    _ok(_cli(full, "runs"))
+    assert _files(full) == before
+
+
+def test_a_bundles_report_sends_the_runs_it_lacks_to_the_working_database(full, tmp_path):
+    """The runs a bundle's report lacks are made in the working database: missing.md's commands that
+    write carry no ``--results`` of the bundle (they would be refused), its reading ones keep it, and
+    a line under its title says how the runs reach the bundle (import it first, export after)."""
+    out = tmp_path / "report"
+    r = _ok(_cli(full, "report", "--all", "--out", str(out)))
+    md = (out / "missing.md").read_text(encoding="utf-8")
+    assert f"{full} is a results bundle: the commands that make runs write to the working database" in md, md
+    assert f"`capctl import {full}`" in md and f"`capctl export --out {full} --queued`" in md, md
+    cmds = re.findall(r"`(capctl [^`]*)`", md)
+    making = [c for c in cmds if c.split()[1] in ("train", "imitate", "rollout", "evaluate", "queue", "run")]
+    assert making and all("--results" not in c for c in making), making
+    r = _cli(full, "report", "--ablation", "algo")  # no row yet in this bundle: exit 1, with what is missing
+    assert r.exit_code == 1, r.output
+    out = " ".join(r.output.split())
+    assert f"`capctl --results {full} report --ablation algo" in out and "`capctl queue --missing" in out, out
+
+
 def test_overlapping_bundles_merge(source, full, ids, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     _ok(_cli(source, "export", "--out", str(a), "--run", str(ids["expert"])))  # the expert and its evaluation

@@ -21,15 +21,18 @@ from capctl.errors import UserError
 
 
 # ------------------------------------------------------------------------------- suggested commands
-def global_options() -> str:
+def global_options(database: bool = True) -> str:
     """This command's global options that a suggested command needs to reach the same database and
     matrix (``--results``, ``--db``, ``--experiments``; one set through its environment variable is
-    inherited, and left out). A password in a ``--db`` URL is masked."""
+    inherited, and left out). A password in a ``--db`` URL is masked. ``database=False``: the
+    matrix's alone (a suggested command that writes, where this database is a results bundle)."""
     import os
 
     opts = []
     if state.experiments and os.environ.get("CAPCTL_EXPERIMENTS") != str(state.experiments):
         opts.append(f"--experiments {shlex.quote(str(state.experiments))}")
+    if not database:
+        return " ".join(opts)
     if state.results is not None and os.environ.get("CAPCTL_RESULTS") != str(state.results):
         opts.append(f"--results {shlex.quote(str(state.results))}")
     if state.db and os.environ.get("CAPCTL_DB") != state.db:
@@ -41,12 +44,42 @@ def global_options() -> str:
     return " ".join(opts)
 
 
+#: the commands that only read a database (``runs resume`` excepted): a suggested one of them may
+#: name a results bundle, which every other refuses (:func:`capctl.cli.app.refuse_bundle`)
+READING = ("runs", "report", "plot", "status", "experiments", "export")
+
+
+def writes(cmd: str) -> bool:
+    """Whether a suggested ``capctl X ...`` writes runs or jobs (not one of :data:`READING`)."""
+    words = cmd.split()[1:3]
+    return not words or words[0] not in READING or words[:2] == ["runs", "resume"]
+
+
 def with_globals(cmd: str) -> str:
-    """``capctl X ...`` with this command's global options: ``capctl --db URL X ...``."""
-    opts = global_options()
-    if not opts or not cmd.startswith("capctl "):
+    """``capctl X ...`` with this command's global options: ``capctl --db URL X ...``. One that names
+    its own (``capctl --results DIR ...``) is left as it is. Where this database is a results bundle,
+    a command that writes gets no database option: it makes its runs in the working database
+    (``capctl export --out`` adds them to the bundle; :func:`bundle_note`)."""
+    from capctl.cli.app import bundle_in_use
+
+    if not cmd.startswith("capctl ") or cmd[len("capctl "):].startswith("--"):
         return cmd
-    return f"capctl {opts} {cmd[len('capctl '):]}"
+    opts = global_options(database=not (writes(cmd) and bundle_in_use() is not None))
+    return f"capctl {opts} {cmd[len('capctl '):]}" if opts else cmd
+
+
+def bundle_note() -> str | None:
+    """Where this database is a results bundle: how the runs a report lacks reach it (the commands
+    that make them, as :func:`with_globals` gives them, write to the working database)."""
+    from capctl.cli.app import bundle_in_use
+
+    d = bundle_in_use()
+    if d is None:
+        return None
+    return (f"{d} is a results bundle: the commands that make runs write to the working database "
+            f"(results/ by default; `capctl import {d}` into it first, so that what the bundle holds is not "
+            f"made again), and `capctl export --out {d} --queued` (or `--run ID`) adds them to the bundle "
+            "(docs/bundles.md)")
 
 
 def _localized(missing):
@@ -81,7 +114,8 @@ def write_report_dir(st, m, outdir: Path, profile: str | None) -> Path:
     """``report --all``: :func:`capctl.report.site.write_all` with this command's global options."""
     from capctl.report import site
 
-    return site.write_all(st, m, outdir, profile, localize=with_globals, queue_options=queue_options())
+    return site.write_all(st, m, outdir, profile, localize=with_globals, queue_options=queue_options(),
+                          note=bundle_note())
 
 
 # ------------------------------------------------------------------------------- a report's rows
@@ -94,6 +128,9 @@ def print_missing(missing, *, to_stderr: bool = False) -> None:
     con = err_console if to_stderr else console
     con.print(f"[bold yellow]Missing runs ({len(missing)})[/]: run these, then report again", highlight=False,
               soft_wrap=True)
+    note = bundle_note()
+    if note:
+        con.print(escape(f"  ({note})"), highlight=False, soft_wrap=True)
     for m in _localized(missing):
         con.print(escape(f"  - experiment {m.exp}, {m.row}: {m.reason}"), highlight=False, soft_wrap=True)
         for c in m.commands:

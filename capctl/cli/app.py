@@ -194,16 +194,47 @@ def _looked_where() -> str:
     return f"results/ next to {toml.resolve()}"
 
 
-def store(create: bool = True, url: str | None = None, announce: bool = True):
+def bundle_in_use(url: str | None = None) -> Path | None:
+    """The results bundle this invocation's database (or ``url``) or results directory is, if either
+    is one (a directory with a ``bundle.json``: ``capctl export``'s, docs/bundles.md), else None."""
+    from capctl.store.bundle.rows import is_bundle
+    from capctl.store.db import sqlite_path
+
+    path = sqlite_path(url or db_url())
+    for d in ([path.parent] if path is not None else []) + [results_dir()]:
+        if is_bundle(d):
+            return d
+    return None
+
+
+def refuse_bundle(url: str | None = None) -> None:
+    """A command that writes runs refuses a results bundle, before anything is written: a bundle
+    takes runs only through ``capctl export --out`` (models written once, no checkpoints or replay
+    buffers, its ``bundle.json`` in step with its database), so runs are made in a working database
+    that imported it, and exported into it from there."""
+    d = bundle_in_use(url)
+    if d is None:
+        return
+    raise UserError(f"{d} is a results bundle ({d / 'bundle.json'}): it is read in place and takes runs only "
+                    "through an export, so nothing was written to it; make runs in a working database and "
+                    f"export them into it: `capctl --results WORKDIR import {d}`, then this command with "
+                    f"`--results WORKDIR`, then `capctl --results WORKDIR export --out {d} --run ID` "
+                    "(docs/bundles.md)")
+
+
+def store(create: bool = True, url: str | None = None, announce: bool = True, writes: bool | None = None):
     """The results database for this invocation. ``create``: made on first use (when it is new, its
     location is said on stderr as the command ends, unless it ends with an error: an error is one
     line); else (the read-only commands) one that does not exist is an error
     that says where it looked and how to point at another, and nothing is created. ``url``: another
     database than this invocation's (``import --db``); ``announce=False``: the command names the
-    database itself (``import``: its one line of success)."""
+    database itself (``import``: its one line of success). ``writes`` (default: ``create``): the
+    command writes runs or jobs, so a results bundle is refused (:func:`refuse_bundle`)."""
     from capctl.store.db import Store, sqlite_path
 
     url = url or db_url()
+    if create if writes is None else writes:
+        refuse_bundle(url)
     path = sqlite_path(url)
     rd = results_dir()
     if not create and path is not None and not path.exists() and not (rd.exists() and not rd.is_dir()):

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli.app import app, console, int_list, results_dir, store
+from capctl.cli.app import app, bundle_in_use, console, int_list, results_dir, store
 from capctl.errors import UserError
 
 
@@ -62,7 +62,14 @@ def import_cmd(
     from capctl.store import bundle
 
     bundle.open_bundle(bundle_dir).dispose()  # not a bundle: one line, before the target is created
-    target = store(url=db, announce=False)  # its line of success names the database
+    into = bundle_in_use(db)
+    if into is not None and into.resolve() != bundle_dir.resolve():
+        # a bundle grows through an export, which keeps its bundle.json in step (importing into itself
+        # adds nothing, and is left as the no-op it is)
+        raise UserError(f"{into} is a results bundle: one bundle is merged into another by exporting it there, "
+                        f"which keeps its bundle.json in step: `capctl --results {bundle_dir} export --out {into}`; "
+                        f"nothing was written")
+    target = store(url=db, announce=False, writes=False)  # its line of success names the database
     try:
         rep = bundle.import_bundle(target, bundle_dir)
     finally:

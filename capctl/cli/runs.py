@@ -94,7 +94,7 @@ def runs_resume(run_id: Annotated[int, typer.Argument(help="run id of an interru
     from capctl.cli._common import evaluate_and_show
     from capctl.cli.app import matrix, with_progress
 
-    m, st = matrix(), store(create=False)
+    m, st = matrix(), store(create=False, writes=True)
     kind, args = pipeline.resume_args(st, m, run_id)  # refused before anything is written
     out = with_progress(f"resuming run {run_id} ({kind}, exp {args['exp']})",
                         lambda update: pipeline.resume_run(st, m, run_id, progress=update))

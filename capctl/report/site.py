@@ -94,9 +94,10 @@ def _frame_ablation(name: str) -> str | None:
 
 
 def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, localize: Localize = _same,
-              queue_options: Collection[str] = QUEUE_MISSING_OPTIONS) -> Path:
+              queue_options: Collection[str] = QUEUE_MISSING_OPTIONS, note: str | None = None) -> Path:
     """Every table (markdown + csv), every figure the database supports, ``outdir/missing.md`` and
-    ``outdir/index.md`` (returned). ``profile=None``: the reports' default profile."""
+    ``outdir/index.md`` (returned). ``profile=None``: the reports' default profile. ``note``: a line
+    that ``missing.md`` says under its title (where the commands' runs go, of a results bundle's report)."""
     from capctl import __version__
     from capctl.report import bars, curves, figbase, groups, tables, traces
 
@@ -120,7 +121,7 @@ def write_all(st: Store, m: Matrix, outdir: Path, profile: str | None, *, locali
              "commands that make it: [missing.md](missing.md).", "", "## Tables", ""]
     eval_ids: list[int] = []
     todo = ["# Missing runs", "", f"What the report under `{outdir}` lacks ({how}), and the commands that make it.",
-            ""]
+            ""] + ([note, ""] if note else [])
     for df in frames:
         name = df.attrs["name"]
         missing = localized(df.attrs.get("missing", []), localize)
