@@ -423,10 +423,10 @@ def _print_status(st, stale_after: float = 120.0) -> None:
                       + (f"; {later - len(ready)} more queued" if later > len(ready) else ""), highlight=False)
     elif later:
         console.print(f"next: none ready; {later} queued job(s) wait for the running ones", highlight=False)
-    _print_work_left(st, list(progress.values()))
+    _print_work_left(every, list(progress.values()), blocked)
 
 
-def _print_work_left(st, running) -> None:
+def _print_work_left(every, running, blocked) -> None:
     """``training left: ...``: the steps the queue's expert and learner jobs have left and, at the rate
     the running jobs train now, how long that takes (nothing where no training is left, or where the
     experiments file does not load: the rest of the status does not need it)."""
@@ -437,7 +437,7 @@ def _print_work_left(st, running) -> None:
         m = matrix()
     except CapctlError:
         return
-    left = queue.work_left(st, m, running)
+    left = queue.work_left(m, every, running, blocked)
     parts = [f"{left.steps[stage]:,} {what} steps ({left.jobs.get(stage, 0)} job(s))"
              for stage, what in (("expert", "expert"), ("imitate", "learner")) if left.jobs.get(stage)]
     if not parts:

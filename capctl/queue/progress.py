@@ -4,13 +4,13 @@ database."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from capctl.config import Matrix
 from capctl.errors import CapctlError
-from capctl.queue.status import blocked, status_counts
+from capctl.queue.status import status_counts
 from capctl.store import jobs, repo
 from capctl.store.db import Store
 from capctl.store.models import Job
@@ -145,17 +145,18 @@ def job_budget(matrix: Matrix, job: Job) -> int:
     return matrix.budget(sp["exp"], sp["profile"])
 
 
-def work_left(store: Store, matrix: Matrix, running: Sequence[JobProgress] = ()) -> WorkLeft:
-    """The jobs not done (a blocked one, which waits for a failed job, is not work left) and the steps
-    their trainings have left: a running job's from its run's steps (``running``, as
-    :meth:`ProgressMeter.sample` reads them), a queued one's its whole budget (one that will resume an
-    interrupted run has less); the rate is the running jobs' together."""
+def work_left(matrix: Matrix, every: Iterable[Job], running: Sequence[JobProgress] = (),
+              stuck: Collection[int] = ()) -> WorkLeft:
+    """Of the queue's jobs (``every``, :func:`capctl.queue.status.jobs`), those not done (a blocked one,
+    of ``stuck``, :func:`capctl.queue.status.blocked`: it waits for a failed job, so it is not work
+    left) and the steps their trainings have left: a running job's from its run's steps
+    (``running``, as :meth:`ProgressMeter.sample` reads them), a queued one's its whole budget (one
+    that will resume an interrupted run has less); the rate is the running jobs' together."""
     prog = {p.job_id: p for p in running}
-    stuck = blocked(store)
     n: dict[str, int] = {}
     steps: dict[str, int] = {st: 0 for st in TRAINING}
     unknown = []
-    for j in jobs.all_jobs(store):
+    for j in every:
         if j.status not in ("queued", "running") or j.id in stuck:
             continue
         n[j.stage] = n.get(j.stage, 0) + 1
