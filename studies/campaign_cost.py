@@ -19,9 +19,12 @@ Training time of an expert or learner: its recorded training seconds (``clock/tr
 has them; else the sum of the intervals between its consecutive checkpoints, except those that
 span a stop and a resume (longer than 3 x the run's median interval, as ``long_run_rate.py``),
 whose steps are counted at the run's median rate instead.
-Core time: each interval divided by the number of runs of one lockstep process, which checkpoint
-the same step at the same moment (within ``--together`` s): the runs of a lockstep group share one
-core. The steps before a run's first checkpoint are counted at its median rate too. Evaluations and
+Core time: each interval divided by the number of runs of one lockstep process: the runs of a
+lockstep group share one core. Since session 26 each checkpoint's clock records that number
+(``clock/peers``, ``capctl.store.queries.CLOCK_PEERS``); before, it is read from the runs that
+checkpoint the same step at the same moment (within ``--together`` s), which also counts two lone
+runs started together as a group (session 26's two learners, one per worker, 35 s apart at 286k).
+The steps before a run's first checkpoint are counted at its median rate too. Evaluations and
 rollouts count ``ended_at - started_at``, one core each. Wall hours: how long any of a phase's
 runs was in flight (the union of its trainings' kept intervals and its evaluations' and rollouts'
 spans), the hours of the machine's calendar the phase took, whatever ran beside it. "Of them
@@ -160,6 +163,8 @@ def main() -> None:
         runs = [r for r in by_id.values() if not a.finished or r.status == "finished"]
         cks = checkpoints(store, [r for r in by_id.values() if r.kind in TRAINED])
         secs = {r.id: queries.train_seconds(store, r.id) for r in by_id.values() if r.kind in TRAINED}
+        peers = {r.id: dict(zip(*queries.metric_series(store, r.id, queries.CLOCK_PEERS)))
+                 for r in by_id.values() if r.kind in TRAINED}
         store.dispose()
         # lockstep groups within one database (the runs of one process share it), over all its runs
         sizes = group_sizes(cks, a.together)
@@ -170,7 +175,10 @@ def main() -> None:
             furthest = ((r.timesteps_done or 0), secs.get(r.id) is not None)
             if key not in best or furthest > ((best[key][0].timesteps_done or 0), best[key][4] is not None):
                 lst = cks.get(r.id, [])
-                best[key] = (r, by_id, lst, {s: sizes.get((r.id, s), 1) for s, _ in lst}, secs.get(r.id))
+                # a group's size as its process recorded it (since session 26), else as the
+                # checkpoints that fall together suggest
+                best[key] = (r, by_id, lst, {s: int(peers[r.id].get(s, sizes.get((r.id, s), 1))) for s, _ in lst},
+                             secs.get(r.id))
 
     rows = defaultdict(lambda: {"runs": 0, "timed": 0, "steps": 0, "wall": 0.0, "core": 0.0})
     rates = defaultdict(list)

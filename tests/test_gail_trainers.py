@@ -513,6 +513,9 @@ def test_cli_lockstep_records_each_learner(results):
         steps = [s for (s,) in con.execute("select step from metrics where run_id=? and name='disc/disc_loss' "
                                            "order by id", (x["id"],))]
         assert steps == [200, 400]  # one row per round
+        peers = [v for (v,) in con.execute("select value from metrics where run_id=? and name='clock/peers' "
+                                           "order by id", (x["id"],))]
+        assert peers and set(peers) == {2.0}  # two learners in one process: each a half of its core
     again = _cli(results, *args)  # trains nothing; evaluates both learners as any learner evaluates
     assert again.exit_code == 0 and again.output.count("already trained") == 2, again.output
     for x in rows:

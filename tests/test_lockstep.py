@@ -168,6 +168,8 @@ def test_cli_lockstep_records_each_run(tmp_path, monkeypatch):
         kinds = [a.kind for a in repo.artifacts_of(st, x.id)]
         assert kinds.count("checkpoint") == 1 and "replay_buffer" in kinds and "model" in kinds
         assert {m[1] for m in repo.metrics_of(st, x.id)} >= {"train/episode_reward", "train/episode_length"}
+        # each checkpoint's clock says how many runs its process trained together (a core's share)
+        assert [v for _, _, v in repo.metrics_of(st, x.id, "clock/peers")] == [4.0], x.id  # its one checkpoint
     # the same command again trains nothing
     again = CliRunner().invoke(app, ["train", "expert", "--exp", "1,2", "--seeds", "0,1", "--lockstep",
                                      "--profile", "smoke", "--timesteps", "300"])

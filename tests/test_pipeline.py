@@ -174,8 +174,9 @@ def test_same_seed_same_result(tmp_path):
     # the clock (when each checkpoint was saved, the seconds trained) is when, not what: the same
     # steps in both, every other point the same value
     clocks = [[(st, n) for st, n, _ in c if n.startswith("clock/")] for c in curves]
-    assert clocks[0] == clocks[1] == [(300, "clock/unix_s"), (300, "clock/train_s"), (400, "clock/unix_s"),
-                                      (400, "clock/train_s")], clocks
+    assert clocks[0] == clocks[1] == [(300, "clock/unix_s"), (300, "clock/train_s"), (300, "clock/peers"),
+                                      (400, "clock/unix_s"), (400, "clock/train_s"), (400, "clock/peers")], clocks
+    assert {v for c in curves for _, n, v in c if n == "clock/peers"} == {1.0}  # each trained alone
     curves = [[x for x in c if not x[1].startswith("clock/")] for c in curves]
     assert curves[0] == curves[1] and curves[0]
     r = _cli(tmp_path, "runs", "show", "1", "--no-config")  # the clock, as times

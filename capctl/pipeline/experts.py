@@ -321,7 +321,7 @@ def train_experts_lockstep(store: Store, matrix: Matrix, *, pairs: list[tuple[st
         t0 = time.perf_counter()
         with contextlib.ExitStack() as stack:
             for r in runs:
-                stack.enter_context(r.rec.recording(lambda r=r: int(r.model.num_timesteps)))
+                stack.enter_context(r.rec.recording(lambda r=r: int(r.model.num_timesteps), peers=len(runs)))
             lock.learn(on_progress=(lambda n: progress(n, grand)) if progress else None)
             for r in runs:
                 r.finish()

@@ -250,7 +250,7 @@ def imitate_lockstep(store: Store, matrix: Matrix, *, learners: list[dict[str, A
         t0 = time.perf_counter()
         with contextlib.ExitStack() as stack:
             for r in runs:
-                stack.enter_context(r.rec.recording(lambda r=r: r.steps))
+                stack.enter_context(r.rec.recording(lambda r=r: r.steps, peers=len(runs)))
             lock.learn(on_episode=[r.rec.metrics for r in runs],
                        on_round=lambda i, step, stats, runs=runs: runs[i].after_round(stats),
                        on_progress=(lambda n, done=offset: progress(done + n, grand)) if progress else None)

@@ -19,7 +19,7 @@ from capctl.evaluation.batch import EvaluationResult
 from capctl.provenance import git_commit, package_versions
 from capctl.store import repo
 from capctl.store.db import Store
-from capctl.store.queries import CLOCK_TRAIN, CLOCK_UNIX, train_seconds
+from capctl.store.queries import CLOCK_PEERS, CLOCK_TRAIN, CLOCK_UNIX, train_seconds
 
 Progress = Callable[[int, int], None]
 
@@ -135,16 +135,18 @@ class RunRecorder:
         self._buf: list[tuple[int, str, float]] = []
         self._clock: tuple[float, float | None] | None = None  # (monotonic start, train_s at the start)
         self._clocked: int | None = None  # the step last clocked
+        self._peers = 1  # the runs this process trains together (recording's)
 
     def clock(self, step: int) -> None:
-        """Record the training's clock (:data:`CLOCK_UNIX`, :data:`CLOCK_TRAIN`) at ``step``, once per
-        step; a no-op outside :meth:`recording` (whose entry starts the clock)."""
+        """Record the training's clock (:data:`CLOCK_UNIX`, :data:`CLOCK_TRAIN`, :data:`CLOCK_PEERS`)
+        at ``step``, once per step; a no-op outside :meth:`recording` (whose entry starts the clock)."""
         if self._clock is None or step == self._clocked:
             return
         t0, base = self._clock
         vals = {CLOCK_UNIX: time.time()}
         if base is not None:
             vals[CLOCK_TRAIN] = base + time.monotonic() - t0
+        vals[CLOCK_PEERS] = float(self._peers)
         self.metrics(step, vals)
         self._clocked = step
 
@@ -178,9 +180,11 @@ class RunRecorder:
         repo.add_artifact(self.store, self.run_id, kind, path, step=step)
 
     @contextmanager
-    def recording(self, steps_done: Callable[[], int]):
+    def recording(self, steps_done: Callable[[], int], peers: int = 1):
         """Run the body; mark the run finished, interrupted (Ctrl-C, SIGTERM) or failed. The
-        training clock starts here, from the seconds recorded at the step it resumes from."""
+        training clock starts here, from the seconds recorded at the step it resumes from; ``peers``:
+        the runs this process trains together with this one included (a lockstep group's size)."""
+        self._peers = peers
         if self.trains:  # an expert or a learner (an evaluation has its started_at and ended_at)
             kept = train_seconds(self.store, self.run_id)  # a resume cut the clock back to its step
             # a run resumed from a checkpoint of before the clock has no training seconds to go on from

@@ -20,7 +20,7 @@ from capctl.store.models import Artifact, EvalResult, Metric, Run
 from capctl.store.records import RunRecord, load_runs
 
 __all__ = ["RunRow", "EvalMeans", "runs", "eval_means", "eval_rows", "metric_series", "artifact_of", "METRIC_COLUMNS",
-           "CLOCK_UNIX", "CLOCK_TRAIN", "RESUMED_AT", "run_clock", "train_seconds", "resumes"]
+           "CLOCK_UNIX", "CLOCK_TRAIN", "CLOCK_PEERS", "RESUMED_AT", "run_clock", "train_seconds", "resumes"]
 
 #: eval_results column -> report column.
 METRIC_COLUMNS = {"rms_deg": "RMS", "duty_cycle": "duty cycle", "max_deg": "max", "min_deg": "min"}
@@ -33,6 +33,10 @@ METRIC_COLUMNS = {"rms_deg": "RMS", "duty_cycle": "duty cycle", "max_deg": "max"
 #: it). They travel with the curve into a bundle, which leaves the checkpoints behind, so what a
 #: run cost outlives the machine that trained it (``docs/results.md``, "What the campaign cost").
 CLOCK_UNIX, CLOCK_TRAIN = "clock/unix_s", "clock/train_s"
+#: Beside them since session 26: how many runs the process that trained up to that checkpoint
+#: trained together (a lockstep group's size; 1 alone), so that a run's share of a core is recorded,
+#: not guessed from checkpoints that happen to fall together (two lone runs started together do).
+CLOCK_PEERS = "clock/peers"
 
 #: A training's resumes (since session 24): at each, a point at the step it went on from (the value
 #: is that step too; 0 for a restart from scratch), written after its curve is cut back to that
