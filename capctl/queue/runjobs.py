@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from capctl.config import Matrix, gail_round_steps
-from capctl.store import jobs, repo
+from capctl.store import jobs
 from capctl.store.db import Store
 
 #: what a GAIL-SAC learner job that names no trainer trains with: the learners' default when the
@@ -93,6 +93,7 @@ def expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: s
                 trainer: str | None, timesteps: int | None = None) -> tuple[int, str]:
     """The expert job of this config (added as done when a finished run of it exists); (id, label)."""
     from capctl import pipeline
+    from capctl.pipeline.runs import stored_identity
 
     spec = {"exp": exp, "algo": algo, "reward": reward, "seed": seed, "profile": profile}
     if timesteps is not None:
@@ -104,15 +105,14 @@ def expert_job(add, store: Store, matrix: Matrix, exp: str, algo: str, reward: s
         t = _job_trainer("sb3" if trainer == "sb3" else pipeline.default_trainer(kind), JOB_DDPG_TRAINER)
     if t is not None:
         spec["trainer"] = t
-    cfg = pipeline.expert_config(matrix, exp, algo, reward, seed, profile, timesteps, t)
-    makes = repo.config_hash(cfg)
-    done = repo.find_run(store, makes, "expert", ["finished"])
+    makes, done = stored_identity(store, pipeline.expert_config(matrix, exp, algo, reward, seed, profile,
+                                                                 timesteps, t), "expert")
     label = f"expert {algo}{'/' + reward if reward else ''} exp {exp} seed {seed}{f' ({t})' if t else ''}"
     if timesteps is not None:
         label += f" ({timesteps:,} steps)"
     # the budget is not in the job's arguments (the matrix says it when the job runs), so a change of
     # it reaches a done job through ``makes``: a job of the new budget, and new jobs downstream of it
-    return add("expert", exp, label, spec, done_run=done.id if done else None, makes=makes), label
+    return add("expert", exp, label, spec, done_run=done, makes=makes), label
 
 
 def rollout_job(add, store: Store, matrix: Matrix, exp: str, seed: int, expert_job: int) -> int:
