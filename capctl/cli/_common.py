@@ -44,7 +44,7 @@ def global_options(database: bool = True) -> str:
     return " ".join(opts)
 
 
-#: the commands that only read a database (``runs resume`` excepted): a suggested one of them may
+#: the commands that only read a database (``runs resume`` and ``runs select`` excepted): a suggested one of them may
 #: name a results bundle, which every other refuses (:func:`capctl.cli.app.refuse_bundle`)
 READING = ("runs", "report", "plot", "status", "experiments", "export")
 
@@ -52,7 +52,7 @@ READING = ("runs", "report", "plot", "status", "experiments", "export")
 def writes(cmd: str) -> bool:
     """Whether a suggested ``capctl X ...`` writes runs or jobs (not one of :data:`READING`)."""
     words = cmd.split()[1:3]
-    return not words or words[0] not in READING or words[:2] == ["runs", "resume"]
+    return not words or words[0] not in READING or words[:2] in (["runs", "resume"], ["runs", "select"])
 
 
 def with_globals(cmd: str) -> str:
@@ -309,3 +309,14 @@ def check_timing(stale_after: float, heartbeat: float) -> None:
     from capctl.queue import check_timing as check
 
     check(stale_after, heartbeat, names=("--stale-after", "--heartbeat"))
+
+
+def selection_note(sel: dict | None) -> str:
+    """`` Its model: ...`` of a run that selected the weights it hands on (``model_selection``,
+    ``learner_selection``); empty for one that hands on its final weights."""
+    if sel is None:
+        return ""
+    v = sel["validation"]
+    return (" Its model: the final one" if sel["selected_step"] == sel["final_step"] else
+            f" Its model: the weights at step {sel['selected_step']:,}") + (
+        f" (best from the validation states: duty {v['duty_cycle']:.3f}, RMS {v['rms_deg']:.1f} deg).")

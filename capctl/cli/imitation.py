@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli._common import check_positive, evaluate_and_show, split_items, with_globals
+from capctl.cli._common import check_positive, evaluate_and_show, selection_note, split_items, with_globals
 from capctl.cli.app import TENSORBOARD_HELP, app, console, int_list, matrix, store, tensorboard, with_progress
 from capctl.errors import UserError
 from capctl.runs import LOCKSTEP_GENERATOR
@@ -104,7 +104,7 @@ def imitate_cmd(
             console.print(f"{who}learner run {out.run_id} already trained this exact config; nothing to do (--force)")
         else:
             rate = f" at {out.steps_per_s:,.0f} steps/s" + (" per run" if who else "") if out.steps_per_s else ""
-            console.print(f"{who}learner run {out.run_id} finished{rate}")
+            console.print(f"{who}learner run {out.run_id} finished{rate}.{selection_note(out.selected)}")
     if evaluate:  # a store of its own, as capctl evaluate would open (the --tensorboard mirror is closed)
         m, st = matrix(), store()
         for _, out in outs:

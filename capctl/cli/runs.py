@@ -103,6 +103,37 @@ def runs_resume(run_id: Annotated[int, typer.Argument(help="run id of an interru
         evaluate_and_show(st, m, run=out.run_id, profile=args["profile"])
 
 
+@runs_app.command("select")
+def runs_select(runs: Annotated[str, typer.Argument(help="run ids of finished GAIL learners, comma-separated")],
+                evaluate: Annotated[bool, typer.Option("--evaluate/--no-evaluate", help="evaluate the model it hands "
+                                                                                      "on over T afterwards")] = True
+                ) -> None:
+    """Hand on a learner's best-validation weights without training it again: for a finished GAIL
+    learner that hands on its final weights while its profile's learners select theirs
+    (learner_selection), the learner that profile asks for, as a run of its own made from the
+    source's checkpoints (docs/choices.md). Refused, nothing written, where they are gone."""
+    from capctl import pipeline
+    from capctl.cli._common import evaluate_and_show, selection_note
+    from capctl.cli.app import int_list, matrix, with_progress
+    from capctl.store import repo
+
+    ids = int_list(runs, "RUNS")
+    m, st = matrix(), store(create=False, writes=True)
+    for run_id in ids:  # each refused, nothing written, before any is scored
+        pipeline.check_selectable(st, m, run_id)
+    for run_id in ids:
+        out = with_progress(f"scoring run {run_id}'s weights from the validation states",
+                            lambda update, r=run_id: pipeline.select_trained_learner(st, m, r, progress=update))
+        if out.status == "already-finished":
+            console.print(f"run {out.run_id} is already run {run_id} with its profile's selection; nothing to do",
+                          highlight=False)
+            continue
+        console.print(f"run {out.run_id}: run {run_id}'s training, its weights selected.{selection_note(out.selected)}",
+                      highlight=False, soft_wrap=True)
+        if evaluate:
+            evaluate_and_show(st, m, run=out.run_id, profile=repo.get_run(st, out.run_id).profile)
+
+
 @runs_app.command("show")
 def runs_show(run_id: Annotated[int, typer.Argument(help="run id")],
               config: Annotated[bool, typer.Option("--config/--no-config", help="print the resolved config")] = True

@@ -7,7 +7,14 @@ from typing import Annotated
 
 import typer
 
-from capctl.cli._common import check_positive, check_seed, evaluate_and_show, split_items, with_globals
+from capctl.cli._common import (
+    check_positive,
+    check_seed,
+    evaluate_and_show,
+    selection_note,
+    split_items,
+    with_globals,
+)
 from capctl.cli.app import TENSORBOARD_HELP, app, console, int_list, matrix, store, tensorboard, with_progress
 from capctl.errors import UserError
 
@@ -78,13 +85,7 @@ def _say(out, who: str = "", per: str = "", evaluated: bool = False) -> None:
                       "nothing to do (--force to train again)")
     else:
         rate = f" at {out.steps_per_s:,.0f} steps/s{per}" if out.steps_per_s else ""
-        sel = out.selected
-        which = ""
-        if sel is not None:
-            v = sel["validation"]
-            which = (" Its model: the final one" if sel["selected_step"] == sel["final_step"] else
-                     f" Its model: the weights at step {sel['selected_step']:,}") + (
-                f" (best from the validation states: duty {v['duty_cycle']:.3f}, RMS {v['rms_deg']:.1f} deg).")
+        which = selection_note(out.selected)
         then = "" if evaluated else " Evaluate it with: " + with_globals(f"capctl evaluate --run {out.run_id}")
         console.print(f"{who}run {out.run_id} finished: {out.timesteps:,} steps{rate}.{which}{then}",
                       soft_wrap=True)  # a command in a hint is never broken across lines

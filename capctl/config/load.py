@@ -75,8 +75,8 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
                              f"experiment {key!r} is not in the matrix; known: {', '.join(e.key for e in exps)}")
     used = set(range(env.eval_seed, env.eval_seed + env.eval_states + 1))  # the states' and their episodes' seeds
     for name, prof in profiles.items():
-        if prof.model_selection != "final" and used & set(range(prof.validation_seed,
-                                                                prof.validation_seed + env.eval_states + 1)):
+        validates = "best_validation" in (prof.model_selection, prof.learner_selection)
+        if validates and used & set(range(prof.validation_seed, prof.validation_seed + env.eval_states + 1)):
             raise r.fail(f"profiles.{name}.validation_seed", f"{prof.validation_seed} would reuse the evaluation "
                          f"seeds ({env.eval_seed}..{env.eval_seed + env.eval_states}): validation must not "
                          "see the evaluation states")
@@ -223,6 +223,9 @@ def _profiles(r: Reader, raw: dict) -> dict[str, ProfileSpec]:
         if "model_selection" in tab:
             kw["model_selection"] = r.get(tab, "model_selection", str, kp, check=lambda v: v in MODEL_SELECTION,
                                           expect=" or ".join(repr(v) for v in MODEL_SELECTION))
+        if "learner_selection" in tab:
+            kw["learner_selection"] = r.get(tab, "learner_selection", str, kp, check=lambda v: v in MODEL_SELECTION,
+                                            expect=" or ".join(repr(v) for v in MODEL_SELECTION))
         if "validation_seed" in tab:
             kw["validation_seed"] = r.get(tab, "validation_seed", int, kp, check=_NONNEG, expect="an integer >= 0")
         if "validation_every" in tab:

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 __all__ = ["AlgoSpec", "ImitationSpec", "ProfileSpec", "ExperimentSpec", "MODEL_SELECTION"]
 
-#: what an expert run may hand on as its model (:attr:`ProfileSpec.model_selection`)
+#: what an expert or a GAIL learner may hand on as its model (:attr:`ProfileSpec.model_selection`,
+#: :attr:`ProfileSpec.learner_selection`)
 MODEL_SELECTION = ("final", "best_validation")
 
 
@@ -81,6 +82,10 @@ class ProfileSpec:
     ``validation_every`` (steps; 0: at the checkpoints only) also scores the policy between
     checkpoints and keeps the weights of a step only while it is the best so far, as SB3's
     ``EvalCallback`` keeps its best model.
+
+    ``learner_selection`` is the same choice for a GAIL learner (``"final"`` or ``"best_validation"``,
+    from the same validation states): its checkpoints and final weights are scored when it finishes
+    (never between checkpoints). A BC learner has one policy and hands it on.
     """
 
     name: str
@@ -100,6 +105,7 @@ class ProfileSpec:
     validation_seed: int = 7_000_001
     validation_horizon_s: float = 300.0
     validation_every: int = 0
+    learner_selection: str = "final"
     #: the discount of every algorithm preset under this profile (None: the preset's own, SB3's default)
     gamma: float | None = None
     #: ((experiment key, budget), ...): an experiment's budget under this profile in place of

@@ -21,6 +21,7 @@ from capctl.config import env_spec_from_dict, env_spec_to_dict
 from capctl.pipeline.evaluation import _row_dict as _row_dict
 from capctl.pipeline.evaluation import evaluate, evaluation_config, evaluation_identity, stored_evaluation
 from capctl.pipeline.experts import default_trainer, expert_config, train_expert, train_experts_lockstep
+from capctl.pipeline.learner_weights import check_selectable, select_trained_learner
 from capctl.pipeline.learners import (
     LEARNER_TRAINERS,
     default_learner_trainer,
@@ -52,6 +53,7 @@ __all__ = [
     "checkpoint_evaluations", "default_learner_trainer", "default_trainer", "env_spec_from_dict", "env_spec_to_dict",
     "evaluate", "evaluation_config", "evaluation_identity", "expert_config", "imitate", "imitate_lockstep",
     "learner_config", "learner_identity", "model_candidates", "ranked", "rollout", "rollout_config",
-    "resume_args", "resume_run", "rollout_identity", "run_dir", "sigterm_as_interrupt",
+    "resume_args", "select_trained_learner", "check_selectable", "resume_run", "rollout_identity", "run_dir",
+    "sigterm_as_interrupt",
     "start_run", "stored_evaluation", "train_expert", "train_experts_lockstep", "validate", "validation_scores", "warn",
 ]

@@ -4,7 +4,6 @@ handing on the selected model."""
 from __future__ import annotations
 
 import contextlib
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -22,7 +21,7 @@ from capctl.pipeline.runs import (
     start_run,
     warn,
 )
-from capctl.pipeline.selection import ranked, validate, validation_scores
+from capctl.pipeline.selection import hand_on_best, ranked, validate, validation_scores
 from capctl.pipeline.weights import model_candidates
 from capctl.runs import EnvRecord, ExpertSpec, Selection
 from capctl.store import repo
@@ -142,22 +141,7 @@ class _ExpertRun:
             self.rec.metrics(step, validate(self.model, self.spec, sel))
             self.rec.flush()
             scores = validation_scores(store, self.run_id, sel)
-        cands = model_candidates(store, self.run_id)
-        for best in ranked({k: v for k, v in scores.items() if k in cands}):
-            try:
-                src = repo.verified_artifact_path(store, cands[best])
-            except CapctlError as exc:
-                warn(f"run {self.run_id}: not selecting the model at step {best}: {exc}")
-                continue
-            break
-        chosen = self.rdir / "model.zip"
-        shutil.copyfile(src, chosen)
-        repo.add_artifact(store, self.run_id, "model", chosen, step=best,
-                          meta={"selection": sel["rule"], "selected_step": best, "final_step": step,
-                                "validation": scores[best]})
-        self.rec.metrics(step, {"select/selected_step": float(best)})
-        self.rec.flush()
-        self.selected = {"selected_step": best, "final_step": step, "validation": scores[best]}
+        self.selected = hand_on_best(store, self.run_id, self.rdir, sel, scores, final_step=step, rec=self.rec)
 
 
 def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume: bool | str, force: bool,

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from capctl.errors import CapctlError, UserError
+from capctl.pipeline.learner_weights import select_learner_model
 from capctl.pipeline.runs import RunRecorder, warn
 from capctl.runs import LOCKSTEP_GENERATOR, LearnerSpec
 from capctl.store import repo
@@ -29,6 +30,7 @@ class _GailRun:
 
     def __post_init__(self) -> None:
         self.last_ckpt = self.start
+        self.selected: dict[str, Any] | None = None  # set by finish() when the config has a selection
 
     @property
     def run_id(self) -> int:
@@ -71,9 +73,21 @@ class _GailRun:
             self.last_ckpt = n
 
     def finish(self) -> None:
-        final = self.row.rdir / "model.zip"
+        """Save the final generator (inside the recorder's context). With a ``selection`` in the
+        config (``learner_selection``), it is the ``final_model`` artifact, and the ``model`` artifact
+        (what evaluate loads) is the checkpoint or final weights that score best from the validation
+        states, as an expert's (:func:`capctl.pipeline.selection.hand_on_best`)."""
+        sel = self.cfg.get("selection")
+        if sel is None:
+            final = self.row.rdir / "model.zip"
+            self.g.gen.save(final)
+            repo.add_artifact(self.store, self.run_id, "model", final, step=self.steps)
+            return
+        final = self.row.rdir / "model_final.zip"
         self.g.gen.save(final)
-        repo.add_artifact(self.store, self.run_id, "model", final, step=self.steps)
+        repo.add_artifact(self.store, self.run_id, "final_model", final, step=self.steps)
+        self.selected = select_learner_model(self.store, repo.get_run(self.store, self.run_id), self.row.rdir,
+                                             self.row.spec, sel, self.rec)
 
 
 def _gail_run(store: Store, row: _LearnerRow, cfg: dict[str, Any]) -> _GailRun:

@@ -15,7 +15,7 @@ from capctl.errors import UserError
 from capctl.pipeline.gail import _gail_run, _GailRun
 from capctl.pipeline.rollouts import restore_rollout_files
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run, stored_identity
-from capctl.runs import LOCKSTEP_GENERATOR, ExpertSpec, LearnerSpec, RolloutSpec
+from capctl.runs import LOCKSTEP_GENERATOR, ExpertSpec, LearnerSpec, RolloutSpec, Selection
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -90,13 +90,16 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
     steps = timesteps if timesteps is not None else p.budget(e.timesteps, e.key)
     if steps <= 0:
         raise UserError(f"timesteps must be > 0, got {steps}")
+    selection = None
+    if method == "gail" and p.learner_selection != "final":  # a BC learner has one policy to hand on
+        selection = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s)
     spec = LearnerSpec(method=method, learner=learner if method == "gail" else None, experiment=e.key,
                        rollout_run=ro.id, expert_run=expert.id if expert is not None else None,
                        expert_controller=ro_spec.controller, expert_buffer=expert_buffer, seed=seed,
                        profile=profile, total_timesteps=steps if method == "gail" else None, algo=algo,
                        imitation=matrix.imitation_for(profile), env=ro_spec.env,
                        checkpoint_every=min(p.checkpoint_every, steps), trainer=trainer or "sb3",
-                       unrecorded=unrecorded)
+                       selection=selection, unrecorded=unrecorded)
     return spec.to_record(), ro
 
 
@@ -204,7 +207,8 @@ def imitate(store: Store, matrix: Matrix, *, exp: str, method: str = "gail", lea
         run.finish()
     g.venv.close()
     dt = time.perf_counter() - t0
-    return TrainOutcome(row.run_id, "finished", total, (run.steps - run.start) / dt if dt > 0 else None)
+    return TrainOutcome(row.run_id, "finished", total, (run.steps - run.start) / dt if dt > 0 else None,
+                        run.selected)
 
 
 def imitate_lockstep(store: Store, matrix: Matrix, *, learners: list[dict[str, Any]], profile: str = "quick",
@@ -260,7 +264,7 @@ def imitate_lockstep(store: Store, matrix: Matrix, *, learners: list[dict[str, A
         rate = sum(r.steps - r.start for r in runs) / len(runs) / dt if dt > 0 else None
         for (k, r, _) in members:
             r.g.venv.close()
-            outcomes[k] = TrainOutcome(r.run_id, "finished", r.total, rate)
+            outcomes[k] = TrainOutcome(r.run_id, "finished", r.total, rate, r.selected)
         offset += sum(r.total for r in runs)
     if progress:
         progress(grand, grand)

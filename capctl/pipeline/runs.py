@@ -69,7 +69,8 @@ def sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, old)
 
 
-def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], **columns: Any) -> int:
+def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any],
+              provenance: tuple[dict[str, str], str | None] | None = None, **columns: Any) -> int:
     """The id of a new run row of experiment ``e`` (a ``capctl.config`` experiment; its row is made or
     refreshed first) with ``config`` as its identity, the package versions and git commit it runs
     with, and ``columns`` (seed, algo, reward, profile, total_timesteps, parent_run_id). Every stage
@@ -81,7 +82,10 @@ def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], 
     before it decides whether to resume one, and this check reads the same statuses: were they marked
     again here, a process that died between the two would leave its run stale and this call would
     start a second run beside it instead of the resume the queue asks for; it is refused instead,
-    and the queue's next claim resumes it."""
+    and the queue's next claim resumes it.
+
+    ``provenance``: ``(versions, git commit)`` to record in place of this process's, for a run whose
+    result another run's code made (:func:`capctl.pipeline.learners.select_trained_learner`)."""
     if kind in ("expert", "learner"):
         live = repo.find_run(store, repo.config_hash(config), kind, ["running"])
         if live is not None:
@@ -89,8 +93,9 @@ def start_run(store: Store, e, *, name: str, kind: str, config: dict[str, Any], 
                                     f"{live.pid} on {live.host}: one config trains in one run; wait for it to finish, "
                                     "or stop it and resume it", live.id)
     exp_id = repo.ensure_experiment(store, e.key, e.id, e.variant, e.description, e.perturbations)
+    versions, commit = provenance if provenance is not None else (package_versions(), git_commit())
     return repo.create_run(store, name=name, kind=kind, experiment_id=exp_id, config=config,
-                           versions=package_versions(), git_commit=git_commit(), **columns)
+                           versions=versions, git_commit=commit, **columns)
 
 
 def stored_identity(store: Store, config: dict[str, Any], kind: str) -> tuple[str, int | None]:

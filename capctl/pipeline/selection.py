@@ -1,15 +1,17 @@
-"""Model selection: validation scores of an expert's weights, their ranking, and the paper's
-metrics of every checkpoint as a learning curve."""
+"""Model selection: validation scores of an expert's or a learner's weights, their ranking, the
+weights handed on, and the paper's metrics of every checkpoint as a learning curve."""
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Container, Iterator
+from pathlib import Path
 from typing import Any
 
 from capctl.config import Matrix, env_spec_from_dict
-from capctl.errors import UserError
+from capctl.errors import CapctlError, UserError
 from capctl.evaluation.batch import EvaluationResult, evaluate_policy
-from capctl.pipeline.runs import Progress
+from capctl.pipeline.runs import Progress, RunRecorder, warn
 from capctl.pipeline.weights import _load_weights, model_candidates
 from capctl.store import repo
 from capctl.store.db import Store
@@ -38,6 +40,54 @@ def ranked(scores: dict[int, dict[str, float]]) -> list[int]:
 def validation_scores(store: Store, run_id: int, sel: dict[str, Any]) -> dict[int, dict[str, float]]:
     """``{step: {metric: value}}`` of the validation entries recorded in a run's curve."""
     return _curve_points(store, run_id, _validation_prefix(sel))
+
+
+def score_candidates(store: Store, run, spec, sel: dict[str, Any], rec: RunRecorder,
+                     progress: Progress | None = None) -> dict[int, dict[str, float]]:
+    """Validation scores of every weights a run has (:func:`model_candidates`): those its curve holds
+    already, the others scored now (loaded sha256-verified, :func:`validate`) and recorded in its curve
+    at their step, as an expert's checkpoints are scored while it trains. Weights that no longer
+    verify are passed over, with a note. ``progress(k, n)`` after each."""
+    scores = validation_scores(store, run.id, sel)
+    todo = [(step, art) for step, art in sorted(model_candidates(store, run.id).items()) if step not in scores]
+    for k, (step, art) in enumerate(todo):
+        try:
+            model = _load_weights(store, run, art)
+        except CapctlError as exc:
+            warn(f"run {run.id}: not scoring the weights at step {step}: {exc}")
+            continue
+        rec.metrics(step, validate(model, spec, sel))
+        rec.flush()
+        rec.heartbeat()  # a learner scores its ~24 weights in a minute or two: still alive
+        if progress:
+            progress(k + 1, len(todo))
+    return validation_scores(store, run.id, sel)
+
+
+def hand_on_best(store: Store, run_id: int, rdir: Path, sel: dict[str, Any], scores: dict[int, dict[str, float]],
+                 *, final_step: int, rec: RunRecorder, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Make the best-scored weights that still verify (:func:`ranked`) the run's ``model`` artifact (a
+    copy in ``rdir``; what evaluate, rollout and imitate load), the choice in its metadata (with
+    ``meta``) and in the curve (``select/selected_step`` at ``final_step``); the choice."""
+    cands = model_candidates(store, run_id)
+    src = best = None
+    for best in ranked({k: v for k, v in scores.items() if k in cands}):
+        try:
+            src = repo.verified_artifact_path(store, cands[best])
+        except CapctlError as exc:
+            warn(f"run {run_id}: not selecting the model at step {best}: {exc}")
+            continue
+        break
+    if src is None or best is None:
+        raise CapctlError(f"run {run_id}: none of its weights verifies, so there is no model to hand on")
+    chosen = rdir / "model.zip"
+    shutil.copyfile(src, chosen)
+    repo.add_artifact(store, run_id, "model", chosen, step=best,
+                      meta={"selection": sel["rule"], "selected_step": best, "final_step": final_step,
+                            "validation": scores[best], **(meta or {})})
+    rec.metrics(final_step, {"select/selected_step": float(best)})
+    rec.flush()
+    return {"selected_step": best, "final_step": final_step, "validation": scores[best]}
 
 
 def _curve_points(store: Store, run_id: int, prefix: str) -> dict[int, dict[str, float]]:

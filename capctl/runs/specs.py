@@ -123,7 +123,7 @@ class EnvRecord:
 
 @dataclass(frozen=True)
 class Selection:
-    """An expert's model selection: which weights it hands on (``docs/choices.md``)."""
+    """An expert's or a GAIL learner's model selection: which weights it hands on (``docs/choices.md``)."""
 
     rule: str
     seed: int
@@ -138,7 +138,7 @@ class Selection:
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> Selection:
-        _check_keys("an expert's selection", d, {"rule", "seed", "horizon_s"}, {"every"})
+        _check_keys("a run's selection", d, {"rule", "seed", "horizon_s"}, {"every"})
         return cls(**d)
 
 
@@ -292,13 +292,16 @@ class LearnerSpec(_Spec):
     checkpoint_every: int
     expert_controller: str | None = None  # recorded only when set: learners of SAC experts keep their identity
     trainer: str = "sb3"  # the generator's; recorded only when not SB3's own (BC: imitation's, never recorded)
+    #: the weights it hands on (``learner_selection``); recorded only when set, so the learners that
+    #: hand on their final weights (every learner before session 28) keep their identity
+    selection: Selection | None = None
     unrecorded: frozenset[str] = field(default=frozenset(), repr=False)  # algo/imitation fields an old record lacks
 
     KIND: ClassVar[str] = "learner"
     REQUIRED: ClassVar[frozenset[str]] = frozenset({"method", "learner", "experiment", "rollout_run", "expert_run",
                                                     "expert_buffer", "seed", "profile", "total_timesteps", "algo",
                                                     "imitation", "env", "checkpoint_every"})
-    OPTIONAL: ClassVar[frozenset[str]] = frozenset({"expert_controller", "trainer"})
+    OPTIONAL: ClassVar[frozenset[str]] = frozenset({"expert_controller", "trainer", "selection"})
 
     def to_record(self) -> dict[str, Any]:
         cfg = {"kind": "learner", "method": self.method, "learner": self.learner, "experiment": self.experiment,
@@ -312,6 +315,8 @@ class LearnerSpec(_Spec):
                     "env": self.env.to_record(), "checkpoint_every": self.checkpoint_every})
         if self.trainer != "sb3":
             cfg["trainer"] = self.trainer
+        if self.selection is not None:
+            cfg["selection"] = self.selection.to_record()
         return cfg
 
     @property
@@ -327,6 +332,8 @@ class LearnerSpec(_Spec):
         kw = cls._read(d)
         kw["algo"], ua = _nested(AlgoSpec, "a learner's algo", d["algo"], "algo")
         kw["imitation"], ui = _nested(ImitationSpec, "a learner's imitation", d["imitation"], "imitation")
+        if "selection" in kw:
+            kw["selection"] = Selection.from_record(kw["selection"])
         return cls(**kw, unrecorded=ua | ui)
 
 
