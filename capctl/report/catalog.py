@@ -23,8 +23,9 @@ import math
 from dataclasses import replace
 from typing import Any
 
-from capctl.config import Matrix, gail_round_steps
+from capctl.config import Matrix
 from capctl.errors import CapctlError
+from capctl.report.missing import missing_run
 from capctl.report.roles import EXPERT, LEARNER, PD, Missing, NothingToReport, Role
 from capctl.runs import ExpertSpec, RecordError, RunSpec, spec_of
 from capctl.store import queries
@@ -259,6 +260,11 @@ class Catalog:
                 out.append((r, f"{steps:,} steps, not profile {profile}'s {budget:,} for this experiment"))
             else:
                 out.append((r, f"imitates expert run {ex.id} of {steps:,} steps, not profile {profile}'s {budget:,}"))
+        if role.kind == "learner":
+            rule = self.learner_selection(profile)
+            out += [(r, f"hands on its {self._selection_rule(r)} weights, not its profile's {rule} ones "
+                        "(learner_selection)") for r in kept if self._selection_rule(r) != rule]
+            kept = [r for r in kept if self._selection_rule(r) == rule]
         if role.kind == "learner" and kept:
             adam = self.spec(kept[-1]).adam  # runs are oldest first: the newest learner's
             out += [(r, f"trainer {self.spec(r).trainer}: {self.spec(r).adam} Adam, not the newest learner's "
@@ -270,6 +276,18 @@ class Catalog:
         kept = [r for r in kept if newest[r.seed] is r]
         out.sort(key=lambda x: x[0].id)
         return kept, out
+
+    def learner_selection(self, profile: str) -> str:
+        """The weights a learner of ``profile`` hands on (``learner_selection``; ``"final"`` for a
+        profile the matrix no longer has, as every learner did before it was a field)."""
+        try:
+            return self.matrix.profile(profile).learner_selection
+        except CapctlError:
+            return "final"
+
+    def _selection_rule(self, run: RunRow) -> str:
+        sel = getattr(self.spec(run), "selection", None)
+        return "final" if sel is None else sel.rule
 
     def evaluate_command(self, run: RunRow, profile: str) -> str:
         """``capctl evaluate --run N --profile P``: the evaluation of a run at its own T (``--profile``
@@ -285,76 +303,5 @@ class Catalog:
         return cmd
 
     def missing_run(self, role: Role, exp: str, profile: str, cands: list[RunRow]) -> Missing:
-        desc = role.describe(profile)
-        running = [r for r in cands if r.status == "running"]
-        broken = [r for r in cands if r.status in ("interrupted", "failed", "stale")]
-        if role.kind == "expert":
-            flags = _expert_flags(self.matrix, role)
-            if running:
-                return Missing(exp, role.label, f"no finished {desc}: run {running[-1].id} is still running")
-            if broken:  # train expert evaluates what it hands on: one command makes the row
-                r = broken[-1]
-                seed = f" --seed {r.seed}" if r.seed else ""
-                return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                               (f"capctl train expert --exp {exp}{flags}{seed} --profile {profile} --resume",),
-                               run_id=r.id)
-            return Missing(exp, role.label, f"no finished {desc}",
-                           (f"capctl train expert --exp {exp}{flags} --profile {profile}",))
-        flags = _imitate_flags(self, role, exp, profile)
-        if running:
-            return Missing(exp, role.label, f"no finished {desc}: run {running[-1].id} is still running")
-        if broken:
-            r = broken[-1]
-            seed = f" --seed {r.seed}" if r.seed else ""
-            return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
-                           (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
-        imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
-        budget = self.budget(exp, profile)
-        expert = self.newest_finished("expert", exp, lambda r: self._sac_refined(r) and r.profile == profile
-                                      and self._off_budget(r, budget) is None)  # at the expert row's budget
-        if expert is None:
-            return Missing(exp, role.label, f"no finished {desc}, and no finished SAC expert (profile {profile}) "
-                                            "to imitate",
-                           (f"capctl train expert --exp {exp} --profile {profile}", f"capctl rollout --exp {exp}",
-                            imitate))
-        rollout = self.newest_finished("rollout", exp)
-        if rollout is not None and rollout.parent_run_id == expert.id:
-            return Missing(exp, role.label, f"no finished {desc}", (imitate,))
-        own = self.newest_finished("rollout", exp, lambda r: r.parent_run_id == expert.id)
-        if own is not None:  # imitate takes the newest rollout by default, which is another expert's
-            return Missing(exp, role.label, f"no finished {desc}",
-                           (imitate.replace(" --profile ", f" --rollout {own.id} --profile "),))
-        newest = self.newest_finished("expert", exp, self._sac_refined)
-        ro = f"capctl rollout --exp {exp}" + ("" if newest is not None and newest.id == expert.id
-                                               else f" --run {expert.id}")
-        return Missing(exp, role.label, f"no finished {desc}, and no rollouts of expert run {expert.id}", (ro, imitate))
-
-
-def _expert_flags(matrix: Matrix, role: Role) -> str:
-    flags = ""
-    if role.algo != "sac":
-        name = next((n for n, a in matrix.algorithms.items() if a.kind == role.algo), role.algo)
-        flags += f" --algo {name}"
-    if role.reward != matrix.env.reward_name:
-        flags += f" --reward {role.reward}"
-    return flags
-
-
-def _imitate_flags(cat: Catalog, role: Role, exp: str, profile: str) -> str:
-    flags = ""
-    if role.method != "gail":
-        flags += f" --method {role.method}"
-    else:
-        if role.learner != "sac":
-            flags += f" --learner {role.learner}"
-        algo = next((a for a in cat.matrix.algorithms.values() if a.kind == role.learner), None)
-        budget = cat.budget(exp, profile)
-        try:
-            round_steps = gail_round_steps(algo, cat.matrix.imitation_for(profile)) if algo else None
-        except CapctlError:  # a profile the matrix no longer has
-            round_steps = None
-        if budget is not None and round_steps is not None and budget < round_steps:
-            flags += f" --timesteps {round_steps}"  # a budget must hold one GAIL round (PPO's: one rollout)
-    if role.expert_buffer is not None:
-        flags += f" --expert-buffer {role.expert_buffer}"
-    return flags
+        """What a row without a finished run lacks, and the commands that make it (:mod:`capctl.report.missing`)."""
+        return missing_run(self, role, exp, profile, cands)
