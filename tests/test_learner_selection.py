@@ -133,7 +133,9 @@ def test_runs_select_is_the_learner_its_training_with_the_selection_makes(made):
 
 def test_the_report_takes_the_learner_of_its_profiles_selection(made):
     from capctl.config import load_matrix
-    from capctl.report.tables import LEARNER, Catalog
+    from capctl.queue.expand import queue_missing
+    from capctl.report.tables import LEARNER, Catalog, paper_table
+    from capctl.store import jobs as jobs_db
     from capctl.store.db import Store
 
     plain, selects, a, _, _ = made
@@ -153,8 +155,43 @@ def test_the_report_takes_the_learner_of_its_profiles_selection(made):
         cat = Catalog(st, load_matrix(selects))
         assert cat.finished_per_seed(LEARNER, "1", "smoke") == []
         miss = cat.missing_run(LEARNER, "1", "smoke", cat.candidates(LEARNER, "1", "smoke"))
-        assert miss.commands == ("capctl runs select 3",) and miss.run_id == 3
-        assert "capctl imitate --exp 1 --profile smoke" in miss.reason
+        assert miss.commands == ("capctl runs select 3",) and miss.run_id is None  # not "evaluate run 3"
+        assert [r.id for r in cat.stand_ins(LEARNER, "1", "smoke")] == [3]
+    finally:
+        st.dispose()
+    # evaluated, it stands in: the row shows it, marked, and stays missing
+    shown = a.parent / "shown"
+    shutil.copytree(before, shown)
+    got = _cli(plain, shown, "evaluate", "--run", "3", "--profile", "smoke")
+    assert got.exit_code == 0, got.output
+    st = Store(f"sqlite:///{shown / 'capctl.db'}", results_dir=shown, create=False)
+    try:
+        cat = Catalog(st, load_matrix(selects))
+        df = paper_table(cat, cat.matrix, 2, profile="smoke")
+        assert df.loc[df["row"] == "learner", "runs"].tolist() == ["3*"]
+        miss = [m for m in df.attrs["missing"] if m.row == "learner"]
+        assert len(miss) == 1 and "standing in, marked *: run(s) 3" in miss[0].reason, df.attrs["missing"]
+        assert any("3* stand in" in n for n in df.attrs["notes"]), df.attrs["notes"]
+    finally:
+        st.dispose()
+    # where its checkpoints are gone (a bundle ships none) the row asks for the learner again, and the
+    # queue trains it: a learner job of the selecting config, not an evaluation of the old run
+    bare = a.parent / "bare"
+    shutil.copytree(before, bare)
+    con = sqlite3.connect(bare / "capctl.db")
+    con.execute("delete from artifacts where kind='checkpoint'")
+    con.commit()
+    con.close()
+    st = Store(f"sqlite:///{bare / 'capctl.db'}", results_dir=bare, create=False)
+    try:
+        m = load_matrix(selects)
+        cat = Catalog(st, m)
+        miss = cat.missing_run(LEARNER, "1", "smoke", cat.candidates(LEARNER, "1", "smoke"))
+        assert miss.commands == ("capctl imitate --exp 1 --profile smoke",), miss
+        got = queue_missing(st, m, paper_table(cat, m, 2, profile="smoke").attrs["missing"], profile="smoke")
+        jobs = [jobs_db.get_job(st, j) for j in got.jobs]
+        assert [j.stage for j in jobs].count("imitate") == 1
+        assert not [j for j in jobs if j.stage == "evaluate" and j.spec.get("run") == 3]
     finally:
         st.dispose()
 

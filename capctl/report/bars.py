@@ -41,6 +41,8 @@ __all__ = ["SETS", "BAR_METRICS", "Bar", "bar_data", "bars_figure"]
 
 #: what a bars figure can show: the experiments of Tables 2-6, or one ablation
 SETS = ("tables", *ABLATIONS)
+#: the legend of a hatched bar (:attr:`Bar.stand_in`)
+STAND_IN = "stand-in: final weights (its selecting learner not yet trained)"
 #: the panels, top to bottom
 BAR_METRICS = ("duty cycle", "RMS")
 #: Tables 2-6's rows in the figure's words, and their paper.toml role
@@ -59,6 +61,9 @@ class Bar:
     values: dict[str, list[float]] = field(hash=False)  # metric -> one value per seed (its evaluation's mean)
     paper: dict[str, float] = field(hash=False, default_factory=dict)  # metric -> published (absent: none)
     evals: tuple[int, ...] = ()
+    #: a learner trained before its profile selected the learners' weights, standing in for the row's
+    #: missing run (``*`` in the table, :meth:`capctl.report.catalog.Catalog.stand_ins`): drawn hatched
+    stand_in: bool = False
 
     def mean(self, metric: str) -> float:
         v = self.values[metric]
@@ -116,7 +121,7 @@ def bar_data(store: Store | Catalog, matrix: Matrix, of: str = "tables", profile
             pub = pv.get((_table_of(exp), exp, role), {})
             paper = {m: float(pub[m]) for m in BAR_METRICS if m in pub}
         name = rename.get(row, row)
-        bars[(exp, name)] = Bar(exp, name, values, paper, evals)
+        bars[(exp, name)] = Bar(exp, name, values, paper, evals, stand_in="*" in str(rec["runs"]))
     if not bars:
         raise NothingToReport(f"no bar to draw for {of} (profile {prof}): none of its rows has a run", missing)
     return BarData(exps, series, bars, missing, f"{heading}, {how}", heading, prof)
@@ -136,7 +141,7 @@ def bars_figure(store: Store | Catalog, matrix: Matrix, of: str = "tables", prof
                              dpi=110, layout="constrained", sharex=True, squeeze=False)
     others = iter(_COLORS * (1 + n_series // len(_COLORS)))
     colors = [_PD_COLOR if name == "PD controller" else next(others) for name in data.series]
-    paper_drawn = seeds_drawn = False
+    paper_drawn = seeds_drawn = stand_drawn = False
     for ax, metric in zip(axes[:, 0], metrics):
         top = 1.0 if metric == "duty cycle" else 0.0
         for j, name in enumerate(data.series):
@@ -154,6 +159,10 @@ def bars_figure(store: Store | Catalog, matrix: Matrix, of: str = "tables", prof
                     continue
                 vals = b.values[metric]
                 top = max(top, *vals, b.paper.get(metric, 0.0))
+                if b.stand_in:  # hatched over its colour: the row's run is still missing
+                    ax.bar(xi, b.mean(metric), width * 0.92, color="white", edgecolor=color, hatch="////", lw=0.8,
+                           zorder=2.5, label=STAND_IN if not stand_drawn else None)
+                    stand_drawn = True
                 if metric == "duty cycle":  # the headline number, written on its bar
                     ax.text(xi, b.mean(metric) + 0.015, f"{b.mean(metric):.2f}", rotation=90, ha="center",
                             va="bottom", fontsize=6, zorder=3)
@@ -180,7 +189,7 @@ def bars_figure(store: Store | Catalog, matrix: Matrix, of: str = "tables", prof
     for ax in axes[:, 0]:
         for h, t in zip(*ax.get_legend_handles_labels()):
             found.setdefault(t, h)
-    texts = [t for t in [*data.series, "each seed", "paper"] if t in found]
+    texts = [t for t in [*data.series, STAND_IN, "each seed", "paper"] if t in found]
     handles = [found[t] for t in texts]
     fig.legend(handles, texts, loc="outside lower center", ncol=min(len(texts), 6), fontsize=7.5, frameon=False)
     n_seeds = sorted({len(b.evals) for b in data.bars.values()})

@@ -203,7 +203,12 @@ class Catalog:
             missing.append(Missing(exp, role.label, why, (self.evaluate_command(r, profile),), role, r.id))
         if not finished:
             m = self.missing_run(role, exp, profile, cands)
-            out = self.left_out(role, exp, profile)
+            stand = [(r, ev) for r in self.stand_ins(role, exp, profile) if (ev := self.evaluation_at_t(r))]
+            used += stand
+            out = [(r, why) for r, why in self.left_out(role, exp, profile) if all(r is not s for s, _ in stand)]
+            if stand:
+                m = replace(m, reason=m.reason + "; standing in, marked *: run(s) "
+                            + " ".join(str(r.id) for r, _ in stand) + " (their final weights)")
             if out:  # say why the finished runs there are do not count, so they are not taken for lost
                 m = replace(m, reason=m.reason + "; left out: " + "; ".join(f"run {r.id} ({why})" for r, why in out))
             missing.append(replace(m, role=role))
@@ -247,7 +252,20 @@ class Catalog:
         key = (role, exp, profile)
         return self._rows[key] if key in self._rows else self._rows.setdefault(key, self._split_row(*key))
 
-    def _split_row(self, role: Role, exp: str, profile: str) -> tuple[list[RunRow], list[tuple[RunRow, str]]]:
+    def stand_ins(self, role: Role, exp: str, profile: str) -> list[RunRow]:
+        """The learners that stand in for a learner row while none of its profile's ``learner_selection``
+        is finished: the runs the row would keep were the rule ``final`` (trained before the profile
+        selected), by seed. The row shows them, marked ``*``, and stays missing (:meth:`select`)."""
+        if role.kind != "learner" or self.learner_selection(profile) == "final" or self._row_runs(role, exp,
+                                                                                                  profile)[0]:
+            return []
+        key = (role, exp, profile, "final")
+        if key not in self._rows:
+            self._rows[key] = self._split_row(role, exp, profile, rule="final")
+        return sorted(self._rows[key][0], key=lambda r: (r.seed is None, r.seed or 0))
+
+    def _split_row(self, role: Role, exp: str, profile: str, rule: str | None = None
+                   ) -> tuple[list[RunRow], list[tuple[RunRow, str]]]:
         fin = [r for r in self.candidates(role, exp, profile) if r.status == "finished"]
         budget = self.budget(exp, profile)
         kept, out = [], []
@@ -261,7 +279,7 @@ class Catalog:
             else:
                 out.append((r, f"imitates expert run {ex.id} of {steps:,} steps, not profile {profile}'s {budget:,}"))
         if role.kind == "learner":
-            rule = self.learner_selection(profile)
+            rule = rule or self.learner_selection(profile)
             out += [(r, f"hands on its {self._selection_rule(r)} weights, not its profile's {rule} ones "
                         "(learner_selection)") for r in kept if self._selection_rule(r) != rule]
             kept = [r for r in kept if self._selection_rule(r) == rule]

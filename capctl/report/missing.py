@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 from capctl.config import Matrix, gail_round_steps
 from capctl.errors import CapctlError
 from capctl.report.roles import Missing, Role
+from capctl.store import queries
 from capctl.store.queries import RunRow
 
 if TYPE_CHECKING:
@@ -44,13 +45,17 @@ def missing_run(cat: Catalog, role: Role, exp: str, profile: str, cands: list[Ru
         return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
                        (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
     imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
-    unselected = [r for r, why in cat.left_out(role, exp, profile) if why.startswith(UNSELECTED)]
+    unselected = cat.stand_ins(role, exp, profile) or [
+        r for r, why in cat.left_out(role, exp, profile) if why.startswith(UNSELECTED)]
     if unselected:  # trained before the profile selected: its checkpoints make the row, where kept
         r = unselected[-1]
-        return Missing(exp, role.label, f"no finished {desc} that selects its weights "
-                                        f"({cat.learner_selection(profile)}): run {r.id} {UNSELECTED}; made of "
-                                        f"its checkpoints where they are kept (`{imitate}` where not: a results "
-                                        "bundle ships none)", (f"capctl runs select {r.id}",), run_id=r.id)
+        why = (f"no finished {desc} that selects its weights ({cat.learner_selection(profile)}): run {r.id} "
+               f"{UNSELECTED}")
+        if queries.artifact_of(cat.store, r.id, "checkpoint") is not None:
+            return Missing(exp, role.label, why + "; its checkpoints make it without training again",
+                           (f"capctl runs select {r.id}",))
+        return Missing(exp, role.label, why + " and its checkpoints are not here (a results bundle ships none): "
+                                              "train it again", (imitate,))
     budget = cat.budget(exp, profile)
     expert = cat.newest_finished("expert", exp, lambda r: cat._sac_refined(r) and r.profile == profile
                                   and cat._off_budget(r, budget) is None)  # at the expert row's budget

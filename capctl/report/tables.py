@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Iterable, Sequence
+from collections.abc import Container, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +73,10 @@ def resolve_profile(cat: Catalog, profile: str | None) -> tuple[str, str]:
     return prof, f"profile {prof} (that of the newest finished evaluation, run {ev})"
 
 
-def _row(cat: Catalog, exp: str, role: Role, used: list[tuple[RunRow, RunRow]]) -> dict[str, Any]:
+def _row(cat: Catalog, exp: str, role: Role, used: list[tuple[RunRow, RunRow]],
+         marked: Container[int] = ()) -> dict[str, Any]:
+    """A table row of ``used`` ([(run, its evaluation)], one per seed); a run id in ``marked`` (a
+    stand-in, :meth:`Catalog.stand_ins`) is written with a ``*``."""
     means: list[EvalMeans] = [cat.means[ev.id] for _, ev in used]
     row: dict[str, Any] = {"exp": exp, "row": role.label}
     n = len(means)
@@ -85,7 +88,8 @@ def _row(cat: Catalog, exp: str, role: Role, used: list[tuple[RunRow, RunRow]]) 
     row["n_seeds"] = n
     ts = sorted({float(h) for _, ev in used if (h := cat.spec(ev).horizon_s) is not None})
     row["T (s)"] = ts[0] if len(ts) == 1 else " ".join(f"{t:g}" for t in ts)
-    row["runs"] = " ".join(str(r.id) for r, _ in used) if used and used[0][0].kind != "evaluation" else "-"
+    row["runs"] = (" ".join(f"{r.id}{'*' if r.id in marked else ''}" for r, _ in used)
+                   if used and used[0][0].kind != "evaluation" else "-")
     row["evals"] = " ".join(str(ev.id) for _, ev in used)
     return row
 
@@ -112,7 +116,7 @@ def _build(cat: Catalog, plan: list[tuple[str, list[Role]]], profile: str) -> tu
             used, miss = cat.select(role, exp, profile)
             missing += miss
             if used:
-                rows.append(_row(cat, exp, role, used))
+                rows.append(_row(cat, exp, role, used, {r.id for r in cat.stand_ins(role, exp, profile)}))
     return rows, missing
 
 
@@ -137,9 +141,15 @@ def _left_out_notes(cat: Catalog, plan: list[tuple[str, list[Role]]], profile: s
     notes = []
     for exp, roles in plan:
         for role in roles:
+            stand = cat.stand_ins(role, exp, profile)
+            if stand:
+                notes.append(f"experiment {exp}, {role.label}: run(s) {' '.join(f'{r.id}*' for r in stand)} stand in "
+                             f"for the missing learner of profile {profile}'s learner_selection "
+                             f"({cat.learner_selection(profile)}): trained before it, they hand on their final weights")
             by_why: dict[str, list[int]] = {}
             for r, why in cat.left_out(role, exp, profile):
-                by_why.setdefault(why, []).append(r.id)
+                if all(r is not s for s in stand):
+                    by_why.setdefault(why, []).append(r.id)
             for why, ids in by_why.items():
                 notes.append(f"experiment {exp}, {role.label}: left out run(s) {' '.join(map(str, ids))} ({why})")
     return notes
