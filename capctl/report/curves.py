@@ -97,7 +97,9 @@ def curves_figure(store: Store | Catalog, matrix: Matrix, exps: Sequence[str], p
             runs = cat.finished_per_seed(role, key, prof)
             if not runs:
                 missing.append(replace(cat.missing_run(role, key, prof, cat.candidates(role, key, prof)), role=role))
-                continue
+                runs = cat.stand_ins(role, key, prof)  # its training curve is the one a selecting learner has
+                if not runs:
+                    continue
             for run in runs:
                 steps, vals = queries.metric_series(cat.store, run.id, metric)
                 if not steps:
