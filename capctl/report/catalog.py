@@ -210,7 +210,12 @@ class Catalog:
                 m = replace(m, reason=m.reason + "; standing in, marked *: run(s) "
                             + " ".join(str(r.id) for r, _ in stand) + " (their final weights)")
             if out:  # say why the finished runs there are do not count, so they are not taken for lost
-                m = replace(m, reason=m.reason + "; left out: " + "; ".join(f"run {r.id} ({why})" for r, why in out))
+                by_why: dict[str, list[int]] = {}
+                for r, why in out:
+                    by_why.setdefault(why, []).append(r.id)
+                m = replace(m, reason=m.reason + "; left out: " + "; ".join(
+                    f"run{'s' if len(ids) > 1 else ''} {' '.join(map(str, ids))} ({why})"
+                    for why, ids in by_why.items()))
             missing.append(replace(m, role=role))
         return used, missing
 
