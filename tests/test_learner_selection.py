@@ -134,6 +134,7 @@ def test_runs_select_is_the_learner_its_training_with_the_selection_makes(made):
 def test_the_report_takes_the_learner_of_its_profiles_selection(made):
     from capctl.config import load_matrix
     from capctl.queue.expand import queue_missing
+    from capctl.report.bars import bar_data
     from capctl.report.tables import LEARNER, Catalog, paper_table
     from capctl.store import jobs as jobs_db
     from capctl.store.db import Store
@@ -172,6 +173,8 @@ def test_the_report_takes_the_learner_of_its_profiles_selection(made):
         miss = [m for m in df.attrs["missing"] if m.row == "learner"]
         assert len(miss) == 1 and "standing in, marked *: run(s) 3" in miss[0].reason, df.attrs["missing"]
         assert any("3* stand in" in n for n in df.attrs["notes"]), df.attrs["notes"]
+        bars = bar_data(cat, cat.matrix, "tables", profile="smoke").bars  # drawn hatched
+        assert [k for k, b in bars.items() if b.stand_in] == [("1", "GAIL-SAC learner")], bars
     finally:
         st.dispose()
     # where its checkpoints are gone (a bundle ships none) the row asks for the learner again, and the
