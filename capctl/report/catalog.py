@@ -33,7 +33,7 @@ from capctl.store.db import Store
 from capctl.store.queries import RunRow
 
 __all__ = ["METRICS", "DEFAULT_PROFILE", "NothingToReport", "Missing", "Role", "EXPERT", "LEARNER", "PD", "Catalog",
-           "reports_at"]
+           "by_why", "reports_at"]
 
 METRICS = tuple(queries.METRIC_COLUMNS.values())  # "RMS", "duty cycle", "max", "min"
 DEFAULT_PROFILE = "quick"  # the CLI's default profile, when the database has no evaluation yet
@@ -44,6 +44,14 @@ def _close(a: Any, b: Any) -> bool:
         return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-9)
     except (TypeError, ValueError):
         return False
+
+
+def by_why(left_out: list[tuple[RunRow, str]]) -> dict[str, list[int]]:
+    """``{why: [run id, ...]}`` of :meth:`Catalog.left_out`, in its order: one clause per reason."""
+    out: dict[str, list[int]] = {}
+    for r, why in left_out:
+        out.setdefault(why, []).append(r.id)
+    return out
 
 
 def reports_at(matrix: Matrix, exp: str, horizon_s: Any) -> str:
@@ -205,17 +213,14 @@ class Catalog:
             m = self.missing_run(role, exp, profile, cands)
             stand = [(r, ev) for r in self.stand_ins(role, exp, profile) if (ev := self.evaluation_at_t(r))]
             used += stand
-            out = [(r, why) for r, why in self.left_out(role, exp, profile) if all(r is not s for s, _ in stand)]
+            out = self.left_out(role, exp, profile)
             if stand:
                 m = replace(m, reason=m.reason + "; standing in, marked *: run(s) "
                             + " ".join(str(r.id) for r, _ in stand) + " (their final weights)")
             if out:  # say why the finished runs there are do not count, so they are not taken for lost
-                by_why: dict[str, list[int]] = {}
-                for r, why in out:
-                    by_why.setdefault(why, []).append(r.id)
                 m = replace(m, reason=m.reason + "; left out: " + "; ".join(
                     f"run{'s' if len(ids) > 1 else ''} {' '.join(map(str, ids))} ({why})"
-                    for why, ids in by_why.items()))
+                    for why, ids in by_why(out).items()))
             missing.append(replace(m, role=role))
         return used, missing
 
@@ -232,9 +237,12 @@ class Catalog:
         * a learner whose generator computes another update than the row's newest learner: a row
           holds learners of one Adam (:attr:`capctl.runs.LearnerSpec.adam`), so seeds of SB3's update
           and of the fused kernel are never averaged into one mean (docs/imitation.md);
-        * an older run of a seed (trained again under another trainer, say): one run per seed, the newest.
+        * an older run of a seed (trained again under another trainer, say): one run per seed, the newest;
+        * a learner that hands on other weights than its profile's ``learner_selection`` asks for,
+          unless it stands in for the row (:meth:`stand_ins`).
         """
-        return self._row_runs(role, exp, profile)[1]
+        stand = {r.id for r in self.stand_ins(role, exp, profile)}
+        return [(r, why) for r, why in self._row_runs(role, exp, profile)[1] if r.id not in stand]
 
     def budget(self, exp: str, profile: str) -> int | None:
         """The expert budget the matrix gives an experiment under a profile (None: a profile the
@@ -285,9 +293,9 @@ class Catalog:
                 out.append((r, f"imitates expert run {ex.id} of {steps:,} steps, not profile {profile}'s {budget:,}"))
         if role.kind == "learner":
             rule = rule or self.learner_selection(profile)
-            out += [(r, f"hands on its {self._selection_rule(r)} weights, not its profile's {rule} ones "
-                        "(learner_selection)") for r in kept if self._selection_rule(r) != rule]
-            kept = [r for r in kept if self._selection_rule(r) == rule]
+            out += [(r, f"hands on its {self.selection_rule(r)} weights, not its profile's {rule} ones "
+                        "(learner_selection)") for r in kept if self.selection_rule(r) != rule]
+            kept = [r for r in kept if self.selection_rule(r) == rule]
         if role.kind == "learner" and kept:
             adam = self.spec(kept[-1]).adam  # runs are oldest first: the newest learner's
             out += [(r, f"trainer {self.spec(r).trainer}: {self.spec(r).adam} Adam, not the newest learner's "
@@ -308,7 +316,8 @@ class Catalog:
         except CapctlError:
             return "final"
 
-    def _selection_rule(self, run: RunRow) -> str:
+    def selection_rule(self, run: RunRow) -> str:
+        """The weights a learner hands on: ``"final"`` unless its config records a ``selection``."""
         sel = getattr(self.spec(run), "selection", None)
         return "final" if sel is None else sel.rule
 

@@ -14,7 +14,7 @@ from capctl.store.queries import RunRow
 if TYPE_CHECKING:
     from capctl.report.catalog import Catalog
 
-__all__ = ["UNSELECTED", "missing_run"]
+__all__ = ["missing_run"]
 
 
 def missing_run(cat: Catalog, role: Role, exp: str, profile: str, cands: list[RunRow]) -> Missing:
@@ -45,12 +45,12 @@ def missing_run(cat: Catalog, role: Role, exp: str, profile: str, cands: list[Ru
         return Missing(exp, role.label, f"no finished {desc}: run {r.id} is {r.status}",
                        (f"capctl imitate --exp {exp}{flags}{seed} --profile {profile} --resume",), run_id=r.id)
     imitate = f"capctl imitate --exp {exp}{flags} --profile {profile}"
+    rule = cat.learner_selection(profile)
     unselected = cat.stand_ins(role, exp, profile) or [
-        r for r, why in cat.left_out(role, exp, profile) if why.startswith(UNSELECTED)]
+        r for r, _ in cat.left_out(role, exp, profile) if cat.selection_rule(r) != rule]
     if unselected:  # trained before the profile selected: its checkpoints make the row, where kept
         r = unselected[-1]
-        why = (f"no finished {desc} that selects its weights ({cat.learner_selection(profile)}): run {r.id} "
-               f"{UNSELECTED}")
+        why = f"no finished {desc} that selects its weights ({rule}): run {r.id} hands on its final weights"
         if queries.artifact_of(cat.store, r.id, "checkpoint") is not None:
             return Missing(exp, role.label, why + "; its checkpoints make it without training again",
                            (f"capctl runs select {r.id}",))
@@ -75,10 +75,6 @@ def missing_run(cat: Catalog, role: Role, exp: str, profile: str, cands: list[Ru
     ro = f"capctl rollout --exp {exp}" + ("" if newest is not None and newest.id == expert.id
                                            else f" --run {expert.id}")
     return Missing(exp, role.label, f"no finished {desc}, and no rollouts of expert run {expert.id}", (ro, imitate))
-
-
-#: why a learner trained before its profile selected the learners' weights is left out of the row
-UNSELECTED = "hands on its final weights"
 
 
 def _expert_flags(matrix: Matrix, role: Role) -> str:

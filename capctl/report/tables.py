@@ -33,6 +33,7 @@ from capctl.report.catalog import (
     Missing,
     NothingToReport,
     Role,
+    by_why,
     reports_at,
 )
 from capctl.report.render import FORMATS, missing_lines, render, rich_table
@@ -146,11 +147,7 @@ def _left_out_notes(cat: Catalog, plan: list[tuple[str, list[Role]]], profile: s
                 notes.append(f"experiment {exp}, {role.label}: run(s) {' '.join(f'{r.id}*' for r in stand)} stand in "
                              f"for the missing learner of profile {profile}'s learner_selection "
                              f"({cat.learner_selection(profile)}): trained before it, they hand on their final weights")
-            by_why: dict[str, list[int]] = {}
-            for r, why in cat.left_out(role, exp, profile):
-                if all(r is not s for s in stand):
-                    by_why.setdefault(why, []).append(r.id)
-            for why, ids in by_why.items():
+            for why, ids in by_why(cat.left_out(role, exp, profile)).items():
                 notes.append(f"experiment {exp}, {role.label}: left out run(s) {' '.join(map(str, ids))} ({why})")
     return notes
 
