@@ -533,8 +533,8 @@ def test_sigterm_of_capctl_run_stops_its_workers_and_hands_their_jobs_back(resul
     for pid in pids:  # every worker has exited (and been reaped by the pool)
         wait_for(lambda pid=pid: not os.path.exists(f"/proc/{pid}"), f"worker {pid} to exit", timeout=30)
     jobs_now = queue.jobs(store)
-    assert [(j.status, j.attempts) for j in jobs_now] == [("queued", 0), ("queued", 0)], [
-        (j.status, j.attempts, j.error) for j in jobs_now]
+    assert [(j.status, j.attempts) for j in jobs_now] == [("queued", 0), ("queued", 0)], (
+        [(j.status, j.attempts, j.error) for j in jobs_now], out)
     assert [r.status for r in repo.list_runs(store, kind="expert")] == ["interrupted", "interrupted"]
 
 

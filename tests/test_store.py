@@ -140,3 +140,41 @@ def test_schema_1_is_migrated_to_2(tmp_path):
             assert c.execute(sa.text("select count(*) from jobs")).scalar() == 0
     finally:
         s.dispose()
+
+
+def _race(url: str, results: str, what: str, key: str, barrier, out) -> None:
+    """One of two processes that make the same row at the same instant (a child of the test)."""
+    from capctl.store import jobs
+
+    st = Store(url, results_dir=results)
+    barrier.wait()
+    try:
+        if what == "experiment":
+            out.put(repo.ensure_experiment(st, key, 1, "default", "baseline", []))
+        else:
+            out.put(jobs.add_job(st, key, "expert", "1", "expert", {"exp": "1"})[0])
+    except Exception as exc:  # the test prints what the losing process raised
+        out.put(f"{type(exc).__name__}: {exc}".splitlines()[0])
+    finally:
+        st.dispose()
+
+
+@pytest.mark.parametrize("what", ["experiment", "job"])
+def test_two_processes_making_the_same_row_at_once_both_get_it(store, tmp_path, what):
+    """The two workers of ``capctl run`` on a fresh database start their first runs of an experiment
+    at the same instant: both find no experiment row, both insert it, and the loser's unique key
+    failed its job, which cost an attempt (CI of session 28: a job handed back with attempts 1).
+    Released together by a barrier, 12 times; before the fix nearly every round lost one process."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    for i in range(12):
+        barrier, out = ctx.Barrier(2), ctx.Queue()
+        procs = [ctx.Process(target=_race, args=(store.url, str(tmp_path), what, f"k{i}", barrier, out))
+                 for _ in range(2)]
+        for p in procs:
+            p.start()
+        got = [out.get(timeout=60), out.get(timeout=60)]
+        for p in procs:
+            p.join(timeout=60)
+        assert isinstance(got[0], int) and got[0] == got[1], got  # one row, and both processes have its id

@@ -7,21 +7,25 @@ import os
 import random
 import sqlite3
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TypeVar
 from urllib.parse import quote
 
 from sqlalchemy import create_engine, event, inspect, select, text
 from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import ArgumentError, DBAPIError
+from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from capctl.errors import CapctlError, UserError
 from capctl.store.models import SCHEMA_VERSION, Base, SchemaInfo
 
-__all__ = ["Store", "default_db_url", "sqlite_path", "utcnow", "is_memory_url", "password_hidden"]
+T = TypeVar("T")
+
+__all__ = ["Store", "default_db_url", "sqlite_path", "utcnow", "is_memory_url", "password_hidden",
+           "retry_on_conflict"]
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 #: any fixed number: the PostgreSQL advisory lock that serializes creating the schema
@@ -30,6 +34,16 @@ _PG_CREATE_LOCK = 0x6361_7063
 
 def utcnow() -> datetime:
     return datetime.now(UTC).replace(tzinfo=None)
+
+
+def retry_on_conflict(once: Callable[[], T]) -> T:
+    """``once()`` (a find-or-make in its own session), called again when its insert lost a race on a
+    unique key to another process (:class:`~sqlalchemy.exc.IntegrityError`, its session rolled
+    back): the second call finds the row the other one made. A conflict twice in a row is real."""
+    try:
+        return once()
+    except IntegrityError:
+        return once()
 
 
 def default_db_url(results_dir: str | os.PathLike[str] = "results") -> str:

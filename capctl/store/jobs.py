@@ -16,7 +16,7 @@ from typing import Any
 from sqlalchemy import and_, case, delete, exists, func, select, update
 from sqlalchemy.orm import aliased
 
-from capctl.store.db import Store, utcnow
+from capctl.store.db import Store, retry_on_conflict, utcnow
 from capctl.store.models import Job, JobDep, Run
 
 __all__ = [
@@ -37,24 +37,30 @@ def add_job(store: Store, key: str, stage: str, experiment: str, label: str, spe
     under it: an experiment's budget, a horizon) is not what the arguments ask for any more: the job
     of this config is queued (or found) under a key of its own, ``key`` and ``makes`` together, and
     the jobs that depend on it follow, since a job's key holds its dependencies' ids. A queued or
-    running job of ``key`` makes what the matrix says when it runs, so it is the one."""
-    with store.session() as s:
-        old = s.execute(select(Job.id, Job.status, Run.config_hash).outerjoin(Run, Run.id == Job.run_id)
-                        .where(Job.key == key)).first()
-        if old is not None and makes is not None and old.status == "done" and old.config_hash not in (None, makes):
-            key = hashlib.sha256(f"{key}:{makes}".encode()).hexdigest()
-            old = s.execute(select(Job.id).where(Job.key == key)).first()
-        if old is not None:
-            return old.id, False
-        now = utcnow()
-        job = Job(key=key, stage=stage, experiment=experiment, label=label, spec=spec, max_attempts=max_attempts,
-                  status="done" if done_run else "queued", run_id=done_run, created_at=now,
-                  finished_at=now if done_run else None)
-        s.add(job)
-        s.flush()
-        for d in deps:
-            s.add(JobDep(job_id=job.id, depends_on=d))
-        return job.id, True
+    running job of ``key`` makes what the matrix says when it runs, so it is the one. Two ``capctl
+    queue`` at once that both add it: the one that loses the race on the key finds the other's job."""
+    def once() -> tuple[int, bool]:
+        k = key
+        with store.session() as s:
+            old = s.execute(select(Job.id, Job.status, Run.config_hash).outerjoin(Run, Run.id == Job.run_id)
+                            .where(Job.key == k)).first()
+            if (old is not None and makes is not None and old.status == "done"
+                    and old.config_hash not in (None, makes)):
+                k = hashlib.sha256(f"{k}:{makes}".encode()).hexdigest()
+                old = s.execute(select(Job.id).where(Job.key == k)).first()
+            if old is not None:
+                return old.id, False
+            now = utcnow()
+            job = Job(key=k, stage=stage, experiment=experiment, label=label, spec=spec, max_attempts=max_attempts,
+                      status="done" if done_run else "queued", run_id=done_run, created_at=now,
+                      finished_at=now if done_run else None)
+            s.add(job)
+            s.flush()
+            for d in deps:
+                s.add(JobDep(job_id=job.id, depends_on=d))
+            return job.id, True
+
+    return retry_on_conflict(once)
 
 
 def found_done(store: Store, job_id: int, run_id: int) -> bool:

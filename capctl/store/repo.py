@@ -15,7 +15,7 @@ from typing import Any
 from sqlalchemy import case, delete, func, select, update
 
 from capctl.errors import CapctlError, UserError
-from capctl.store.db import Store, utcnow
+from capctl.store.db import Store, retry_on_conflict, utcnow
 from capctl.store.liveness import (
     STALE_AFTER_S,
     dead_reason,
@@ -62,16 +62,24 @@ def _size(p: Path) -> int:
 
 def ensure_experiment(store: Store, key: str, number: int, variant: str, description: str,
                       perturbations: Sequence[str]) -> int:
-    with store.session() as s:
-        row = s.scalar(select(Experiment).where(Experiment.key == key))
-        if row is None:
-            row = Experiment(key=key, number=number, variant=variant, description=description,
-                             perturbations=list(perturbations))
-            s.add(row)
-            s.flush()
-        else:
-            row.description, row.perturbations = description, list(perturbations)
-        return row.id
+    """The id of experiment ``key``'s row, made if there is none, its description brought up to date.
+
+    Two processes starting runs of a new experiment at once (the two workers of ``capctl run`` on a
+    fresh database) may both find no row: the one whose insert loses on the unique key reads the
+    winner's row instead of failing its job (until session 29 that cost the job an attempt)."""
+    def once() -> int:
+        with store.session() as s:
+            row = s.scalar(select(Experiment).where(Experiment.key == key))
+            if row is None:
+                row = Experiment(key=key, number=number, variant=variant, description=description,
+                                 perturbations=list(perturbations))
+                s.add(row)
+                s.flush()
+            else:
+                row.description, row.perturbations = description, list(perturbations)
+            return row.id
+
+    return retry_on_conflict(once)
 
 
 def create_run(store: Store, *, name: str, kind: str, experiment_id: int, config: dict[str, Any],
