@@ -508,6 +508,26 @@ def test_sigterm_hands_the_job_back_at_once(results, store):
     assert repo.list_runs(store)[0].status == "interrupted"
 
 
+def test_ctrl_c_between_the_claim_and_the_start_hands_the_claimed_jobs_back(store):
+    """Ctrl-C (or SIGTERM, unwound as Ctrl-C) while a worker has claimed a lockstep group but not yet
+    started it (here: as it announces the start) hands every job of the group back uncounted. Until
+    session 29 they stayed running under a worker that had gone, until a later claim found it dead
+    and requeued them with the attempt counted."""
+    m = load_matrix()
+    queue.expand(store, m, experiments=["1"], stages=["expert"], profile="smoke", seeds=[0, 1],
+                 trainer="lockstep", timesteps=200)
+
+    def ctrl_c(ev, job, msg):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        queue.work(store, m, worker="w", lockstep=2, on_event=ctrl_c)
+    jobs_now = [j for j in queue.jobs(store) if j.stage == "expert"]
+    assert [(j.status, j.attempts, j.worker) for j in jobs_now] == [("queued", 0, None)] * 2, jobs_now
+    assert all("before the job started" in j.error for j in jobs_now)
+    assert repo.list_runs(store) == []  # nothing was trained
+
+
 def test_sigterm_of_capctl_run_stops_its_workers_and_hands_their_jobs_back(results, store):
     """``kill`` of the pool (``capctl run``), not of its workers: it stops every worker with SIGTERM,
     so each hands its job back and marks its run interrupted, and no worker is left training. (Two

@@ -218,11 +218,18 @@ def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, 
                 return n
             time.sleep(poll_s)  # dependencies still running in other workers, or a job waiting
             continue
-        limit = lockstep_limit(job, lockstep, learner_lockstep)
-        group = claim_lockstep(store, worker, job, limit, exclude=deferred) if limit > 1 else [job]
-        for j in group:
-            if on_event:
-                on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
+        group = [job]
+        try:  # Ctrl-C or SIGTERM between the claim and the job's start hands the claimed jobs back too
+            limit = lockstep_limit(job, lockstep, learner_lockstep)
+            group = claim_lockstep(store, worker, job, limit, exclude=deferred) if limit > 1 else [job]
+            for j in group:
+                if on_event:
+                    on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
+        except KeyboardInterrupt:
+            for j in group:
+                hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C) before the job "
+                                                 "started; handed back")
+            raise
         results = execute_lockstep(store, matrix, group, heartbeat_s)
         for j, (status, detail) in zip(group, results):
             n += status == "done"
