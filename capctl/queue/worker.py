@@ -126,8 +126,7 @@ def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
         run_ids = work()
     except KeyboardInterrupt:
         repo.end_own_runs(store, "interrupted", "interrupted (Ctrl-C or SIGTERM)")
-        for j in jobs:
-            hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C); handed back")
+        _hand_back_stopped(store, jobs)
         raise
     except TrainingElsewhere as exc:  # a lockstep partner's run this call opened resumes with its job
         repo.end_own_runs(store, "interrupted", f"its lockstep group waits for run {exc.run_id}")
@@ -144,6 +143,13 @@ def _recorded(store: Store, jobs: Sequence[Job], heartbeat_s: float,
     for j, run_id in zip(jobs, run_ids):
         finish(store, j.id, run_id, j.worker)
     return [("done", f"run {run_id}") for run_id in run_ids]
+
+
+def _hand_back_stopped(store: Store, jobs: Sequence[Job], when: str = "") -> None:
+    """The jobs of a worker stopped by Ctrl-C or SIGTERM (``when``: at which point), back to the
+    queue at once, their attempts not counted."""
+    for j in jobs:
+        hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C){when}; handed back")
 
 
 def execute_lockstep(store: Store, matrix: Matrix, group: Sequence[Job], heartbeat_s: float = 10.0
@@ -226,9 +232,7 @@ def _work_loop(store: Store, matrix: Matrix, worker: str, stale_after_s: float, 
                 if on_event:
                     on_event("start", j, "" if len(group) == 1 else f"lockstep x{len(group)}")
         except KeyboardInterrupt:
-            for j in group:
-                hand_back(store, j.id, j.worker, f"worker {j.worker} was stopped (SIGTERM or Ctrl-C) before the job "
-                                                 "started; handed back")
+            _hand_back_stopped(store, group, " before the job started")
             raise
         results = execute_lockstep(store, matrix, group, heartbeat_s)
         for j, (status, detail) in zip(group, results):
