@@ -125,7 +125,8 @@ def check_resumed(store: Store, killed: dict) -> None:
     steps = [st for st, _, _ in repo.metrics_of(store, r.id, name)]
     if steps:
         assert steps == sorted(steps) and len(steps) == len(set(steps)), steps
-    assert job.status == "done" and job.run_id == r.id and job.attempts == 2, (job.status, job.run_id, job.attempts)
+    # the killed attempt had checkpointed, so it is not counted: one attempt, the one that finished
+    assert job.status == "done" and job.run_id == r.id and job.attempts == 1, (job.status, job.run_id, job.attempts)
     # its training clock went on from the checkpoint's seconds: the time the kill lost (after the
     # checkpoint, and until the job was handed back) is in neither
     clock = repo.metrics_of(store, r.id, queries.CLOCK_TRAIN)

@@ -157,7 +157,8 @@ def test_killed_worker_job_is_recovered_and_resumed(store, results):
     out = p2.communicate(timeout=300)[0].decode()
     assert p2.returncode == 0, out
     (job,) = queue.jobs(store)
-    assert job.status == "done" and job.attempts == 2 and job.worker == repo.process_name(p2.pid)
+    # the killed attempt had checkpointed, so it is not counted: one attempt, the rescuer's
+    assert job.status == "done" and job.attempts == 1 and job.worker == repo.process_name(p2.pid)
     (run,) = repo.list_runs(store, kind="expert")
     assert run.id == job.run_id and run.status == "finished" and run.timesteps_done == 600
     steps = [s for s, _, _ in repo.metrics_of(store, run.id, "train/episode_reward")]

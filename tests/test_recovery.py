@@ -38,7 +38,7 @@ from capctl.config import load_matrix
 from capctl.errors import UserError
 from capctl.store import queries, repo
 from capctl.store.db import Store, utcnow
-from capctl.store.models import SCHEMA_VERSION, Job, Run, SchemaInfo
+from capctl.store.models import SCHEMA_VERSION, Artifact, Job, Run, SchemaInfo
 
 PIPELINE_RUNS = {"expert": 1, "rollout": 1, "learner": 1, "evaluation": 3}
 
@@ -94,6 +94,43 @@ def test_handed_back_job_marks_the_dead_workers_run_stale(store):
     assert repo.get_run(store, rid).status == "stale"
     assert repo.find_run(store, repo.config_hash({"k": 1}), "expert", ["interrupted", "failed", "stale"]).id == rid
     assert queue.jobs(store)[0].status == "queued"
+
+
+def _dead_expert_job(store: Store, results: Path, attempts: int, checkpoint_age_s: float | None) -> int:
+    """An expert job of a dead worker (hosta:4242, claimed 60 s ago, at ``attempts``) whose run saved
+    a checkpoint ``checkpoint_age_s`` ago (None: none)."""
+    eid = repo.ensure_experiment(store, "1", 1, "default", "d", [])
+    rid = repo.create_run(store, name="r", kind="expert", experiment_id=eid, config={"k": 1}, versions={},
+                          git_commit=None, seed=0, total_timesteps=10)
+    _set(store, Run, rid, host="hosta", pid=4242, heartbeat_at=utcnow() - timedelta(seconds=30))
+    if checkpoint_age_s is not None:
+        (results / "ck.zip").write_bytes(b"weights")
+        aid = repo.add_artifact(store, rid, "checkpoint", results / "ck.zip", step=5)
+        _set(store, Artifact, aid, created_at=utcnow() - timedelta(seconds=checkpoint_age_s))
+    jid, _ = queue.add_job(store, "expert", "1", "expert", {"exp": "1", "algo": "sac", "reward": None, "seed": 0,
+                                                            "profile": "smoke"})
+    now = utcnow()
+    _set(store, Job, jid, status="running", worker="hosta:4242", attempts=attempts,
+         claimed_at=now - timedelta(seconds=60), heartbeat_at=now - timedelta(seconds=30))
+    return jid
+
+
+@pytest.mark.parametrize("checkpoint_age_s, status, attempts", [
+    (10, "queued", 2),      # it saved a checkpoint after its claim: the attempt is not counted
+    (None, "failed", 3),    # none: its third attempt is spent
+    (600, "failed", 3),     # only one from before its claim (the one it resumed from): counted
+])
+def test_a_dead_workers_attempt_counts_only_if_it_saved_no_checkpoint(results, store, checkpoint_age_s, status,
+                                                                      attempts):
+    """A job cut off at every session's end must not fail its third attempt while each attempt gets
+    further: an attempt whose run checkpointed since the claim is handed back uncounted, even the
+    last one; one that died before its first checkpoint counts, so a crash loop still ends."""
+    jid = _dead_expert_job(store, results, attempts=3, checkpoint_age_s=checkpoint_age_s)
+    assert queue.requeue_stale(store, stale_after_s=5) == [jid]
+    (job,) = queue.jobs(store)
+    assert (job.status, job.attempts) == (status, attempts), job.error
+    assert ("not counted" in job.error and "step 5" in job.error) == (status == "queued"), job.error
+    assert repo.list_runs(store)[0].status == "stale"
 
 
 def test_a_process_whose_run_another_process_resumed_stops_and_writes_nothing_more(results, store):
@@ -467,6 +504,7 @@ def test_run_whose_only_worker_is_killed_exits_nonzero_and_hands_the_job_back(re
     assert "left queued" in out and "handed back" in out
     (job,) = queue.jobs(store)
     assert job.status == "queued" and job.worker is None
+    assert job.attempts == 0 and "not counted" in job.error, (job.attempts, job.error)  # it had checkpointed
     assert repo.list_runs(store)[0].status == "stale"  # and the next attempt resumes it
 
 

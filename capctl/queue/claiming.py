@@ -17,7 +17,8 @@ from capctl.store.jobs import heartbeat as job_heartbeat
 from capctl.store.models import Job
 
 __all__ = ["JOB_STALE_AFTER_S", "HEARTBEAT_S", "STALE_HEARTBEATS", "SHORT_FIRST", "check_timing", "dead_jobs",
-           "requeue_stale", "adopt", "next_ready", "claim", "job_heartbeat", "finish", "fail", "hand_back"]
+           "RUN_KIND", "progress_of", "requeue_stale", "adopt", "next_ready", "claim", "job_heartbeat", "finish",
+           "fail", "hand_back"]
 
 JOB_STALE_AFTER_S = 120.0
 HEARTBEAT_S = 10.0
@@ -29,6 +30,8 @@ STALE_HEARTBEATS = 3
 #: instead of taking the first one alone (the oldest-first order took a learner as soon as its own
 #: rollout was done, before the next experiment's rollout had run).
 SHORT_FIRST = ("rollout", "evaluate")
+#: the kind of run each stage's job makes
+RUN_KIND = {"expert": "expert", "rollout": "rollout", "imitate": "learner", "evaluate": "evaluation"}
 
 
 def check_timing(stale_after_s: float, heartbeat_s: float = HEARTBEAT_S, *,
@@ -56,19 +59,44 @@ def dead_jobs(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[tu
     return out
 
 
+def progress_of(store: Store, job: Job) -> tuple[int, int] | None:
+    """(run id, step) of the newest checkpoint that ``job``'s run saved since the job was claimed,
+    while its worker held it: the attempt made progress that the next one resumes from. None when
+    it saved none (or the job trains nothing: a rollout, an evaluation)."""
+    proc = repo.parse_process(job.worker)
+    kind = RUN_KIND.get(job.stage)
+    if proc is None or kind not in ("expert", "learner") or job.claimed_at is None:
+        return None
+    seed = job.spec.get("seed")
+    got = repo.checkpoints_since(store, *proc, kind, job.experiment, job.claimed_at,
+                                 seed=int(seed) if seed is not None else None)
+    return got[0] if got else None
+
+
 def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[int]:
     """Jobs whose worker is dead go back to the queue (or fail, out of attempts).
+
+    An attempt that saved a checkpoint before its worker died is not counted: the next attempt
+    resumes from that checkpoint, so a job cut off again and again (a session's end, a batch
+    system's preemption, a machine taken back) goes on while each attempt gets further, and only
+    one that dies before its first checkpoint, again and again, runs out of attempts.
 
     The runs the dead worker had open are marked stale first, so that the job's next attempt
     resumes them (``resume="auto"``) instead of starting a second run of their config.
     """
-    handed = []
-    for job, why in dead_jobs(store, stale_after_s):
+    dead = [(job, why, progress_of(store, job)) for job, why in dead_jobs(store, stale_after_s)]
+    handed = []  # progress first, for every job: marking a worker's runs stale releases them (no pid)
+    for job, why, got in dead:
         proc = repo.parse_process(job.worker)
         if proc is not None:
             repo.mark_process_runs_stale(store, *proc, f"{why}; its job {job.id} was handed back")
-        status = "queued" if job.attempts < job.max_attempts else "failed"
-        if jobs.requeue(store, job.id, job.worker, status, f"{why} (attempt {job.attempts} of {job.max_attempts})"):
+        if got is not None:
+            status, note = "queued", (f"attempt {job.attempts} of {job.max_attempts} not counted: run {got[0]} "
+                                      f"saved a checkpoint at step {got[1]:,} before it stopped")
+        else:
+            status = "queued" if job.attempts < job.max_attempts else "failed"
+            note = f"attempt {job.attempts} of {job.max_attempts}"
+        if jobs.requeue(store, job.id, job.worker, status, f"{why} ({note})", counted=got is None):
             handed.append(job.id)
     return handed
 

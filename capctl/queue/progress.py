@@ -10,13 +10,11 @@ from typing import Any
 
 from capctl.config import Matrix
 from capctl.errors import CapctlError
+from capctl.queue.claiming import RUN_KIND
 from capctl.queue.status import status_counts
 from capctl.store import jobs, repo
 from capctl.store.db import Store
 from capctl.store.models import Job
-
-#: the kind of run each stage's job makes
-RUN_KIND = {"expert": "expert", "rollout": "rollout", "imitate": "learner", "evaluate": "evaluation"}
 
 
 @dataclass(frozen=True)

@@ -137,13 +137,15 @@ def take(store: Store, job_id: int, worker: str, want: Callable[[Job], bool] | N
         return s.get(Job, job_id) if got.rowcount == 1 else None
 
 
-def requeue(store: Store, job_id: int, worker: str | None, status: str, error: str) -> bool:
+def requeue(store: Store, job_id: int, worker: str | None, status: str, error: str, counted: bool = True) -> bool:
     """A dead worker's job: ``status`` (queued again, or failed) with ``error``, only while that worker
-    still holds it; whether it did."""
+    still holds it; whether it did. ``counted=False``: its attempt is not counted (it made progress)."""
+    values = dict(status=status, worker=None, finished_at=utcnow() if status == "failed" else None, error=error)
+    if not counted:
+        values["attempts"] = case((Job.attempts > 0, Job.attempts - 1), else_=0)
     with store.session() as s:
         got = s.execute(update(Job).where(Job.id == job_id, Job.status == "running", Job.worker == worker)
-                        .values(status=status, worker=None, finished_at=utcnow() if status == "failed" else None,
-                                error=error))
+                        .values(**values))
         return got.rowcount == 1
 
 

@@ -177,6 +177,21 @@ def latest_artifact(store: Store, run_id: int, kind: str) -> Artifact | None:
                         .order_by(Artifact.step.desc().nulls_last(), Artifact.id.desc()).limit(1))
 
 
+def checkpoints_since(store: Store, host: str, pid: int, kind: str, experiment_key: str, since,
+                      seed: int | None = None) -> list[tuple[int, int]]:
+    """(run id, step) of each checkpoint recorded at or after ``since`` by a run of this kind and
+    experiment (and seed, if given) that the process ``host:pid`` had open, newest step first:
+    whether a worker's job made progress before the worker died."""
+    q = (select(Artifact.run_id, Artifact.step).join(Run, Run.id == Artifact.run_id)
+         .join(Experiment, Experiment.id == Run.experiment_id)
+         .where(Run.host == host, Run.pid == pid, Run.kind == kind, Experiment.key == experiment_key,
+                Artifact.kind == "checkpoint", Artifact.step.is_not(None), Artifact.created_at >= since))
+    if seed is not None:
+        q = q.where(Run.seed == seed)
+    with store.session() as s:
+        return [(int(r), int(st)) for r, st in s.execute(q.order_by(Artifact.step.desc()))]
+
+
 def artifacts_of(store: Store, run_id: int, kind: str | None = None) -> list[Artifact]:
     with store.session() as s:
         q = select(Artifact).where(Artifact.run_id == run_id)
