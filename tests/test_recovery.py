@@ -126,6 +126,11 @@ def test_a_dead_workers_attempt_counts_only_if_it_saved_no_checkpoint(results, s
     further: an attempt whose run checkpointed since the claim is handed back uncounted, even the
     last one; one that died before its first checkpoint counts, so a crash loop still ends."""
     jid = _dead_expert_job(store, results, attempts=3, checkpoint_age_s=checkpoint_age_s)
+    r = _cli(results, "status", "--stale-after", "5")  # says so before the hand-back
+    assert r.exit_code == 0, r.output
+    said = re.search(rf"dead job {jid} .*attempt 3 of 3( not counted: run \d+ saved a checkpoint at step 5)?",
+                     " ".join(r.output.split()))
+    assert said and bool(said[1]) == (status == "queued"), r.output
     assert queue.requeue_stale(store, stale_after_s=5) == [jid]
     (job,) = queue.jobs(store)
     assert (job.status, job.attempts) == (status, attempts), job.error
@@ -518,7 +523,8 @@ def test_status_shows_dead_workers_and_when_jobs_are_handed_back(results, store)
         os.waitpid(pid, 0)
     assert r.exit_code == 0, r.output
     out = " ".join(r.output.split())
-    assert re.search(rf"dead job {dead} .*process {pid} on {re.escape(repo.this_host())} is gone.*handed back", out)
+    assert re.search(rf"dead job {dead} .*process {pid} on {re.escape(repo.this_host())} is gone.*handed back"
+                     r".*attempt 1 of 3(?! not counted)", out)
     m = re.search(rf"running job {live} .*worker elsewhere:12.*heartbeat (\d+) s ago; handed back if it stays "
                   r"silent for (\d+) s more", out)
     assert m and int(m[1]) >= 30 and int(m[1]) + int(m[2]) == 120, out

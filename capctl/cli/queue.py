@@ -404,7 +404,8 @@ def _print_status(st, stale_after: float = 120.0) -> None:
         age = (now - j.heartbeat_at).total_seconds() if j.heartbeat_at else float("inf")
         if j.id in dead:
             console.print(f"[red]dead[/] job {j.id} ({j.label}): {dead[j.id]}; handed back to the queue by the "
-                          f"next worker that looks ({with_globals('capctl run')})", highlight=False)
+                          f"next worker that looks ({with_globals('capctl run')}); "
+                          f"{queue.attempt_note(j, queue.progress_of(st, j))}", highlight=False)
         else:
             console.print(f"[yellow]running[/] job {j.id} ({j.label}) in worker {j.worker}, attempt {j.attempts}: "
                           f"heartbeat {age:.0f} s ago; handed back if it stays silent for {stale_after - age:.0f} s "

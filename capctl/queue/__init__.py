@@ -24,6 +24,7 @@ from capctl.queue.claiming import (
     JOB_STALE_AFTER_S,
     STALE_HEARTBEATS,
     adopt,
+    attempt_note,
     check_timing,
     claim,
     dead_jobs,
@@ -32,6 +33,7 @@ from capctl.queue.claiming import (
     hand_back,
     job_heartbeat,
     next_ready,
+    progress_of,
     requeue_stale,
 )
 from capctl.queue.expand import (
@@ -68,10 +70,10 @@ from capctl.queue.worker import _lockstep_key as _lockstep_key
 __all__ = [
     "ABLATIONS", "DEFER_S", "Expansion", "HEARTBEAT_S", "JOB_DDPG_TRAINER", "JOB_LEARNER_TRAINER",
     "JOB_STALE_AFTER_S", "JobProgress", "LEARNER_TRAINERS", "ProgressMeter", "QueueProgress", "RUN_KIND", "STAGES",
-    "STALE_HEARTBEATS", "TRAINERS", "TRAINING", "WorkLeft", "add_job", "adopt", "any_ready_later", "blocked",
-    "check_timing", "claim", "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute", "execute_lockstep",
-    "expand", "fail", "finish", "hand_back", "job_budget", "job_heartbeat", "job_expert_trainer",
-    "job_learner_trainer", "jobs", "lockstep_limit", "next_ready", "parse_experiments", "queue_missing", "queued_ids",
-    "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts", "wait_workers", "work",
-    "work_left",
+    "STALE_HEARTBEATS", "TRAINERS", "TRAINING", "WorkLeft", "add_job", "adopt", "any_ready_later", "attempt_note",
+    "blocked", "check_timing", "claim", "claim_lockstep", "dead_jobs", "dequeue", "drained", "execute",
+    "execute_lockstep", "expand", "fail", "finish", "hand_back", "job_budget", "job_heartbeat", "job_expert_trainer",
+    "job_learner_trainer", "jobs", "lockstep_limit", "next_ready", "parse_experiments", "progress_of",
+    "queue_missing", "queued_ids", "reap_workers", "requeue_stale", "run_job", "start_workers", "status_counts",
+    "wait_workers", "work", "work_left",
 ]

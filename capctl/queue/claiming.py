@@ -17,8 +17,8 @@ from capctl.store.jobs import heartbeat as job_heartbeat
 from capctl.store.models import Job
 
 __all__ = ["JOB_STALE_AFTER_S", "HEARTBEAT_S", "STALE_HEARTBEATS", "SHORT_FIRST", "check_timing", "dead_jobs",
-           "RUN_KIND", "progress_of", "requeue_stale", "adopt", "next_ready", "claim", "job_heartbeat", "finish",
-           "fail", "hand_back"]
+           "RUN_KIND", "attempt_note", "progress_of", "requeue_stale", "adopt", "next_ready", "claim",
+           "job_heartbeat", "finish", "fail", "hand_back"]
 
 JOB_STALE_AFTER_S = 120.0
 HEARTBEAT_S = 10.0
@@ -73,6 +73,14 @@ def progress_of(store: Store, job: Job) -> tuple[int, int] | None:
     return got[0] if got else None
 
 
+def attempt_note(job: Job, progress: tuple[int, int] | None) -> str:
+    """What a dead worker's attempt comes to, given :func:`progress_of`: not counted, or counted."""
+    if progress is not None:
+        return (f"attempt {job.attempts} of {job.max_attempts} not counted: run {progress[0]} saved a checkpoint "
+                f"at step {progress[1]:,} before it stopped")
+    return f"attempt {job.attempts} of {job.max_attempts}"
+
+
 def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> list[int]:
     """Jobs whose worker is dead go back to the queue (or fail, out of attempts).
 
@@ -90,13 +98,8 @@ def requeue_stale(store: Store, stale_after_s: float = JOB_STALE_AFTER_S) -> lis
         proc = repo.parse_process(job.worker)
         if proc is not None:
             repo.mark_process_runs_stale(store, *proc, f"{why}; its job {job.id} was handed back")
-        if got is not None:
-            status, note = "queued", (f"attempt {job.attempts} of {job.max_attempts} not counted: run {got[0]} "
-                                      f"saved a checkpoint at step {got[1]:,} before it stopped")
-        else:
-            status = "queued" if job.attempts < job.max_attempts else "failed"
-            note = f"attempt {job.attempts} of {job.max_attempts}"
-        if jobs.requeue(store, job.id, job.worker, status, f"{why} ({note})", counted=got is None):
+        status = "queued" if got is not None or job.attempts < job.max_attempts else "failed"
+        if jobs.requeue(store, job.id, job.worker, status, f"{why} ({attempt_note(job, got)})", counted=got is None):
             handed.append(job.id)
     return handed
 
