@@ -326,3 +326,32 @@ def test_the_flag_check_sees_a_flag(tmp_path):
     f.write_text('def f(n):\n    raise UserError(f"--timesteps {n} must be > 0")\n'
                  '    raise UserError("make it: `capctl train expert --exp 1`")\n')
     assert [(line, _flags_named(msg)) for line, msg in _raised_texts(f)] == [(2, ["--timesteps"]), (3, [])]
+
+
+LAYOUT_DOC = CAPCTL.parent / "docs" / "layout.md"
+
+
+def _named_in(doc: str, rel: str) -> bool:
+    """Whether ``docs/layout.md`` names the module ``rel`` (``store/repo.py``): by its path in
+    backticks, or by its file name on a row that names its package (``cli/train.py``, ``imitation.py``).
+    The migration revisions are named together ("one revision per schema version")."""
+    if rel.startswith("store/migrations/versions/"):
+        return "`store/migrations/`" in doc
+    package, _, name = rel.rpartition("/")
+    return any(f"`{rel}`" in row or f"`capctl/{rel}`" in row
+               or (package and f"`{name}`" in row and f"{package}/" in row)
+               for row in doc.splitlines())
+
+
+def test_layout_doc_names_every_module():
+    """The README points to docs/layout.md for "every module in a line": a module added without its
+    line there is a module no reader finds."""
+    doc = LAYOUT_DOC.read_text()
+    unnamed = [_rel(p) for p in _modules() if p.name != "__init__.py" and not _named_in(doc, _rel(p))]
+    assert not unnamed, "modules docs/layout.md does not name:\n" + "\n".join(unnamed)
+
+
+def test_the_layout_check_sees_a_module_left_out():
+    doc = "| `cli/train.py`, `imitation.py` | commands |\n| `store/repo.py` | repository |\n"
+    assert _named_in(doc, "cli/imitation.py") and _named_in(doc, "store/repo.py")
+    assert not _named_in(doc, "cli/bundle.py") and not _named_in(doc, "queue/repo.py")
