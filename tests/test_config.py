@@ -115,6 +115,11 @@ def _broken(tmp_path: Path, old: str, new: str) -> Path:
         ('model_selection = "best_validation"', 'model_selection = "best"',
          r"profiles\.quick\.model_selection: expected 'final' or 'best_validation'"),
         ("validation_seed = 7000001", "validation_seed = 20250703", r"would reuse the evaluation seeds"),
+        # seven validation states from 20250694 reach the evaluation's seed 20250701; six do not
+        ("validation_seed = 7000001", "validation_seed = 20250694\nvalidation_states = 7",
+         r"would reuse the evaluation seeds"),
+        ("validation_horizon_s = 300.0", "validation_horizon_s = 300.0\nvalidation_states = 0",
+         r"profiles\.quick\.validation_states: expected a positive integer"),
         ("validation_horizon_s = 300.0", "validation_horizon_s = 300.0\nvalidation_every = -5",
          r"profiles\.quick\.validation_every: expected an integer >= 0"),
         ('observation = ["target_body"', 'observation = ["target_bdy"',
@@ -210,3 +215,10 @@ def test_experiments_fits_80_columns_and_shows_what_profiles_set(monkeypatch):
     assert "600k" in r.output and "4M" in r.output
     quick = next(line for line in r.output.splitlines() if line.startswith("│ quick"))
     assert "gamma 0.95" in quick
+
+
+def test_six_validation_states_from_just_below_the_evaluation_seeds_are_allowed(tmp_path):
+    """The seed check counts the profile's validation states: the seventh would take the evaluation's
+    seed, the sixth does not (the error case is in ``test_bad_file_one_clear_error``)."""
+    p = _broken(tmp_path, "validation_seed = 7000001", "validation_seed = 20250694\nvalidation_states = 6")
+    assert load_matrix(p).profile("quick").validation_states == 6

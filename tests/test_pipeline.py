@@ -318,6 +318,42 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
     assert steps == [300, 600]
 
 
+def test_validation_states_sets_how_many_states_rank_the_weights(tmp_path):
+    """``validation_states``: the weights are scored from that many validation states (recorded in the
+    run's selection, so the run is another identity); unset, the experiment's ``eval_states`` and no
+    ``states`` key (every stored run's identity kept: the test above)."""
+    import json
+
+    from stable_baselines3 import SAC
+
+    from capctl.agents import experts
+    from capctl.config import load_matrix
+    from capctl.evaluation.batch import evaluate_policy
+
+    toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n'
+                                         "validation_states = 3\n")
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    con = _db(tmp_path)
+    cfg = json.loads(con.execute("select config from runs where id=1").fetchone()[0])
+    assert cfg["selection"] == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "states": 3}
+    rms = {x[0]: x[1] for x in con.execute("select step, value from metrics where run_id=1 and name='val_5s/rms_deg'")}
+    (path,) = con.execute("select path from artifacts where run_id=1 and kind='checkpoint' and step=300").fetchone()
+    pol = experts.policy_function(SAC.load(tmp_path / "results" / path, device="cpu"))
+    base = load_matrix(toml).env_spec(1, profile="smoke").with_overrides(eval_seed=7000001, eval_horizon_s=5.0)
+    three = evaluate_policy(base.with_overrides(eval_states=3), pol)
+    six = evaluate_policy(base, pol)
+    assert len(three.per_state) == 3 and len(six.per_state) == 6
+    assert three.mean["rms_deg"] == pytest.approx(rms[300], rel=1e-9)
+    assert six.mean["rms_deg"] != pytest.approx(rms[300], rel=1e-6)  # the three states are not the six's mean
+    # drawn from the same seed, the three are the six's first three (twelve states would extend the six)
+    assert [x["rms_deg"] for x in three.per_state] == pytest.approx([x["rms_deg"] for x in six.per_state[:3]],
+                                                                    rel=1e-6)
+    from capctl.cli.experiments import _profile_sets  # what `capctl experiments` says the profile sets
+
+    assert "best_validation (3 states, 5 s)" in _profile_sets(load_matrix(toml).profile("smoke"))
+
+
 def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
     """``validation_every``: the policy scored between checkpoints too; the weights of a step kept
     while it is the best so far, so the run hands on the best of every validated step (single run

@@ -48,7 +48,8 @@ def _profile_sets(p) -> str:
     if p.gamma is not None:
         parts.append(f"gamma {p.gamma:g}")
     if p.model_selection != "final":
-        parts.append(f"{p.model_selection} ({p.validation_horizon_s:g} s)")
+        states = f"{p.validation_states} states, " if p.validation_states else ""
+        parts.append(f"{p.model_selection} ({states}{p.validation_horizon_s:g} s)")
     for key in ("eval_horizon_s", "max_episode_steps", "learning_starts", "buffer_size"):
         if getattr(p, key) is not None:
             parts.append(f"{key} {getattr(p, key):g}")

@@ -76,7 +76,8 @@ def load_matrix(path: str | os.PathLike[str] | None = None) -> Matrix:
     used = set(range(env.eval_seed, env.eval_seed + env.eval_states + 1))  # the states' and their episodes' seeds
     for name, prof in profiles.items():
         validates = "best_validation" in (prof.model_selection, prof.learner_selection)
-        if validates and used & set(range(prof.validation_seed, prof.validation_seed + env.eval_states + 1)):
+        n_val = prof.validation_states or env.eval_states
+        if validates and used & set(range(prof.validation_seed, prof.validation_seed + n_val + 1)):
             raise r.fail(f"profiles.{name}.validation_seed", f"{prof.validation_seed} would reuse the evaluation "
                          f"seeds ({env.eval_seed}..{env.eval_seed + env.eval_states}): validation must not "
                          "see the evaluation states")
@@ -228,6 +229,9 @@ def _profiles(r: Reader, raw: dict) -> dict[str, ProfileSpec]:
                                             expect=" or ".join(repr(v) for v in MODEL_SELECTION))
         if "validation_seed" in tab:
             kw["validation_seed"] = r.get(tab, "validation_seed", int, kp, check=_NONNEG, expect="an integer >= 0")
+        if "validation_states" in tab:
+            kw["validation_states"] = r.get(tab, "validation_states", int, kp, check=_POS,
+                                            expect="a positive integer (unset: the experiment's eval_states)")
         if "validation_every" in tab:
             kw["validation_every"] = r.get(tab, "validation_every", int, kp, check=_NONNEG,
                                            expect="an integer >= 0")

@@ -76,7 +76,8 @@ class ProfileSpec:
 
     ``model_selection`` decides which weights an expert run hands on as its model: ``"final"``
     (the last update's) or ``"best_validation"``: the checkpoint (or final model) whose
-    deterministic policy scores best from ``eval_states`` *validation* initial states, drawn from
+    deterministic policy scores best from ``validation_states`` (default: ``eval_states``) *validation*
+    initial states, drawn from
     ``validation_seed`` (never the evaluation states), over ``validation_horizon_s``
     (highest duty cycle, then lowest RMS error). See ``docs/choices.md``.
     ``validation_every`` (steps; 0: at the checkpoints only) also scores the policy between
@@ -105,6 +106,8 @@ class ProfileSpec:
     validation_seed: int = 7_000_001
     validation_horizon_s: float = 300.0
     validation_every: int = 0
+    #: how many validation states (0: the experiment's ``eval_states``, six; recorded with a run only when set)
+    validation_states: int = 0
     learner_selection: str = "final"
     #: the discount of every algorithm preset under this profile (None: the preset's own, SB3's default)
     gamma: float | None = None

@@ -51,7 +51,7 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
     selection = None
     if p.model_selection != "final":
         selection = Selection(rule=p.model_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
-                              every=p.validation_every)
+                              every=p.validation_every, states=p.validation_states)
     if trainer is None:
         trainer = default_trainer(a.kind)
     if trainer not in ("sb3", "lean", "lockstep"):

@@ -45,7 +45,8 @@ def _selectable(store: Store, matrix: Matrix, run_id: int):
     if p.learner_selection == "final":
         raise UserError(f"profile {p.name}'s learners hand on their final weights (learner_selection = \"final\"): "
                         f"run {run_id} is already what it asks for")
-    sel = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s)
+    sel = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
+                    states=p.validation_states)
     cfg = {**src.config, "selection": sel.to_record()}
     LearnerSpec.from_record(cfg)  # a config a learner could record
     ckpts = repo.artifacts_of(store, run_id, "checkpoint")

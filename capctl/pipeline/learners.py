@@ -92,7 +92,8 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         raise UserError(f"timesteps must be > 0, got {steps}")
     selection = None
     if method == "gail" and p.learner_selection != "final":  # a BC learner has one policy to hand on
-        selection = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s)
+        selection = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
+                              states=p.validation_states)
     spec = LearnerSpec(method=method, learner=learner if method == "gail" else None, experiment=e.key,
                        rollout_run=ro.id, expert_run=expert.id if expert is not None else None,
                        expert_controller=ro_spec.controller, expert_buffer=expert_buffer, seed=seed,

@@ -23,11 +23,13 @@ def _validation_prefix(sel: dict[str, Any]) -> str:
 
 def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
     """The paper's four metrics of ``model``'s deterministic policy from the validation states of
-    ``sel`` (``eval_states`` states drawn from ``sel["seed"]``, over ``sel["horizon_s"]``), as
-    ``val_<H>s/<metric>`` curve entries. The training's random streams are not touched."""
+    ``sel`` (``sel["states"]`` states, else the experiment's ``eval_states``, drawn from ``sel["seed"]``,
+    over ``sel["horizon_s"]``), as ``val_<H>s/<metric>`` curve entries. The training's random streams
+    are not touched."""
     from capctl.agents import experts
 
-    vspec = spec.with_overrides(eval_seed=int(sel["seed"]), eval_horizon_s=float(sel["horizon_s"]))
+    vspec = spec.with_overrides(eval_seed=int(sel["seed"]), eval_horizon_s=float(sel["horizon_s"]),
+                                eval_states=int(sel.get("states") or spec.eval_states))
     res = evaluate_policy(vspec, experts.policy_function(model))
     return {_validation_prefix(sel) + k: float(v) for k, v in res.mean.items()}
 

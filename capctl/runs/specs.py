@@ -129,16 +129,21 @@ class Selection:
     seed: int
     horizon_s: float
     every: int = 0  # recorded only when set, so runs validated at checkpoints only keep their identity
+    #: how many validation states (0: the experiment's ``eval_states``, as every run before this field);
+    #: recorded only when set, so every run validated on ``eval_states`` keeps its identity
+    states: int = 0
 
     def to_record(self) -> dict[str, Any]:
         d = {"rule": self.rule, "seed": self.seed, "horizon_s": self.horizon_s}
         if self.every:
             d["every"] = self.every
+        if self.states:
+            d["states"] = self.states
         return d
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> Selection:
-        _check_keys("a run's selection", d, {"rule", "seed", "horizon_s"}, {"every"})
+        _check_keys("a run's selection", d, {"rule", "seed", "horizon_s"}, {"every", "states"})
         return cls(**d)
 
 
