@@ -6,9 +6,12 @@ the handed-on model only): its checkpoints and final weights are scored from the
 which must not choose), ranked as the experts' selection ranks them (:func:`capctl.pipeline.ranked`:
 validation duty, then RMS, then the latest), and the best is evaluated from the six evaluation
 states over T beside the final weights' stored evaluation. One markdown row per run; nothing is
-written to the database (the learners' curves stay as trained).
+written to the database (the learners' curves stay as trained). ``--states N`` scores from N
+validation states in place of the profile's (``validation_states``, else the experiment's six): the
+same seed, so the first six of N are the six. For a learner that selected its weights, "over T:
+final" is the stored evaluation of its final weights (``capctl evaluate --run ID --step N``).
 
-    python studies/learner_selection.py --results /work/w25 --run 113,115 [--profile quick]
+    python studies/learner_selection.py --results /work/w25 --run 113,115 [--profile quick] [--states 12]
 """
 
 from __future__ import annotations
@@ -30,9 +33,11 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=Path("results"))
     ap.add_argument("--run", required=True, help="comma-separated GAIL-SAC learner run ids")
     ap.add_argument("--profile", default="quick", help="the profile whose validation settings to use")
+    ap.add_argument("--states", type=int, default=0, help="validation states (default: the profile's)")
     a = ap.parse_args()
     prof = load_matrix().profile(a.profile)
-    sel = {"rule": "best_validation", "seed": prof.validation_seed, "horizon_s": prof.validation_horizon_s}
+    sel = {"rule": "best_validation", "seed": prof.validation_seed, "horizon_s": prof.validation_horizon_s,
+           "states": a.states or prof.validation_states}
     store = Store(default_db_url(a.results), results_dir=a.results, create=False)
     print("| run | exp | checkpoints scored | validation duty: final / best (step) | over T: final | over T: best "
           "| best's states over T |")
@@ -52,8 +57,10 @@ def main() -> None:
         final = max(cands)
         res = evaluate_policy(spec, experts.policy_function(
             experts.load_model(algo, repo.verified_artifact_path(store, cands[best]))))
+        # the final weights' stored evaluation: the run's own where it hands them on, else a step evaluation
+        want = final if run.config.get("selection") else None
         stored = [e for e in repo.list_runs(store, kind="evaluation")
-                  if e.parent_run_id == run_id and e.status == "finished" and "policy_step" not in e.config]
+                  if e.parent_run_id == run_id and e.status == "finished" and e.config.get("policy_step") == want]
         final_T = (f"{sum(r['duty_cycle'] for r in queries.eval_rows(store, stored[-1].id)) / 6:.3f}"
                    if stored else "-")
         states = " ".join(f"{p['duty_cycle']:.3f}" for p in res.per_state)
