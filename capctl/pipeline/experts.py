@@ -21,9 +21,9 @@ from capctl.pipeline.runs import (
     start_run,
     warn,
 )
-from capctl.pipeline.selection import hand_on_best, ranked, validate, validation_scores
+from capctl.pipeline.selection import hand_on_best, profile_selection, ranked, validate, validation_scores
 from capctl.pipeline.weights import model_candidates
-from capctl.runs import EnvRecord, ExpertSpec, Selection
+from capctl.runs import EnvRecord, ExpertSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -50,8 +50,7 @@ def expert_config(matrix: Matrix, exp: str, algo: str, reward: str | None, seed:
                          if getattr(p, k) is not None})  # the profile's overrides of the preset
     selection = None
     if p.model_selection != "final":
-        selection = Selection(rule=p.model_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
-                              every=p.validation_every, states=p.validation_states)
+        selection = profile_selection(p, p.model_selection, every=p.validation_every)
     if trainer is None:
         trainer = default_trainer(a.kind)
     if trainer not in ("sb3", "lean", "lockstep"):

@@ -10,9 +10,9 @@ from typing import Any
 from capctl.config import Matrix, env_spec_from_dict
 from capctl.errors import CapctlError, UserError
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run, stored_identity
-from capctl.pipeline.selection import hand_on_best, score_candidates
+from capctl.pipeline.selection import hand_on_best, profile_selection, score_candidates
 from capctl.provenance import git_commit
-from capctl.runs import LearnerSpec, Selection
+from capctl.runs import LearnerSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -45,8 +45,7 @@ def _selectable(store: Store, matrix: Matrix, run_id: int):
     if p.learner_selection == "final":
         raise UserError(f"profile {p.name}'s learners hand on their final weights (learner_selection = \"final\"): "
                         f"run {run_id} is already what it asks for")
-    sel = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
-                    states=p.validation_states)
+    sel = profile_selection(p, p.learner_selection)
     cfg = {**src.config, "selection": sel.to_record()}
     LearnerSpec.from_record(cfg)  # a config a learner could record
     ckpts = repo.artifacts_of(store, run_id, "checkpoint")

@@ -15,7 +15,8 @@ from capctl.errors import UserError
 from capctl.pipeline.gail import _gail_run, _GailRun
 from capctl.pipeline.rollouts import restore_rollout_files
 from capctl.pipeline.runs import Progress, RunRecorder, TrainOutcome, run_dir, start_run, stored_identity
-from capctl.runs import LOCKSTEP_GENERATOR, ExpertSpec, LearnerSpec, RolloutSpec, Selection
+from capctl.pipeline.selection import profile_selection
+from capctl.runs import LOCKSTEP_GENERATOR, ExpertSpec, LearnerSpec, RolloutSpec
 from capctl.store import repo
 from capctl.store.db import Store
 
@@ -92,8 +93,7 @@ def learner_config(store: Store, matrix: Matrix, *, exp: str, method: str, learn
         raise UserError(f"timesteps must be > 0, got {steps}")
     selection = None
     if method == "gail" and p.learner_selection != "final":  # a BC learner has one policy to hand on
-        selection = Selection(rule=p.learner_selection, seed=p.validation_seed, horizon_s=p.validation_horizon_s,
-                              states=p.validation_states)
+        selection = profile_selection(p, p.learner_selection)
     spec = LearnerSpec(method=method, learner=learner if method == "gail" else None, experiment=e.key,
                        rollout_run=ro.id, expert_run=expert.id if expert is not None else None,
                        expert_controller=ro_spec.controller, expert_buffer=expert_buffer, seed=seed,

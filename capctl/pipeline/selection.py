@@ -13,12 +13,21 @@ from capctl.errors import CapctlError, UserError
 from capctl.evaluation.batch import EvaluationResult, evaluate_policy
 from capctl.pipeline.runs import Progress, RunRecorder, warn
 from capctl.pipeline.weights import _load_weights, model_candidates
+from capctl.runs import Selection
 from capctl.store import repo
 from capctl.store.db import Store
 
 
 def _validation_prefix(sel: dict[str, Any]) -> str:
     return f"val_{float(sel['horizon_s']):g}s/"
+
+
+def profile_selection(profile, rule: str, *, every: int = 0) -> Selection:
+    """The selection a run of ``profile`` records for ``rule`` (its ``model_selection`` or
+    ``learner_selection``): the profile's validation states, seed and horizon, in one place for the
+    experts, the learners and ``capctl runs select``."""
+    return Selection(rule=rule, seed=profile.validation_seed, horizon_s=profile.validation_horizon_s, every=every,
+                     states=profile.validation_states)
 
 
 def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
