@@ -36,8 +36,9 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=0, help="validation states (default: the profile's)")
     a = ap.parse_args()
     prof = load_matrix().profile(a.profile)
-    sel = {"rule": "best_validation", "seed": prof.validation_seed, "horizon_s": prof.validation_horizon_s,
-           "states": a.states or prof.validation_states}
+    sel = pipeline.profile_selection(prof, "best_validation").to_record()
+    if a.states:
+        sel["states"] = a.states
     store = Store(default_db_url(a.results), results_dir=a.results, create=False)
     print("| run | exp | checkpoints scored | validation duty: final / best (step) | over T: final | over T: best "
           "| best's states over T |")
@@ -53,7 +54,7 @@ def main() -> None:
         for step, art in sorted(cands.items()):
             model = experts.load_model(algo, repo.verified_artifact_path(store, art))
             scores[step] = {k.split("/", 1)[1]: v for k, v in pipeline.validate(model, spec, sel).items()}
-        best = pipeline.ranked(scores)[0]
+        best = pipeline.ranked(scores, sel.get("rank", "duty_cycle"))[0]
         final = max(cands)
         res = evaluate_policy(spec, experts.policy_function(
             experts.load_model(algo, repo.verified_artifact_path(store, cands[best]))))

@@ -29,7 +29,7 @@ def main() -> None:
     ap.add_argument("--profile", default="quick", help="the profile whose validation settings to use")
     args = ap.parse_args()
     prof = load_matrix().profile(args.profile)
-    sel = {"rule": "best_validation", "seed": prof.validation_seed, "horizon_s": prof.validation_horizon_s}
+    sel = pipeline.profile_selection(prof, "best_validation").to_record()
     store = Store(default_db_url())
     for run_id in (int(x) for x in args.run.split(",")):
         run = repo.get_run(store, run_id)
@@ -43,7 +43,7 @@ def main() -> None:
                 model = experts.load_model(algo, repo.verified_artifact_path(store, art))
                 repo.add_metrics(store, run_id, [(step, k, v) for k, v in pipeline.validate(model, spec, sel).items()])
         scores = pipeline.validation_scores(store, run_id, sel)
-        best = pipeline.ranked({k: v for k, v in scores.items() if k in cands})[0]
+        best = pipeline.ranked({k: v for k, v in scores.items() if k in cands}, sel.get("rank", "duty_cycle"))[0]
         model = experts.load_model(algo, repo.verified_artifact_path(store, cands[best]))
         res = evaluate_policy(spec, experts.policy_function(model))
         final_res = None

@@ -138,6 +138,45 @@ def test_reset_samples_uniform_attitude_and_bounded_rate(make_env):
     assert np.abs(a_inertial.mean(axis=0)).max() < 5 / math.sqrt(3 * len(qs))
 
 
+@pytest.mark.parametrize("dist", ["uniform", "uniform_error"])
+def test_initial_attitude_sets_the_pointing_errors_distribution(make_env, dist):
+    """``env.initial_attitude``: uniform on SO(3) puts the pointing error's cosine uniform on [-1, 1]
+    (6.7 % of starts within 30 deg of the target); ``"uniform_error"`` puts the error itself uniform on
+    [0, 180] deg (16.7 % within 30 deg), the roll about the boresight still free. Each fails the other's test."""
+    from scipy import stats
+
+    env = make_env(1, init_near_target_fraction=0.0, initial_attitude=dist)
+    infos = [env.reset(seed=s)[1] for s in range(2000)]
+    errs = np.array([i["pointing_error_deg"] for i in infos])
+    assert np.all(np.abs([i["rate_true"] for i in infos]) <= 0.5 * DEG)
+    p_cos = stats.kstest((1.0 - np.cos(np.radians(errs))) / 2.0, "uniform").pvalue
+    p_err = stats.kstest(errs / 180.0, "uniform").pvalue
+    if dist == "uniform":
+        assert p_cos > 1e-3 and p_err < 1e-6
+    else:
+        assert p_err > 1e-3 and p_cos < 1e-6
+        qs = np.array([i["attitude_true"] for i in infos[:50]])
+        assert np.linalg.svd(qs, compute_uv=False)[2] > 0.5
+
+
+def test_initial_attitude_is_recorded_only_when_set(matrix, spec1, toml_copy):
+    """The default is left out of a run's env record (every stored run keeps its identity); the other
+    distribution is recorded, read back, and moves the evaluation states; a bad name is one clear error."""
+    from capctl.config import env_spec_from_dict, env_spec_to_dict
+
+    assert spec1.initial_attitude == "uniform" and "initial_attitude" not in env_spec_to_dict(spec1)
+    other = spec1.with_overrides(initial_attitude="uniform_error")
+    d = env_spec_to_dict(other)
+    assert d["initial_attitude"] == "uniform_error" and env_spec_from_dict(d) == other
+    assert not np.allclose(evaluation_initial_states(other)[0], evaluation_initial_states(spec1)[0])
+    bare = load_matrix(toml_copy([('initial_attitude = "uniform"', "# initial_attitude unset")]))
+    assert env_spec_to_dict(bare.env_spec(1)) == env_spec_to_dict(matrix.env_spec(1))
+    with pytest.raises(ConfigError, match=r"env\.initial_attitude: expected \"uniform\" or \"uniform_error\""):
+        load_matrix(toml_copy([('initial_attitude = "uniform"', 'initial_attitude = "gaussian"')]))
+    with pytest.raises(ConfigError, match="initial_attitude must be one of"):
+        spec1.with_overrides(initial_attitude="gaussian")
+
+
 # --------------------------------------------------------------------------- info and reward
 def test_info_at_reset_and_every_step(make_env, rollout, spec1):
     env = make_env(8)
@@ -579,7 +618,7 @@ def test_near_target_fraction_mixes_and_zero_is_the_old_draw(make_env):
     zero = make_env(1, init_near_target_fraction=0.0)
     for s in range(5):
         info = zero.reset(seed=s)[1]
-        q, w = sample_initial_state(seeding.np_random(s)[0], math.radians(0.5))
+        q, w = sample_initial_state(seeding.np_random(s)[0], zero.unwrapped.sim_spec)
         np.testing.assert_allclose(info["attitude_true"], q / np.linalg.norm(q), atol=1e-15)
         np.testing.assert_array_equal(info["rate_true"], w)
 

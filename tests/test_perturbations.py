@@ -8,6 +8,7 @@ missing sqrt(dt), a frozen draw or a shared draw across axes fails by far).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from scipy.spatial.transform import Rotation
 from capctl.sim.perturbations import Misalignment, TorqueFailure
 from capctl.sim.quaternion import quat_from_euler321
 from capctl.sim.registry import PerturbationSpec
+
+EXPERIMENTS_TEXT = (Path(__file__).resolve().parents[1] / "experiments.toml").read_text(encoding="utf-8")
 
 pytestmark = pytest.mark.usefixtures("repo_cwd")
 
@@ -226,6 +229,62 @@ def test_dead_preset_from_toml(toml_copy):
     p = spec.perturbations[0].build(agent_dt=AGENT_DT)
     out = p.actuate(np.array([[0.1, 0.1, 0.1]]), [np.random.default_rng(0)])
     np.testing.assert_array_equal(out, [[0.1, 0.1, 0.0]])
+
+
+def test_xi_drawn_once_per_episode_is_a_constant_gain_redrawn_at_reset(toml_copy, rollout):
+    """``redraw = "episode"``: xi ~ U[gamma, 1] drawn at reset, held for the whole episode, reported
+    in ``info``, and drawn afresh (independently per axis) at the next reset."""
+    from capctl.config import load_matrix
+    from capctl.sim.env import CapstoneAttitudeEnv
+
+    path = toml_copy([('axes = "xz"\nmode = "scaled"\ngamma = 0.1\nredraw = "step"',
+                       'axes = "xz"\nmode = "scaled"\ngamma = 0.1\nredraw = "episode"')],
+                     append='\n[[experiment]]\nid = 42\ndescription = "xz, xi per episode"\n'
+                            'perturbations = ["xz_fail"]\ntimesteps = 10\neval_horizon_s = 10.0\n')
+    spec = load_matrix(path).env_spec(42)
+    assert dict(spec.perturbations[0].params)["redraw"] == "episode"
+    env = CapstoneAttitudeEnv(spec)
+    actions = np.random.default_rng(3).uniform(-1, 1, size=(60, 3))
+    firsts = []
+    for seed in range(40):
+        _, _, _, _, infos = rollout(env, actions, seed=seed)
+        xi0 = infos[0]["perturbation"]["xz_fail/torque_failure_xi"]
+        assert xi0.shape == (2,) and np.all((xi0 >= 0.1) & (xi0 <= 1.0))
+        for i in infos[1:]:
+            m = i["torque_applied"] / i["torque_commanded"]
+            np.testing.assert_allclose(m[[0, 2]], xi0, rtol=1e-12)  # the same factor at every step
+            assert m[1] == 1.0
+        firsts.append(xi0)
+    env.close()
+    firsts = np.array(firsts)
+    assert len(np.unique(firsts[:, 0])) == 40  # a new draw per episode
+    assert stats.kstest(firsts.ravel(), "uniform", args=(0.1, 0.9)).pvalue > 1e-3
+    # the step mode's factor changes every step (the default preset, as every stored run trained)
+    step = TorqueFailure(axes=(0,), gamma=0.1)
+    rng = np.random.default_rng(0)
+    step.reset([rng])
+    out = np.concatenate([step.actuate(np.array([[0.1, 0.0, 0.0]]), [rng]) for _ in range(5)])
+    assert len(np.unique(out[:, 0])) == 5
+
+
+def test_redraw_written_at_its_default_is_the_preset_left_without_it(matrix, toml_copy):
+    """``redraw = "step"`` in experiments.toml is recorded as nothing, so every stored run of a
+    torque-failure experiment keeps its identity; a dead axis with ``redraw = "episode"`` is refused
+    at load with the preset's name."""
+    from capctl.config import load_matrix
+    from capctl.errors import ConfigError
+
+    assert "redraw" not in dict(matrix.perturbations["x_fail"].params)
+    assert 'redraw = "step"' in EXPERIMENTS_TEXT
+    bare = load_matrix(toml_copy([('gamma = 0.1                          # failure factor (choice)\nredraw = "step"',
+                                   'gamma = 0.1')]))
+    assert bare.perturbations["x_fail"] == matrix.perturbations["x_fail"]
+    path = toml_copy(append='\n[perturbations.z_dead]\nkind = "torque_failure"\naxes = "z"\nmode = "dead"\n'
+                            'redraw = "episode"\n')
+    with pytest.raises(ConfigError, match=r"perturbations\.z_dead: .*redraw = 'episode' applies to mode"):
+        load_matrix(path)
+    with pytest.raises(ValueError, match="redraw"):
+        TorqueFailure(axes=(2,), mode="dead", redraw="episode")
 
 
 # --------------------------------------------------------------------------- misalignment

@@ -354,6 +354,50 @@ def test_validation_states_sets_how_many_states_rank_the_weights(tmp_path):
     assert "best_validation (3 states, 5 s)" in _profile_sets(load_matrix(toml).profile("smoke"))
 
 
+def test_ranked_orders_by_the_selections_rank():
+    """``ranked``: duty first (every stored run), then RMS, then the later step; ``"rms_deg"``: RMS first."""
+    from capctl.pipeline import ranked
+
+    scores = {100: {"duty_cycle": 0.9, "rms_deg": 20.0}, 200: {"duty_cycle": 0.5, "rms_deg": 3.0},
+              300: {"duty_cycle": 0.9, "rms_deg": 15.0}, 400: {"duty_cycle": 0.5, "rms_deg": 3.0}}
+    assert ranked(scores) == [300, 100, 400, 200]
+    assert ranked(scores, "duty_cycle") == ranked(scores)
+    assert ranked(scores, "rms_deg") == [400, 200, 300, 100]
+    with pytest.raises(ValueError, match="unknown validation rank"):
+        ranked(scores, "max_deg")
+
+
+def test_validation_rank_ranks_the_weights_by_rms_and_is_recorded_only_when_set(tmp_path):
+    """``validation_rank = "rms_deg"``: recorded in the run's selection (another identity), and the run
+    hands on the weights with the lowest validation RMS; unset, no ``rank`` key (the test above)."""
+    import json
+
+    from capctl.config import load_matrix
+    from capctl.pipeline import ranked
+
+    toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n'
+                                         'validation_rank = "rms_deg"\n')
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    con = _db(tmp_path)
+    cfg = json.loads(con.execute("select config from runs where id=1").fetchone()[0])
+    assert cfg["selection"] == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "rank": "rms_deg"}
+    scores: dict[int, dict[str, float]] = {}
+    for step, name, v in con.execute("select step, name, value from metrics where run_id=1 and name like 'val_5s/%'"):
+        scores.setdefault(step, {})[name.split("/", 1)[1]] = v
+    assert len(scores) >= 2
+    (sel,) = con.execute("select value from metrics where run_id=1 and name='select/selected_step'").fetchone()
+    assert int(sel) == ranked(scores, "rms_deg")[0]
+    assert scores[int(sel)]["rms_deg"] == min(s["rms_deg"] for s in scores.values())
+    from capctl.cli.experiments import _profile_sets
+
+    assert "RMS first" in _profile_sets(load_matrix(toml).profile("smoke"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text(toml.read_text().replace('validation_rank = "rms_deg"', 'validation_rank = "rms"'))
+    r = CliRunner().invoke(app, ["--experiments", str(bad), "--results", str(tmp_path / "results"), "experiments"])
+    assert r.exit_code == 2 and "profiles.smoke.validation_rank: expected 'duty_cycle' or 'rms_deg'" in r.output
+
+
 def test_validation_every_keeps_the_best_weights_between_checkpoints(tmp_path):
     """``validation_every``: the policy scored between checkpoints too; the weights of a step kept
     while it is the best so far, so the run hands on the best of every validated step (single run

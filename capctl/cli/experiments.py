@@ -49,7 +49,8 @@ def _profile_sets(p) -> str:
         parts.append(f"gamma {p.gamma:g}")
     if p.model_selection != "final":
         states = f"{p.validation_states} states, " if p.validation_states else ""
-        parts.append(f"{p.model_selection} ({states}{p.validation_horizon_s:g} s)")
+        rank = ", RMS first" if p.validation_rank != "duty_cycle" else ""
+        parts.append(f"{p.model_selection} ({states}{p.validation_horizon_s:g} s{rank})")
     for key in ("eval_horizon_s", "max_episode_steps", "learning_starts", "buffer_size"):
         if getattr(p, key) is not None:
             parts.append(f"{key} {getattr(p, key):g}")

@@ -24,6 +24,7 @@ from capctl.config.load import load_matrix, make_env_spec
 from capctl.config.matrix import REPO_ROOT, Matrix, default_matrix_path
 from capctl.config.specs import (
     MODEL_SELECTION,
+    VALIDATION_RANKS,
     AlgoSpec,
     ExperimentSpec,
     ImitationSpec,
@@ -51,6 +52,7 @@ __all__ = [
     "recorded_env_problem",
     "PERTURBATION_KINDS",
     "MODEL_SELECTION",
+    "VALIDATION_RANKS",
     "REPO_ROOT",
     "ConfigError",
 ]

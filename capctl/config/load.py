@@ -22,12 +22,12 @@ from capctl.config.reader import NONNEG as _NONNEG
 from capctl.config.reader import POS as _POS
 from capctl.config.reader import UNIT as _UNIT
 from capctl.config.reader import Reader
-from capctl.config.specs import MODEL_SELECTION, AlgoSpec, ExperimentSpec, ImitationSpec, ProfileSpec
+from capctl.config.specs import MODEL_SELECTION, VALIDATION_RANKS, AlgoSpec, ExperimentSpec, ImitationSpec, ProfileSpec
 from capctl.errors import ConfigError
 from capctl.sim.observation import OBS_COMPONENTS
 from capctl.sim.registry import PERTURBATIONS, PerturbationSpec
 from capctl.sim.rewards import RewardWeights
-from capctl.sim.spec import SimSpec
+from capctl.sim.spec import INITIAL_ATTITUDES, SimSpec
 
 __all__ = ["load_matrix", "make_env_spec"]
 
@@ -130,11 +130,15 @@ def _perturbations(r: Reader, raw: dict) -> dict[str, PerturbationSpec]:
         schema_k = PERTURBATIONS[kind].params
         r.unknown(tab, {"kind", "description", *schema_k}, kp)
         params = []
-        for key, (typ, required, check, expect) in schema_k.items():
+        for key, (typ, required, check, expect, unrecorded) in schema_k.items():
             v = r.get(tab, key, typ, kp, default=... if required else None, check=check, expect=expect)
-            if v is not None:
+            # a parameter written out at its default is recorded only when set (registry.Param)
+            if v is not None and not (unrecorded is not None and v == unrecorded):
                 params.append((key, tuple(v) if isinstance(v, list) else (float(v) if typ == (int, float) else v)))
         perts[name] = PerturbationSpec(name=name, kind=kind, params=tuple(params))
+        problem = perts[name].problem()
+        if problem:
+            raise r.fail(kp, problem)
     return perts
 
 
@@ -143,7 +147,8 @@ def _env(r: Reader, raw: dict, p: Path, rewards: Mapping[str, RewardWeights]) ->
     etab = r.table(r.get(raw, "env", dict, ""), "env")
     envkeys = {"model", "frame_skip", "max_torque_nm", "antenna_axis", "target_direction", "max_rate_deg_s",
                "max_episode_steps", "initial_rate_max_deg_s", "reward", "eval_seed", "eval_states",
-               "observation", "rate_obs_scale_deg_s", "init_near_target_fraction", "init_near_target_max_deg"}
+               "observation", "rate_obs_scale_deg_s", "init_near_target_fraction", "init_near_target_max_deg",
+               "initial_attitude"}
     r.unknown(etab, envkeys, "env")
     model = r.get(etab, "model", str, "env")
     model_path = (p.parent / model).resolve()
@@ -232,6 +237,9 @@ def _profiles(r: Reader, raw: dict) -> dict[str, ProfileSpec]:
         if "validation_states" in tab:
             kw["validation_states"] = r.get(tab, "validation_states", int, kp, check=_POS,
                                             expect="a positive integer (unset: the experiment's eval_states)")
+        if "validation_rank" in tab:
+            kw["validation_rank"] = r.get(tab, "validation_rank", str, kp, check=lambda v: v in VALIDATION_RANKS,
+                                          expect=" or ".join(repr(v) for v in VALIDATION_RANKS))
         if "validation_every" in tab:
             kw["validation_every"] = r.get(tab, "validation_every", int, kp, check=_NONNEG,
                                            expect="an integer >= 0")
@@ -313,6 +321,9 @@ def _env_learning_fields(r: Reader, etab: dict) -> dict[str, Any]:
         "init_near_target_max_deg": r.get(etab, "init_near_target_max_deg", float, "env",
                                           default=d.init_near_target_max_deg,
                                           check=lambda v: 0.0 < v <= 180.0, expect="a number in (0, 180]"),
+        "initial_attitude": r.get(etab, "initial_attitude", str, "env", default=d.initial_attitude,
+                                  check=lambda v: v in INITIAL_ATTITUDES,
+                                  expect=" or ".join(f'"{a}"' for a in INITIAL_ATTITUDES)),
     }
 
 

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["AlgoSpec", "ImitationSpec", "ProfileSpec", "ExperimentSpec", "MODEL_SELECTION"]
+__all__ = ["AlgoSpec", "ImitationSpec", "ProfileSpec", "ExperimentSpec", "MODEL_SELECTION", "VALIDATION_RANKS"]
 
 #: what an expert or a GAIL learner may hand on as its model (:attr:`ProfileSpec.model_selection`,
 #: :attr:`ProfileSpec.learner_selection`)
 MODEL_SELECTION = ("final", "best_validation")
+#: the validation metric a selection ranks by first: the duty cycle (highest; every run before the
+#: field) or the RMS error (lowest); the other breaks ties, then the later step
+VALIDATION_RANKS = ("duty_cycle", "rms_deg")
 
 
 # --------------------------------------------------------------------------- algorithms
@@ -79,7 +82,8 @@ class ProfileSpec:
     deterministic policy scores best from ``validation_states`` (default: ``eval_states``) *validation*
     initial states, drawn from
     ``validation_seed`` (never the evaluation states), over ``validation_horizon_s``
-    (highest duty cycle, then lowest RMS error). See ``docs/choices.md``.
+    (``validation_rank``: highest duty cycle, then lowest RMS error, then the later step; or with
+    ``"rms_deg"`` lowest RMS first). See ``docs/choices.md``.
     ``validation_every`` (steps; 0: at the checkpoints only) also scores the policy between
     checkpoints and keeps the weights of a step only while it is the best so far, as SB3's
     ``EvalCallback`` keeps its best model.
@@ -108,6 +112,9 @@ class ProfileSpec:
     validation_every: int = 0
     #: how many validation states (0: the experiment's ``eval_states``, six; recorded with a run only when set)
     validation_states: int = 0
+    #: the validation metric that ranks weights first (:data:`VALIDATION_RANKS`; the other breaks ties,
+    #: then the later step); recorded with a run only when not ``"duty_cycle"``
+    validation_rank: str = "duty_cycle"
     learner_selection: str = "final"
     #: the discount of every algorithm preset under this profile (None: the preset's own, SB3's default)
     gamma: float | None = None

@@ -43,7 +43,14 @@ from capctl.pipeline.runs import (
     warn,
 )
 from capctl.pipeline.runs import _drop_artifacts_after as _drop_artifacts_after
-from capctl.pipeline.selection import checkpoint_curve, checkpoint_evaluations, ranked, validate, validation_scores
+from capctl.pipeline.selection import (
+    checkpoint_curve,
+    checkpoint_evaluations,
+    profile_selection,
+    ranked,
+    validate,
+    validation_scores,
+)
 from capctl.pipeline.weights import _load_policy as _load_policy
 from capctl.pipeline.weights import _load_weights as _load_weights
 from capctl.pipeline.weights import model_candidates
@@ -52,7 +59,8 @@ __all__ = [
     "EvalOutcome", "LEARNER_TRAINERS", "Progress", "RunRecorder", "TrainOutcome", "checkpoint_curve",
     "checkpoint_evaluations", "default_learner_trainer", "default_trainer", "env_spec_from_dict", "env_spec_to_dict",
     "evaluate", "evaluation_config", "evaluation_identity", "expert_config", "imitate", "imitate_lockstep",
-    "learner_config", "learner_identity", "model_candidates", "ranked", "rollout", "rollout_config",
+    "learner_config", "learner_identity", "model_candidates", "profile_selection", "ranked", "rollout",
+    "rollout_config",
     "resume_args", "select_trained_learner", "check_selectable", "resume_run", "rollout_identity", "run_dir",
     "sigterm_as_interrupt",
     "start_run", "stored_evaluation", "train_expert", "train_experts_lockstep", "validate", "validation_scores", "warn",

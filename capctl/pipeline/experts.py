@@ -225,7 +225,8 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         rec.metrics(step, validate(model, spec, sel))
         rec.flush()
         scores, cands = validation_scores(store, run_id, sel), model_candidates(store, run_id)
-        if ranked({k: v for k, v in scores.items() if k in cands or k == step})[0] == step:
+        best = ranked({k: v for k, v in scores.items() if k in cands or k == step}, sel.get("rank", "duty_cycle"))[0]
+        if best == step:
             rec.replace_artifact("validation_best", rdir / f"model_val_{step:09d}.zip", model.save, step)
         rec.heartbeat(step)
 

@@ -8,7 +8,7 @@ from collections.abc import Container, Iterator
 from pathlib import Path
 from typing import Any
 
-from capctl.config import Matrix, env_spec_from_dict
+from capctl.config import VALIDATION_RANKS, Matrix, env_spec_from_dict
 from capctl.errors import CapctlError, UserError
 from capctl.evaluation.batch import EvaluationResult, evaluate_policy
 from capctl.pipeline.runs import Progress, RunRecorder, warn
@@ -27,7 +27,7 @@ def profile_selection(profile, rule: str, *, every: int = 0) -> Selection:
     ``learner_selection``): the profile's validation states, seed and horizon, in one place for the
     experts, the learners and ``capctl runs select``."""
     return Selection(rule=rule, seed=profile.validation_seed, horizon_s=profile.validation_horizon_s, every=every,
-                     states=profile.validation_states)
+                     states=profile.validation_states, rank=profile.validation_rank)
 
 
 def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
@@ -43,9 +43,15 @@ def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
     return {_validation_prefix(sel) + k: float(v) for k, v in res.mean.items()}
 
 
-def ranked(scores: dict[int, dict[str, float]]) -> list[int]:
-    """Steps from best to worst: highest validation duty cycle, then lowest RMS error, then latest."""
-    return sorted(scores, key=lambda k: (scores[k]["duty_cycle"], -scores[k]["rms_deg"], k), reverse=True)
+def ranked(scores: dict[int, dict[str, float]], rank: str = "duty_cycle") -> list[int]:
+    """Steps from best to worst. ``rank="duty_cycle"`` (a selection's ``rank``, the default): highest
+    validation duty cycle, then lowest RMS error, then the later step; ``"rms_deg"``: lowest RMS error,
+    then highest duty cycle, then the later step."""
+    if rank == "duty_cycle":
+        return sorted(scores, key=lambda k: (scores[k]["duty_cycle"], -scores[k]["rms_deg"], k), reverse=True)
+    if rank == "rms_deg":
+        return sorted(scores, key=lambda k: (-scores[k]["rms_deg"], scores[k]["duty_cycle"], k), reverse=True)
+    raise ValueError(f"unknown validation rank {rank!r}; known: {', '.join(VALIDATION_RANKS)}")
 
 
 def validation_scores(store: Store, run_id: int, sel: dict[str, Any]) -> dict[int, dict[str, float]]:
@@ -82,7 +88,7 @@ def hand_on_best(store: Store, run_id: int, rdir: Path, sel: dict[str, Any], sco
     ``meta``) and in the curve (``select/selected_step`` at ``final_step``); the choice."""
     cands = model_candidates(store, run_id)
     src = best = None
-    for best in ranked({k: v for k, v in scores.items() if k in cands}):
+    for best in ranked({k: v for k, v in scores.items() if k in cands}, sel.get("rank", "duty_cycle")):
         try:
             src = repo.verified_artifact_path(store, cands[best])
         except CapctlError as exc:

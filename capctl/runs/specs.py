@@ -24,7 +24,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
-from capctl.config import AlgoSpec, ImitationSpec, env_spec_from_dict, recorded_env_problem
+from capctl.config import VALIDATION_RANKS, AlgoSpec, ImitationSpec, env_spec_from_dict, recorded_env_problem
 from capctl.errors import CapctlError
 
 __all__ = ["RecordError", "EnvRecord", "Selection", "ExpertSpec", "EvaluationSpec", "RolloutSpec", "LearnerSpec",
@@ -132,6 +132,9 @@ class Selection:
     #: how many validation states (0: the experiment's ``eval_states``, as every run before this field);
     #: recorded only when set, so every run validated on ``eval_states`` keeps its identity
     states: int = 0
+    #: the metric ranking the weights first (``capctl.config.VALIDATION_RANKS``); recorded only when
+    #: not ``"duty_cycle"``, so every run ranked by duty cycle keeps its identity
+    rank: str = "duty_cycle"
 
     def to_record(self) -> dict[str, Any]:
         d = {"rule": self.rule, "seed": self.seed, "horizon_s": self.horizon_s}
@@ -139,11 +142,16 @@ class Selection:
             d["every"] = self.every
         if self.states:
             d["states"] = self.states
+        if self.rank != "duty_cycle":
+            d["rank"] = self.rank
         return d
 
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> Selection:
-        _check_keys("a run's selection", d, {"rule", "seed", "horizon_s"}, {"every", "states"})
+        _check_keys("a run's selection", d, {"rule", "seed", "horizon_s"}, {"every", "states", "rank"})
+        if d.get("rank", "duty_cycle") not in VALIDATION_RANKS:
+            raise RecordError(f"a run's selection ranks by {d['rank']!r}; this capctl knows "
+                              f"{', '.join(VALIDATION_RANKS)}")
         return cls(**d)
 
 

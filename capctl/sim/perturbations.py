@@ -129,7 +129,9 @@ class GyroDrift(Perturbation):
 class TorqueFailure(Perturbation):
     """Torque failure on some axes (paper, Torque Failure).
 
-    ``mode="scaled"``: ``M'_i = xi_i M_i`` with ``xi_i ~ U[gamma, 1]`` drawn every control step.
+    ``mode="scaled"``: ``M'_i = xi_i M_i`` with ``xi_i ~ U[gamma, 1]``, drawn every control step
+    (``redraw="step"``, the paper's silence read as a fluctuating actuator) or once per episode
+    (``redraw="episode"``: a constant, unknown loss of gain, drawn at reset and reported in ``info``).
     ``mode="dead"``: ``M'_i = 0``. On all three axes with a mild ``gamma`` this is the paper's
     three-axis torque noise (experiment 8).
     """
@@ -137,28 +139,41 @@ class TorqueFailure(Perturbation):
     axes: tuple[int, ...] = (0,)
     gamma: float = 0.1
     mode: str = "scaled"
+    redraw: str = "step"
     name: str = "torque_failure"
 
     def __post_init__(self) -> None:
+        if self.mode not in ("scaled", "dead"):
+            raise ValueError(f"torque failure mode must be 'scaled' or 'dead', not {self.mode!r}")
+        if self.redraw not in ("step", "episode") or (self.redraw == "episode" and self.mode != "scaled"):
+            raise ValueError(f"torque failure redraw must be 'step', or 'episode' with mode 'scaled', "
+                             f"not {self.redraw!r} with mode {self.mode!r}")
         self._mask = np.zeros(3, dtype=bool)
         self._mask[list(self.axes)] = True
         self._idx = np.flatnonzero(self._mask)
+        self._xi = np.ones((1, len(self._idx)))
+
+    def _draw(self, rngs) -> np.ndarray:
+        k = len(self._idx)
+        return np.stack([r.uniform(self.gamma, 1.0, size=k) for r in rngs])
 
     def reset(self, rngs):
         n = len(rngs)
-        return {
+        drawn = {
             "torque_failure_axes": np.tile(self._mask, (n, 1)),
             "torque_failure_gamma": np.full(n, self.gamma if self.mode == "scaled" else 0.0),
         }
+        if self.redraw == "episode":  # the step mode draws nothing here, so its random streams stay as they were
+            self._xi = self._draw(rngs)
+            drawn["torque_failure_xi"] = self._xi.copy()
+        return drawn
 
     def actuate(self, torque, rngs):
         out = np.array(torque, dtype=float, copy=True)
         if self.mode == "dead":
             out[:, self._idx] = 0.0
         else:
-            k = len(self._idx)
-            xi = np.stack([r.uniform(self.gamma, 1.0, size=k) for r in rngs])
-            out[:, self._idx] *= xi
+            out[:, self._idx] *= self._draw(rngs) if self.redraw == "step" else self._xi
         return out
 
 

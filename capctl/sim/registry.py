@@ -30,12 +30,18 @@ __all__ = ["Param", "PerturbationKind", "PERTURBATIONS", "register_perturbation"
 
 
 class Param(NamedTuple):
-    """One parameter of a kind: its type(s), whether it is required, and the values that mean something."""
+    """One parameter of a kind: its type(s), whether it is required, and the values that mean something.
+
+    ``default`` (optional parameters only) is the value the kind's builder takes when the parameter is
+    absent: a preset that writes it out is read as one that leaves it out, so the parameter is
+    recorded only when set to something else and every run recorded before it existed keeps its
+    identity (``capctl.config.load_matrix``)."""
 
     types: type | tuple[type, ...]
     required: bool
     check: Callable[[Any], bool]
     expect: str  # the meaningful values, in words ("a number >= 0")
+    default: Any = None
 
 
 @dataclass(frozen=True)
@@ -112,6 +118,14 @@ def _misalignment_problem(name: str, p: Mapping[str, Any]) -> str | None:
     return None
 
 
+def _torque_failure_problem(name: str, p: Mapping[str, Any]) -> str | None:
+    """``redraw`` says when the scaled mode's factor is drawn; a dead axis has none."""
+    if p.get("redraw", "step") != "step" and p.get("mode") != "scaled":
+        return (f"perturbation {name!r}: redraw = {p['redraw']!r} applies to mode = \"scaled\" only "
+                f"(a {p.get('mode')!r} axis has no factor to draw)")
+    return None
+
+
 register_perturbation(PerturbationKind(
     "gyro_noise", {"sigma_deg_s": _SIGMA},
     lambda name, p, dt: GyroNoise(sigma_deg_s=p["sigma_deg_s"], name=name)))
@@ -128,9 +142,12 @@ register_perturbation(PerturbationKind(
                       'axis letters such as "x", "yz" or "xyz"'),
         "mode": Param(str, True, lambda s: s in ("scaled", "dead"), '"scaled" or "dead"'),
         "gamma": Param((int, float), False, lambda g: 0 <= g <= 1, "a number in [0, 1]"),
+        # when xi is drawn: every control step (the default, every run before the field) or once per episode
+        "redraw": Param(str, False, lambda s: s in ("step", "episode"), '"step" or "episode"', default="step"),
     },
     lambda name, p, dt: TorqueFailure(axes=tuple(AXES[a] for a in p["axes"]), gamma=p.get("gamma", 0.0),
-                                      mode=p["mode"], name=name)))
+                                      mode=p["mode"], redraw=p.get("redraw", "step"), name=name),
+    problem=_torque_failure_problem))
 register_perturbation(PerturbationKind(
     "misalignment",
     {

@@ -24,10 +24,15 @@ from capctl.sim.observation import OBS_COMPONENTS
 from capctl.sim.registry import PerturbationSpec
 from capctl.sim.rewards import RewardWeights
 
-__all__ = ["SimSpec", "MODELS_DIR", "env_spec_to_dict", "env_spec_from_dict", "recorded_env_problem"]
+__all__ = ["SimSpec", "MODELS_DIR", "INITIAL_ATTITUDES", "env_spec_to_dict", "env_spec_from_dict",
+           "recorded_env_problem"]
 
 #: the repository's MJCF models (``models/capstone.xml``)
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+
+#: initial-attitude distributions: uniform on SO(3) (every run before the field), or with the
+#: pointing error uniform in [0, 180] deg (``capctl.sim.task.sample_initial_state``)
+INITIAL_ATTITUDES = ("uniform", "uniform_error")
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,9 @@ class SimSpec:
     #: training episodes only: this fraction starts with the antenna within ``init_near_target_max_deg``
     init_near_target_fraction: float = 0.0
     init_near_target_max_deg: float = 30.0
+    #: the initial attitudes' distribution, training and evaluation (:data:`INITIAL_ATTITUDES`,
+    #: ``capctl.sim.task.sample_initial_state``); recorded only when not ``"uniform"``
+    initial_attitude: str = "uniform"
     reward_name: str = "refined"
     reward: RewardWeights = field(default_factory=RewardWeights)
     perturbations: tuple[PerturbationSpec, ...] = ()
@@ -85,6 +93,9 @@ class SimSpec:
             raise ConfigError("init_near_target_fraction must be in [0, 1]")
         if not 0.0 < self.init_near_target_max_deg <= 180.0:
             raise ConfigError("init_near_target_max_deg must be in (0, 180]")
+        if self.initial_attitude not in INITIAL_ATTITUDES:
+            raise ConfigError(f"initial_attitude must be one of {', '.join(map(repr, INITIAL_ATTITUDES))}, "
+                              f"got {self.initial_attitude!r}")
 
     def with_overrides(self, **kw: Any) -> SimSpec:
         """A copy with some fields replaced (unknown names rejected)."""
@@ -120,6 +131,8 @@ def env_spec_to_dict(spec: SimSpec) -> dict[str, Any]:
     d["perturbations"] = [{"name": p.name, "kind": p.kind, "params": {k: (list(v) if isinstance(v, tuple) else v)
                                                                        for k, v in p.params}}
                           for p in spec.perturbations]
+    if spec.initial_attitude == "uniform":  # recorded only when set: every run before the field keeps its identity
+        del d["initial_attitude"]
     return d
 
 

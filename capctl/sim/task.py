@@ -32,10 +32,29 @@ def load_model(spec: SimSpec) -> mujoco.MjModel:
     return model
 
 
-def sample_initial_state(rng: np.random.Generator, rate_max_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Attitude uniform on SO(3); body rate uniform per axis in [-rate_max, rate_max]."""
-    q = random_quaternion(rng)
-    w = rng.uniform(-rate_max_rad_s, rate_max_rad_s, size=3)
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v)
+
+
+def sample_initial_state(rng: np.random.Generator, spec: SimSpec) -> tuple[np.ndarray, np.ndarray]:
+    """An initial state of the task: the attitude from ``spec.initial_attitude``, the body rate
+    uniform per axis in ``[-initial_rate_max, initial_rate_max]``.
+
+    * ``"uniform"`` (the default): uniform on SO(3), so the antenna direction is uniform on the
+      sphere and the pointing error ``alpha`` has density ``sin(alpha) / 2`` (few states start near
+      the target or opposite it).
+    * ``"uniform_error"``: ``alpha`` uniform in [0, 180] deg, the tilt's azimuth and the roll about
+      the target uniform (:func:`attitude_with_error`): as many starts within 30 deg of the target
+      as opposite it.
+    """
+    if spec.initial_attitude == "uniform_error":
+        q = attitude_with_error(rng, _unit(spec.antenna_axis), _unit(spec.target_direction),
+                                rng.uniform(0.0, math.pi))
+    else:
+        q = random_quaternion(rng)
+    rate_max = math.radians(spec.initial_rate_max_deg_s)
+    w = rng.uniform(-rate_max, rate_max, size=3)
     return q, w
 
 
@@ -69,7 +88,13 @@ def sample_near_target(rng: np.random.Generator, antenna: np.ndarray, target: np
     uniform), the roll about it uniform; ``q`` maps body to inertial (``R(q) a`` is the antenna).
     """
     cos_a = rng.uniform(math.cos(max_error_rad), 1.0)
-    alpha = math.acos(min(1.0, cos_a))
+    return attitude_with_error(rng, antenna, target, math.acos(min(1.0, cos_a)))
+
+
+def attitude_with_error(rng: np.random.Generator, antenna: np.ndarray, target: np.ndarray,
+                        alpha: float) -> np.ndarray:
+    """An attitude whose pointing error is exactly ``alpha`` (rad): the antenna tilted from the
+    target by ``alpha`` at a uniform azimuth, with a uniform roll about the target."""
     phi = rng.uniform(0.0, 2.0 * math.pi)
     roll = rng.uniform(0.0, 2.0 * math.pi)
     q_align = _shortest_arc(antenna, target)  # R a = t
@@ -87,25 +112,22 @@ def sample_training_state(rng: np.random.Generator, spec: SimSpec) -> tuple[np.n
     With the fraction at 0 this draws exactly what :func:`sample_initial_state` draws (the
     evaluation states never use it).
     """
-    rate_max = math.radians(spec.initial_rate_max_deg_s)
     if spec.init_near_target_fraction > 0.0 and rng.uniform() < spec.init_near_target_fraction:
-        a = np.asarray(spec.antenna_axis, float)
-        t = np.asarray(spec.target_direction, float)
-        q = sample_near_target(rng, a / np.linalg.norm(a), t / np.linalg.norm(t),
+        rate_max = math.radians(spec.initial_rate_max_deg_s)
+        q = sample_near_target(rng, _unit(spec.antenna_axis), _unit(spec.target_direction),
                                math.radians(spec.init_near_target_max_deg))
         return q, rng.uniform(-rate_max, rate_max, size=3)
-    return sample_initial_state(rng, rate_max)
+    return sample_initial_state(rng, spec)
 
 
 def evaluation_initial_states(spec: SimSpec) -> tuple[np.ndarray, np.ndarray]:
     """The fixed evaluation initial states (``eval_states`` of them, from ``eval_seed``).
 
-    They depend only on the seed, the count and the initial-rate range, so every experiment and
-    controller is evaluated from the same six states.
+    They depend only on the seed, the count, the initial-rate range and the initial-attitude
+    distribution, so every experiment and controller is evaluated from the same six states.
     """
     rng = np.random.default_rng(spec.eval_seed)
-    qs, ws = zip(*(sample_initial_state(rng, math.radians(spec.initial_rate_max_deg_s))
-                   for _ in range(spec.eval_states)))
+    qs, ws = zip(*(sample_initial_state(rng, spec) for _ in range(spec.eval_states)))
     return np.stack(qs), np.stack(ws)
 
 
