@@ -178,3 +178,28 @@ def test_two_processes_making_the_same_row_at_once_both_get_it(store, tmp_path, 
         for p in procs:
             p.join(timeout=60)
         assert isinstance(got[0], int) and got[0] == got[1], got  # one row, and both processes have its id
+
+
+def test_an_attempt_is_handed_back_only_by_its_holder_and_never_below_zero(store):
+    """``hand_back`` (a worker stopped on purpose) and ``requeue`` (a dead worker's job) are one
+    statement: the job goes back queued with its attempt uncounted only while the named worker holds
+    it; another worker's call, or a second one, changes nothing; a counted requeue keeps the attempt."""
+    from capctl.store import jobs
+
+    jid, _ = jobs.add_job(store, "k", "expert", "1", "expert", {"exp": "1"})
+    assert jobs.take(store, jid, "w1").attempts == 1
+    jobs.hand_back(store, jid, "w2", "not w2's")
+    assert jobs.get_job(store, jid).status == "running"
+    jobs.hand_back(store, jid, "w1", "stopped")
+    job = jobs.get_job(store, jid)
+    assert (job.status, job.worker, job.attempts, job.error) == ("queued", None, 0, "stopped")
+    jobs.hand_back(store, jid, "w1", "again")  # no longer running: nothing changes
+    assert jobs.get_job(store, jid).error == "stopped"
+    jobs.take(store, jid, "w1")
+    assert jobs.requeue(store, jid, "w1", "queued", "dead", counted=True)
+    assert jobs.get_job(store, jid).attempts == 1
+    jobs.take(store, jid, "w3")
+    assert not jobs.requeue(store, jid, "w1", "queued", "dead")  # w3 holds it now
+    assert jobs.requeue(store, jid, "w3", "failed", "dead", counted=False)
+    job = jobs.get_job(store, jid)
+    assert (job.status, job.attempts) == ("failed", 1) and job.finished_at is not None

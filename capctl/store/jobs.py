@@ -138,14 +138,15 @@ def take(store: Store, job_id: int, worker: str, want: Callable[[Job], bool] | N
 
 
 def requeue(store: Store, job_id: int, worker: str | None, status: str, error: str, counted: bool = True) -> bool:
-    """A dead worker's job: ``status`` (queued again, or failed) with ``error``, only while that worker
-    still holds it; whether it did. ``counted=False``: its attempt is not counted (it made progress)."""
+    """A running job taken from its worker: ``status`` (queued again, or failed) with ``error``, only
+    while ``worker`` (if given) still holds it; whether it did. ``counted=False``: its attempt is not
+    counted (it made progress, or was stopped on purpose: :func:`hand_back`). The one place an
+    attempt is handed back, in one statement."""
     values = dict(status=status, worker=None, finished_at=utcnow() if status == "failed" else None, error=error)
     if not counted:
         values["attempts"] = case((Job.attempts > 0, Job.attempts - 1), else_=0)
     with store.session() as s:
-        got = s.execute(update(Job).where(Job.id == job_id, Job.status == "running", Job.worker == worker)
-                        .values(**values))
+        got = s.execute(update(Job).where(*_held(job_id, worker), Job.status == "running").values(**values))
         return got.rowcount == 1
 
 
@@ -190,10 +191,7 @@ def fail(store: Store, job_id: int, error: str, worker: str | None = None) -> st
 
 def hand_back(store: Store, job_id: int, worker: str | None, why: str) -> None:
     """A job its worker stops on purpose (SIGTERM, Ctrl-C): queued again at once, its attempt not counted."""
-    with store.session() as s:
-        job = s.get(Job, job_id)
-        if job is not None and job.status == "running" and (worker is None or job.worker == worker):
-            job.status, job.worker, job.error, job.attempts = "queued", None, why, max(job.attempts - 1, 0)
+    requeue(store, job_id, worker, "queued", why, counted=False)
 
 
 def dependents(store: Store, job_ids: Iterable[int]) -> dict[int, str]:
