@@ -199,6 +199,42 @@ def test_the_report_takes_the_learner_of_its_profiles_selection(made):
         st.dispose()
 
 
+def test_runs_select_reselects_a_selecting_learner_under_its_profiles_new_selection(made, tmp_path):
+    """A learner that selected (run 4) is selected again, without training, once its profile's
+    selection changes (three validation states, RMS first): a new run whose scores are made afresh
+    under the new selection, never the source's six-state ones, from the source's checkpoints and its
+    final weights (not its selected copy); its curve is the source's less its scores and choice."""
+    from capctl.pipeline import ranked
+
+    _, selects, a, _, _ = made
+    shutil.copytree(a, tmp_path / "r")
+    r = tmp_path / "r"
+    changed = tmp_path / "changed.toml"
+    more = 'validation_states = 3\nvalidation_rank = "rms_deg"\n'
+    changed.write_text(selects.read_text().replace(SELECTS, SELECTS + more))
+    shutil.copytree(ROOT / "models", tmp_path / "models")
+    got = _cli(changed, r, "runs", "select", "4", "--no-evaluate")
+    assert got.exit_code == 0 and "run 5: run 4's training, its weights selected." in got.output, got.output
+    con = _db(r)
+    src, new = (json.loads(con.execute("select config from runs where id=?", (i,)).fetchone()[0]) for i in (4, 5))
+    assert new == {**src, "selection": {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "states": 3,
+                                        "rank": "rms_deg"}}
+    v4, v5 = _val(con, 4), _val(con, 5)
+    assert sorted(v5) == sorted(v4) == [400, 600]
+    assert all(v5[k]["rms_deg"] != pytest.approx(v4[k]["rms_deg"], rel=1e-6) for k in v5)  # three states, not six
+    s4, s5 = _arts(con, 4), _arts(con, 5)
+    assert [x["sha256"] for x in s5["checkpoint"]] == [x["sha256"] for x in s4["checkpoint"]]
+    assert s5["final_model"][0]["sha256"] == s4["final_model"][0]["sha256"]  # the final weights, not 4's pick
+    best = ranked(v5, "rms_deg")[0]
+    assert s5["model"][0]["step"] == best
+    assert con.execute("select count(*) from metrics where run_id=5 and name='select/selected_step'").fetchone()[0] == 1
+    curve = ("select step, name, value from metrics where run_id=? and name not like 'val_%' "
+             "and name not like 'select/%'")
+    assert [tuple(x) for x in con.execute(curve, (5,))] == [tuple(x) for x in con.execute(curve, (4,))]
+    again = _cli(changed, r, "runs", "select", "5", "--no-evaluate")
+    assert again.exit_code == 2 and "selected its weights already, with its profile's selection" in again.output
+
+
 def test_runs_select_refuses_what_it_cannot_select_writing_nothing(made, tmp_path):
     plain, selects, a, _, _ = made
     shutil.copytree(a, tmp_path / "r")

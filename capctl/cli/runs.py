@@ -110,8 +110,9 @@ def runs_select(runs: Annotated[str, typer.Argument(help="run ids of finished GA
                 ) -> None:
     """Hand on a learner's best-validation weights without training it again: for a finished GAIL
     learner that hands on its final weights while its profile's learners select theirs
-    (learner_selection), the learner that profile asks for, as a run of its own made from the
-    source's checkpoints (docs/choices.md). Refused, nothing written, where they are gone."""
+    (learner_selection), or that selected under another selection than its profile's now (validation
+    states, rank), the learner that profile asks for, as a run of its own made from the source's
+    checkpoints (docs/choices.md). Refused, nothing written, where they are gone."""
     from capctl import pipeline
     from capctl.cli._common import evaluate_and_show, selection_note
     from capctl.cli.app import int_list, matrix, with_progress

@@ -1,7 +1,7 @@
 """Which weights a GAIL learner hands on (``learner_selection``, ``docs/choices.md``): its
 checkpoints and final weights scored from the validation states when it finishes, and the same
 choice made afterwards, without training again, for a learner trained before its profile selected
-(``capctl runs select``)."""
+or under another selection (``capctl runs select``)."""
 
 from __future__ import annotations
 
@@ -39,17 +39,20 @@ def _selectable(store: Store, matrix: Matrix, run_id: int):
         raise UserError(f"run {run_id} is a BC learner: it has one policy, nothing to select from")
     if src.status != "finished":
         raise UserError(f"run {run_id} is {src.status}, not finished: resume it (`capctl runs resume {run_id}`)")
-    if src.config.get("selection") is not None:
-        raise UserError(f"run {run_id} selected its weights already ({src.config['selection']['rule']})")
     p = matrix.profile(src.profile)
     if p.learner_selection == "final":
         raise UserError(f"profile {p.name}'s learners hand on their final weights (learner_selection = \"final\"): "
                         f"run {run_id} is already what it asks for")
     sel = profile_selection(p, p.learner_selection)
+    old = src.config.get("selection")
+    if old is not None and old == sel.to_record():
+        raise UserError(f"run {run_id} selected its weights already, with its profile's selection "
+                        f"({old['rule']}): nothing to select again")
     cfg = {**src.config, "selection": sel.to_record()}
     LearnerSpec.from_record(cfg)  # a config a learner could record
     ckpts = repo.artifacts_of(store, run_id, "checkpoint")
-    final = repo.latest_artifact(store, run_id, "model")
+    # a learner that selected under another selection (validation states, rank) keeps its final weights apart
+    final = repo.latest_artifact(store, run_id, "model" if old is None else "final_model")
     if not ckpts or final is None:
         raise UserError(f"run {run_id} has no checkpoints to select from (a results bundle ships none): train the "
                         f"learner again with its profile's selection (`capctl imitate --exp {src.config['experiment']} "
@@ -70,8 +73,9 @@ def _selectable(store: Store, matrix: Matrix, run_id: int):
 def select_trained_learner(store: Store, matrix: Matrix, run_id: int, progress: Progress | None = None
                            ) -> TrainOutcome:
     """The learner that ``learner_selection`` asks for, made from a finished GAIL learner of the same
-    config that hands on its final weights (trained before its profile selected), without training it
-    again: a run of its own (the config plus its ``selection``, a new identity) whose checkpoints and
+    config that hands on its final weights (trained before its profile selected), or that selected
+    under another selection (the profile's validation states or rank changed since), without training
+    it again: a run of its own (the config plus its ``selection``, a new identity) whose checkpoints and
     final weights are the source run's files (sha256-verified), scored from the validation states and
     the best handed on, exactly as a run trained with the selection does when it finishes (the
     selection changes no update). It records the source's package versions and git commit (theirs
@@ -90,7 +94,10 @@ def select_trained_learner(store: Store, matrix: Matrix, run_id: int, progress: 
     rec = RunRecorder(store, new, trains=False)
     steps = int(src.timesteps_done or 0)
     with rec.recording(lambda: steps):
-        repo.add_metrics(store, new, [m for m in repo.metrics_of(store, run_id) if not m[1].startswith("clock/")])
+        # the curve less the clock, and less the source's own scores and choice where it selected
+        # (made under another selection: they would pass for this one's where the horizon is the same)
+        drop = ("clock/",) if src.config.get("selection") is None else ("clock/", "val_", "select/")
+        repo.add_metrics(store, new, [m for m in repo.metrics_of(store, run_id) if not m[1].startswith(drop)])
         for a in sorted(ckpts, key=lambda a: a.step):
             repo.add_artifact(store, new, "checkpoint", store.results_dir / a.path, step=a.step)
         repo.add_artifact(store, new, "final_model", store.results_dir / final.path, step=final.step)
