@@ -318,11 +318,22 @@ def test_best_validation_selects_the_checkpoint_that_validates_best(tmp_path):
     assert steps == [300, 600]
 
 
+def _selecting_expert(where: Path, lines: str):
+    """A smoke expert of experiment 1 (run 1) trained under ``best_validation`` over 5 s with ``lines``
+    added to its profile: (the matrix, the results database, the selection it recorded)."""
+    import json
+
+    toml, cli = _smoke_variant(where, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n' + lines)
+    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate")
+    assert r.exit_code == 0, r.output
+    con = _db(where)
+    return toml, con, json.loads(con.execute("select config from runs where id=1").fetchone()[0])["selection"]
+
+
 def test_validation_states_sets_how_many_states_rank_the_weights(tmp_path):
     """``validation_states``: the weights are scored from that many validation states (recorded in the
     run's selection, so the run is another identity); unset, the experiment's ``eval_states`` and no
     ``states`` key (every stored run's identity kept: the test above)."""
-    import json
 
     from stable_baselines3 import SAC
 
@@ -330,13 +341,8 @@ def test_validation_states_sets_how_many_states_rank_the_weights(tmp_path):
     from capctl.config import load_matrix
     from capctl.evaluation.batch import evaluate_policy
 
-    toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n'
-                                         "validation_states = 3\n")
-    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate")
-    assert r.exit_code == 0, r.output
-    con = _db(tmp_path)
-    cfg = json.loads(con.execute("select config from runs where id=1").fetchone()[0])
-    assert cfg["selection"] == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "states": 3}
+    toml, con, sel = _selecting_expert(tmp_path, "validation_states = 3\n")
+    assert sel == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "states": 3}
     rms = {x[0]: x[1] for x in con.execute("select step, value from metrics where run_id=1 and name='val_5s/rms_deg'")}
     (path,) = con.execute("select path from artifacts where run_id=1 and kind='checkpoint' and step=300").fetchone()
     pol = experts.policy_function(SAC.load(tmp_path / "results" / path, device="cpu"))
@@ -370,18 +376,12 @@ def test_ranked_orders_by_the_selections_rank():
 def test_validation_rank_ranks_the_weights_by_rms_and_is_recorded_only_when_set(tmp_path):
     """``validation_rank = "rms_deg"``: recorded in the run's selection (another identity), and the run
     hands on the weights with the lowest validation RMS; unset, no ``rank`` key (the test above)."""
-    import json
 
     from capctl.config import load_matrix
     from capctl.pipeline import ranked
 
-    toml, cli = _smoke_variant(tmp_path, 'model_selection = "best_validation"\nvalidation_horizon_s = 5.0\n'
-                                         'validation_rank = "rms_deg"\n')
-    r = cli("train", "expert", "--exp", "1", "--profile", "smoke", "--no-evaluate")
-    assert r.exit_code == 0, r.output
-    con = _db(tmp_path)
-    cfg = json.loads(con.execute("select config from runs where id=1").fetchone()[0])
-    assert cfg["selection"] == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "rank": "rms_deg"}
+    toml, con, sel = _selecting_expert(tmp_path, 'validation_rank = "rms_deg"\n')
+    assert sel == {"rule": "best_validation", "seed": 7000001, "horizon_s": 5.0, "rank": "rms_deg"}
     scores: dict[int, dict[str, float]] = {}
     for step, name, v in con.execute("select step, name, value from metrics where run_id=1 and name like 'val_5s/%'"):
         scores.setdefault(step, {})[name.split("/", 1)[1]] = v
