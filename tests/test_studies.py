@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from capctl.store import queries
+from capctl.store import queries, repo
 from capctl.store.db import Store, default_db_url
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -38,3 +38,26 @@ def test_trace_motion_counts_the_duty_the_evaluation_stored():
     for r in rows:  # a state that never entered the beam has no entry time, one that did has one
         assert (r[5].strip() == "nan") == (r[6].strip() == "0")
     assert any(r[6].strip() == "0" for r in rows) and any(float(r[4]) > 0.99 for r in rows)
+
+
+def test_rank_rule_re_ranks_each_runs_scores_into_the_step_it_handed_on():
+    """``studies/rank_rule.py`` on the bundle: its duty-first pick, re-derived from each selecting run's
+    stored validation scores, is the step the run handed on (``select/selected_step``), for every
+    selecting run; the RMS-first pick has the lowest validation RMS of the run's scores."""
+    out = subprocess.run([sys.executable, "studies/rank_rule.py", "--results", str(BUNDLE)], cwd=REPO_ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = [[c.strip() for c in ln.split("|")[1:-1]] for ln in out.stdout.splitlines()
+            if ln.startswith("| ") and ln[2].isdigit()]
+    st = Store(default_db_url(BUNDLE), results_dir=BUNDLE, create=False)
+    try:
+        selected = {int(r.id): r for r in repo.list_runs(st) if (r.config.get("selection") or {}).get("rule")}
+        assert rows and {int(r[0]) for r in rows} == set(selected)
+        for r in rows:
+            handed = [v for step, name, v in repo.metrics_of(st, int(r[0])) if name == "select/selected_step"]
+            assert int(r[4].split(" ")[0].replace(",", "")) == int(handed[-1]), r
+            rms = [v for _, name, v in repo.metrics_of(st, int(r[0])) if name.endswith("/rms_deg")
+                   and name.startswith("val_")]
+            assert float(r[5].split(", ")[1].rstrip(")")) == pytest.approx(min(rms), abs=5e-3), r
+    finally:
+        st.dispose()
