@@ -1,15 +1,16 @@
 """What the experts' ``best_validation`` rule would hand on for a learner, which hands on its last weights.
 
-For each GAIL-SAC learner run that still has its checkpoints (a working database; a bundle ships
-the handed-on model only): its checkpoints and final weights are scored from the profile's
-*validation* states (``validation_seed``, ``validation_horizon_s``; never the evaluation states,
-which must not choose), ranked as the experts' selection ranks them (:func:`capctl.pipeline.ranked`:
-validation duty, then RMS, then the latest), and the best is evaluated from the six evaluation
-states over T beside the final weights' stored evaluation. One markdown row per run; nothing is
-written to the database (the learners' curves stay as trained). ``--states N`` scores from N
-validation states in place of the profile's (``validation_states``, else the experiment's six): the
-same seed, so the first six of N are the six. For a learner that selected its weights, "over T:
-final" is the stored evaluation of its final weights (``capctl evaluate --run ID --step N``).
+For each GAIL-SAC learner run (or expert run, of any algorithm) that still has its checkpoints (a
+working database; a bundle ships the handed-on model only): its checkpoints and final weights are
+scored from the profile's *validation* states (``validation_seed``, ``validation_horizon_s``; never
+the evaluation states, which must not choose), ranked as the selection ranks them
+(:func:`capctl.pipeline.ranked`: validation duty, then RMS, then the latest, or the profile's
+``validation_rank``), and the best is evaluated from the six evaluation states over T beside the
+final weights' stored evaluation. One markdown row per run; nothing is written to the database (the
+runs' curves stay as trained). ``--states N`` scores from N validation states in place of the
+profile's (``validation_states``, else the experiment's six): the same seed, so the first six of N
+are the six. For a learner that selected its weights, "over T: final" is the stored evaluation of
+its final weights (``capctl evaluate --run ID --step N``; an expert has none: "-").
 
     python studies/learner_selection.py --results /work/w25 --run 113,115 [--profile quick] [--states 12]
 """
@@ -31,7 +32,7 @@ from capctl.store.db import Store, default_db_url
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, default=Path("results"))
-    ap.add_argument("--run", required=True, help="comma-separated GAIL-SAC learner run ids")
+    ap.add_argument("--run", required=True, help="comma-separated GAIL-SAC learner or expert run ids")
     ap.add_argument("--profile", default="quick", help="the profile whose validation settings to use")
     ap.add_argument("--states", type=int, default=0, help="validation states (default: the profile's)")
     a = ap.parse_args()
@@ -45,8 +46,8 @@ def main() -> None:
     print("| --- | --- | ---: | --- | ---: | ---: | --- |")
     for run_id in (int(x) for x in a.run.split(",")):
         run = repo.get_run(store, run_id)
-        if run is None or run.kind != "learner" or run.config.get("learner") != "sac":
-            raise SystemExit(f"run {run_id} is not a GAIL-SAC learner in {a.results}")
+        if run is None or not (run.kind == "expert" or (run.kind == "learner" and run.config.get("learner") == "sac")):
+            raise SystemExit(f"run {run_id} is not a GAIL-SAC learner or an expert in {a.results}")
         spec = env_spec_from_dict(run.config["env"], None)
         algo = spec_of(run.kind, run.config).algo
         cands = pipeline.model_candidates(store, run_id)
