@@ -48,7 +48,7 @@ def main() -> None:
                 print(f"| {run_id} | {run.config['experiment']} | {budget:,} | (not reached: "
                       f"{run.timesteps_done:,} steps so far) | | | | | |")
                 continue
-            step = pipeline.ranked(within, sel.get("rank", "duty_cycle"))[0]
+            step = pipeline.ranked(within, pipeline.rank_of(sel))[0]
             out = pipeline.evaluate(store, m, run_id=run_id, step=step, figure=False)
             rows = out.per_state
             duty = sum(r["duty_cycle"] for r in rows) / len(rows)

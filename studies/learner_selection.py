@@ -55,7 +55,7 @@ def main() -> None:
         for step, art in sorted(cands.items()):
             model = experts.load_model(algo, repo.verified_artifact_path(store, art))
             scores[step] = {k.split("/", 1)[1]: v for k, v in pipeline.validate(model, spec, sel).items()}
-        best = pipeline.ranked(scores, sel.get("rank", "duty_cycle"))[0]
+        best = pipeline.ranked(scores, pipeline.rank_of(sel))[0]
         final = max(cands)
         res = evaluate_policy(spec, experts.policy_function(
             experts.load_model(algo, repo.verified_artifact_path(store, cands[best]))))

@@ -43,7 +43,7 @@ def main() -> None:
                 model = experts.load_model(algo, repo.verified_artifact_path(store, art))
                 repo.add_metrics(store, run_id, [(step, k, v) for k, v in pipeline.validate(model, spec, sel).items()])
         scores = pipeline.validation_scores(store, run_id, sel)
-        best = pipeline.ranked({k: v for k, v in scores.items() if k in cands}, sel.get("rank", "duty_cycle"))[0]
+        best = pipeline.ranked({k: v for k, v in scores.items() if k in cands}, pipeline.rank_of(sel))[0]
         model = experts.load_model(algo, repo.verified_artifact_path(store, cands[best]))
         res = evaluate_policy(spec, experts.policy_function(model))
         final_res = None

@@ -21,7 +21,7 @@ from capctl.pipeline.runs import (
     start_run,
     warn,
 )
-from capctl.pipeline.selection import hand_on_best, profile_selection, ranked, validate, validation_scores
+from capctl.pipeline.selection import hand_on_best, profile_selection, rank_of, ranked, validate, validation_scores
 from capctl.pipeline.weights import model_candidates
 from capctl.runs import EnvRecord, ExpertSpec
 from capctl.store import repo
@@ -225,8 +225,7 @@ def _prepare_expert(store: Store, matrix: Matrix, cfg: dict[str, Any], *, resume
         rec.metrics(step, validate(model, spec, sel))
         rec.flush()
         scores, cands = validation_scores(store, run_id, sel), model_candidates(store, run_id)
-        best = ranked({k: v for k, v in scores.items() if k in cands or k == step}, sel.get("rank", "duty_cycle"))[0]
-        if best == step:
+        if ranked({k: v for k, v in scores.items() if k in cands or k == step}, rank_of(sel))[0] == step:
             rec.replace_artifact("validation_best", rdir / f"model_val_{step:09d}.zip", model.save, step)
         rec.heartbeat(step)
 

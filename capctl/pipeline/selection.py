@@ -30,6 +30,12 @@ def profile_selection(profile, rule: str, *, every: int = 0) -> Selection:
                      states=profile.validation_states, rank=profile.validation_rank)
 
 
+def rank_of(sel: dict[str, Any]) -> str:
+    """The rank a recorded selection ranks its weights by (:class:`Selection`'s default where the
+    record has none: every run before the field)."""
+    return sel.get("rank", Selection.rank)
+
+
 def validate(model, spec, sel: dict[str, Any]) -> dict[str, float]:
     """The paper's four metrics of ``model``'s deterministic policy from the validation states of
     ``sel`` (``sel["states"]`` states, else the experiment's ``eval_states``, drawn from ``sel["seed"]``,
@@ -88,7 +94,7 @@ def hand_on_best(store: Store, run_id: int, rdir: Path, sel: dict[str, Any], sco
     ``meta``) and in the curve (``select/selected_step`` at ``final_step``); the choice."""
     cands = model_candidates(store, run_id)
     src = best = None
-    for best in ranked({k: v for k, v in scores.items() if k in cands}, sel.get("rank", "duty_cycle")):
+    for best in ranked({k: v for k, v in scores.items() if k in cands}, rank_of(sel)):
         try:
             src = repo.verified_artifact_path(store, cands[best])
         except CapctlError as exc:

@@ -149,7 +149,7 @@ class Selection:
     @classmethod
     def from_record(cls, d: Mapping[str, Any]) -> Selection:
         _check_keys("a run's selection", d, {"rule", "seed", "horizon_s"}, {"every", "states", "rank"})
-        if d.get("rank", "duty_cycle") not in VALIDATION_RANKS:
+        if d.get("rank", cls.rank) not in VALIDATION_RANKS:
             raise RecordError(f"a run's selection ranks by {d['rank']!r}; this capctl knows "
                               f"{', '.join(VALIDATION_RANKS)}")
         return cls(**d)
