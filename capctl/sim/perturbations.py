@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -136,16 +137,19 @@ class TorqueFailure(Perturbation):
     three-axis torque noise (experiment 8).
     """
 
+    MODES: ClassVar[tuple[str, ...]] = ("scaled", "dead")
+    REDRAWS: ClassVar[tuple[str, ...]] = ("step", "episode")  # the first is the default
+
     axes: tuple[int, ...] = (0,)
     gamma: float = 0.1
     mode: str = "scaled"
-    redraw: str = "step"
+    redraw: str = REDRAWS[0]
     name: str = "torque_failure"
 
     def __post_init__(self) -> None:
-        if self.mode not in ("scaled", "dead"):
+        if self.mode not in self.MODES:
             raise ValueError(f"torque failure mode must be 'scaled' or 'dead', not {self.mode!r}")
-        if self.redraw not in ("step", "episode") or (self.redraw == "episode" and self.mode != "scaled"):
+        if self.redraw not in self.REDRAWS or (self.redraw == "episode" and self.mode != "scaled"):
             raise ValueError(f"torque failure redraw must be 'step', or 'episode' with mode 'scaled', "
                              f"not {self.redraw!r} with mode {self.mode!r}")
         self._mask = np.zeros(3, dtype=bool)

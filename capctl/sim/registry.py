@@ -118,9 +118,12 @@ def _misalignment_problem(name: str, p: Mapping[str, Any]) -> str | None:
     return None
 
 
+_REDRAW_DEFAULT = TorqueFailure.REDRAWS[0]
+
+
 def _torque_failure_problem(name: str, p: Mapping[str, Any]) -> str | None:
     """``redraw`` says when the scaled mode's factor is drawn; a dead axis has none."""
-    if p.get("redraw", "step") != "step" and p.get("mode") != "scaled":
+    if p.get("redraw", _REDRAW_DEFAULT) != _REDRAW_DEFAULT and p.get("mode") != "scaled":
         return (f"perturbation {name!r}: redraw = {p['redraw']!r} applies to mode = \"scaled\" only "
                 f"(a {p.get('mode')!r} axis has no factor to draw)")
     return None
@@ -140,13 +143,14 @@ register_perturbation(PerturbationKind(
     {
         "axes": Param(str, True, lambda s: bool(s) and set(s) <= set("xyz") and len(set(s)) == len(s),
                       'axis letters such as "x", "yz" or "xyz"'),
-        "mode": Param(str, True, lambda s: s in ("scaled", "dead"), '"scaled" or "dead"'),
+        "mode": Param(str, True, lambda s: s in TorqueFailure.MODES, '"scaled" or "dead"'),
         "gamma": Param((int, float), False, lambda g: 0 <= g <= 1, "a number in [0, 1]"),
         # when xi is drawn: every control step (the default, every run before the field) or once per episode
-        "redraw": Param(str, False, lambda s: s in ("step", "episode"), '"step" or "episode"', default="step"),
+        "redraw": Param(str, False, lambda s: s in TorqueFailure.REDRAWS, '"step" or "episode"',
+                        default=_REDRAW_DEFAULT),
     },
     lambda name, p, dt: TorqueFailure(axes=tuple(AXES[a] for a in p["axes"]), gamma=p.get("gamma", 0.0),
-                                      mode=p["mode"], redraw=p.get("redraw", "step"), name=name),
+                                      mode=p["mode"], redraw=p.get("redraw", _REDRAW_DEFAULT), name=name),
     problem=_torque_failure_problem))
 register_perturbation(PerturbationKind(
     "misalignment",
