@@ -9,10 +9,12 @@ the evaluation states, which must not choose), ranked as the selection ranks the
 final weights' stored evaluation. One markdown row per run; nothing is written to the database (the
 runs' curves stay as trained). ``--states N`` scores from N validation states in place of the
 profile's (``validation_states``, else the experiment's six): the same seed, so the first six of N
-are the six. For a learner that selected its weights, "over T: final" is the stored evaluation of
-its final weights (``capctl evaluate --run ID --step N``; an expert has none: "-").
+are the six. ``--horizon S`` scores over S seconds in place of ``validation_horizon_s``. For a
+learner that selected its weights, "over T: final" is the stored evaluation of its final weights
+(``capctl evaluate --run ID --step N``; an expert has none: "-").
 
     python studies/learner_selection.py --results /work/w25 --run 113,115 [--profile quick] [--states 12]
+        [--horizon 1000]
 """
 
 from __future__ import annotations
@@ -35,11 +37,15 @@ def main() -> None:
     ap.add_argument("--run", required=True, help="comma-separated GAIL-SAC learner or expert run ids")
     ap.add_argument("--profile", default="quick", help="the profile whose validation settings to use")
     ap.add_argument("--states", type=int, default=0, help="validation states (default: the profile's)")
+    ap.add_argument("--horizon", type=float, default=0.0,
+                    help="validation horizon in s (default: the profile's validation_horizon_s)")
     a = ap.parse_args()
     prof = load_matrix().profile(a.profile)
     sel = pipeline.profile_selection(prof, "best_validation").to_record()
     if a.states:
         sel["states"] = a.states
+    if a.horizon:
+        sel["horizon_s"] = a.horizon
     store = Store(default_db_url(a.results), results_dir=a.results, create=False)
     print("| run | exp | checkpoints scored | validation duty: final / best (step) | over T: final | over T: best "
           "| best's states over T |")

@@ -252,3 +252,28 @@ def test_runs_select_refuses_what_it_cannot_select_writing_nothing(made, tmp_pat
         assert got.exit_code == 2 and msg in got.output and "Traceback" not in got.output, (run, got.output)
         assert "scoring" not in got.output  # refused before any work
     assert [tuple(x) for x in _db(r).execute("select id, status, config_hash from runs")] == before
+
+
+def test_the_selection_study_rederives_a_learners_pick_at_its_horizon(made):
+    """``studies/learner_selection.py`` scores a learner's checkpoints again: at the horizon the
+    selecting learner was scored over (``--horizon 5``, the plain matrix's smoke profile having
+    another), it finds the step and the validation duty that run 4 recorded from run 3's files."""
+    import os
+    import subprocess
+    import sys
+
+    plain, _, a, _, _ = made
+    con = _db(a)
+    val = _val(con, 4)
+    (picked,) = con.execute("select step from artifacts where run_id=4 and kind='model'").fetchone()
+    from capctl.config import load_matrix
+
+    assert load_matrix(plain).profile("smoke").validation_horizon_s != 5.0  # so --horizon is what sets it
+    study = [sys.executable, "studies/learner_selection.py", "--results", str(a), "--run", "3", "--profile", "smoke",
+             "--horizon", "5"]
+    env = {**os.environ, "CAPCTL_EXPERIMENTS": str(plain)}
+    out = subprocess.run(study, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    (row,) = (x for x in out.stdout.splitlines() if x.startswith("| 3 |"))
+    duty = f"{val[600]['duty_cycle']:.3f} / {val[picked]['duty_cycle']:.3f} ({picked:,})"
+    assert row.startswith(f"| 3 | 1 | 2 | {duty} |"), row
