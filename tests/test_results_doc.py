@@ -1,7 +1,8 @@
 """``docs/results.md`` says where the campaign stands (issue 18): its session log keeps one entry
 per working session, newest first, back to session 10, where the campaign started, and its summary
 is as of the newest. A heading cut by an edit (session 32 cut session 31's to its subtitle) or an
-entry added out of order fails here."""
+entry added out of order, or a placeholder left by a session cut off before its stop (session 33's
+``STOP_PLACEHOLDER``), fails here."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ def problems(text: str) -> list[str]:
     if not got or got != list(range(got[0], 9, -1)):
         out.append(f"session entries not one per session, newest first, to 10: {got}")
     out += [f"a subtitle with no heading: {ln[:60]}" for ln in text.splitlines() if re.match(r"^: \S", ln)]
+    out += [f"a placeholder left in: {ln[:60]}" for ln in text.splitlines() if "PLACEHOLDER" in ln]
     stands = re.findall(r"^\*As of session (\d+) \(", text, re.M)
     if not got or stands != [str(got[0])]:
         out.append(f"the summary is as of session(s) {stands}, the newest entry is {got[:1]}")
@@ -37,3 +39,5 @@ def test_the_check_sees_a_cut_heading_and_a_stale_summary():
     newest = HEADING.search(text).group(1)
     stale = text.replace(f"*As of session {newest} (", f"*As of session {int(newest) - 1} (", 1)
     assert len(problems(stale)) == 1, problems(stale)
+    unfinished = text.replace("\n", "\nSTOP_PLACEHOLDER\n", 1)
+    assert len(problems(unfinished)) == 1, problems(unfinished)
