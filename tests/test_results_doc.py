@@ -1,8 +1,8 @@
 """``docs/results.md`` says where the campaign stands (issue 18): its session log keeps one entry
 per working session, newest first, back to session 10, where the campaign started, and its summary
-is as of the newest. A heading cut by an edit (session 32 cut session 31's to its subtitle) or an
-entry added out of order, or a placeholder left by a session cut off before its stop (session 33's
-``STOP_PLACEHOLDER``), fails here."""
+is as of the newest. A heading cut by an edit (session 32 cut session 31's to its subtitle), an
+entry added out of order or a placeholder left by a session cut off before its stop (session 33's
+``STOP_PLACEHOLDER``) fails here."""
 
 from __future__ import annotations
 
