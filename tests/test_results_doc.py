@@ -18,8 +18,11 @@ def problems(text: str) -> list[str]:
     out = []
     if not got or got != list(range(got[0], 9, -1)):
         out.append(f"session entries not one per session, newest first, to 10: {got}")
-    out += [f"a subtitle with no heading: {ln[:60]}" for ln in text.splitlines() if re.match(r"^: \S", ln)]
-    out += [f"a placeholder left in: {ln[:60]}" for ln in text.splitlines() if "PLACEHOLDER" in ln]
+    for ln in text.splitlines():
+        if re.match(r"^: \S", ln):
+            out.append(f"a subtitle with no heading: {ln[:60]}")
+        if "PLACEHOLDER" in ln:
+            out.append(f"a placeholder left in: {ln[:60]}")
     stands = re.findall(r"^\*As of session (\d+) \(", text, re.M)
     if not got or stands != [str(got[0])]:
         out.append(f"the summary is as of session(s) {stands}, the newest entry is {got[:1]}")
@@ -30,7 +33,7 @@ def test_the_session_log_has_every_session_newest_first():
     assert problems(DOC.read_text(encoding="utf-8")) == []
 
 
-def test_the_check_sees_a_cut_heading_and_a_stale_summary():
+def test_the_check_sees_a_cut_heading_a_stale_summary_and_a_placeholder():
     text = DOC.read_text(encoding="utf-8")
     second = list(HEADING.finditer(text))[1]
     head = second.group(0)[:-1]  # "### Session N (date): "
