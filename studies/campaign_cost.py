@@ -22,8 +22,11 @@ whose steps are counted at the run's median rate instead.
 Core time: each interval divided by the number of runs of one lockstep process: the runs of a
 lockstep group share one core. Since session 26 each checkpoint's clock records that number
 (``clock/peers``, ``capctl.store.queries.CLOCK_PEERS``); before, it is read from the runs that
-checkpoint the same step at the same moment (within ``--together`` s), which also counts two lone
-runs started together as a group (session 26's two learners, one per worker, 35 s apart at 286k).
+checkpoint the same step at the same moment (within ``--together`` s), which also counts two
+processes started together as one group (session 26's two learners, one per worker, 35 s apart at
+286k; session 25's two learner trios, started together at 13:04 and at 26k and 52k within 4 s of
+each other, read as one group of 5 of the bundle's runs): the rates table marks such a size
+"(inferred)", and the core time of those intervals is under-counted.
 The steps before a run's first checkpoint are counted at its median rate too. Evaluations and
 rollouts count ``ended_at - started_at``, one core each. Wall hours: how long any of a phase's
 runs was in flight (the union of its trainings' kept intervals and its evaluations' and rollouts'
@@ -156,7 +159,8 @@ def main() -> None:
         ship = {r.id: r for r in repo.list_runs(st)}
         shipped = {identity(r, ship) for r in ship.values()}
         st.dispose()
-    best: dict[str, tuple] = {}  # identity -> (run, its database's runs by id, its clock, group sizes, train_s)
+    # identity -> (run, its database's runs by id, its clock, group sizes, train_s, sizes recorded)
+    best: dict[str, tuple] = {}
     for d in a.results or [Path("results")]:
         store = Store(default_db_url(d), results_dir=d, create=False)
         by_id = {r.id: r for r in repo.list_runs(store)}
@@ -178,12 +182,12 @@ def main() -> None:
                 # a group's size as its process recorded it (since session 26), else as the
                 # checkpoints that fall together suggest
                 best[key] = (r, by_id, lst, {s: int(peers[r.id].get(s, sizes.get((r.id, s), 1))) for s, _ in lst},
-                             secs.get(r.id))
+                             secs.get(r.id), bool(peers.get(r.id)))
 
     rows = defaultdict(lambda: {"runs": 0, "timed": 0, "steps": 0, "wall": 0.0, "core": 0.0})
     rates = defaultdict(list)
     in_flight = defaultdict(list)  # phase -> (start, end) of its runs' work
-    for r, by_id, lst, own, train_s in best.values():
+    for r, by_id, lst, own, train_s, recorded in best.values():
         ph = phase_of(r, by_id)
         row = rows[ph, r.kind]
         row["runs"] += 1
@@ -193,7 +197,8 @@ def main() -> None:
             row["steps"] += r.timesteps_done or 0
             if rate is not None:
                 trainer = r.config.get("trainer", "sb3")
-                rates[r.kind, trainer, max(own.values(), default=1)].append(rate)
+                n = max(own.values(), default=1)
+                rates[r.kind, trainer, n, recorded or n == 1].append(rate)
         else:
             wall = core = (r.ended_at - r.started_at).total_seconds() if r.ended_at and r.started_at else 0.0
             if wall > 0:
@@ -219,8 +224,9 @@ def main() -> None:
     print()
     print("| kind | trainer | runs per process (most seen) | runs | steps/s per run (median of run medians) | range |")
     print("| --- | --- | ---: | ---: | ---: | --- |")
-    for (kind, trainer, n), lst in sorted(rates.items()):
-        print(f"| {kind} | {trainer} | {n} | {len(lst)} | {statistics.median(lst):.0f} | "
+    for (kind, trainer, n, recorded), lst in sorted(rates.items()):
+        per = f"{n}" if recorded else f"{n} (inferred)"
+        print(f"| {kind} | {trainer} | {per} | {len(lst)} | {statistics.median(lst):.0f} | "
               f"{min(lst):.0f}-{max(lst):.0f} |")
 
 

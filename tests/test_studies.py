@@ -61,3 +61,31 @@ def test_rank_rule_re_ranks_each_runs_scores_into_the_step_it_handed_on():
             assert float(r[5].split(", ")[1].rstrip(")")) == pytest.approx(min(rms), abs=5e-3), r
     finally:
         st.dispose()
+
+
+def test_campaign_cost_counts_every_run_once_and_marks_the_group_sizes_it_infers():
+    """``studies/campaign_cost.py`` on the bundle: its phase table counts each of the bundle's runs
+    once, and its rates table gives a run's process size as the run recorded it (``clock/peers``)
+    where it did, and marks "(inferred)" every size above one that it read from checkpoint times."""
+    out = subprocess.run([sys.executable, "studies/campaign_cost.py", "--results", str(BUNDLE)], cwd=REPO_ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    cells = [[c.strip() for c in ln.split("|")[1:-1]] for ln in out.stdout.splitlines() if ln.startswith("| ")]
+    totals = [c for c in cells if c[1] == "**all**"]
+    rates = [c for c in cells if len(c) == 6 and c[0] in ("expert", "learner")]
+    st = Store(default_db_url(BUNDLE), results_dir=BUNDLE, create=False)
+    try:
+        runs = repo.list_runs(st)
+        recorded = {}  # (kind, trainer, most peers) -> runs that recorded it
+        for r in runs:
+            if r.kind in ("expert", "learner"):
+                peers = queries.metric_series(st, r.id, queries.CLOCK_PEERS)[1]
+                if len(peers) and max(peers) > 1:
+                    key = (r.kind, r.config.get("trainer", "sb3"), str(int(max(peers))))
+                    recorded[key] = recorded.get(key, 0) + 1
+    finally:
+        st.dispose()
+    assert totals and sum(int(c[2]) for c in totals) == len(runs)
+    shown = {(c[0], c[1], c[2]): int(c[3]) for c in rates if c[2] != "1" and not c[2].endswith("(inferred)")}
+    assert shown == recorded and recorded
+    assert all(c[2] == "1" or c[2].split(" ")[0].isdigit() for c in rates)
