@@ -163,8 +163,8 @@ def bars_figure(store: Store | Catalog, matrix: Matrix, of: str = "tables", prof
                     ax.bar(xi, b.mean(metric), width * 0.92, color="white", edgecolor=color, hatch="////", lw=0.8,
                            zorder=2.5, label=STAND_IN if not stand_drawn else None)
                     stand_drawn = True
-                if metric == "duty cycle":  # the headline number, written on its bar
-                    ax.text(xi, b.mean(metric) + 0.015, f"{b.mean(metric):.2f}", rotation=90, ha="center",
+                if metric == "duty cycle":  # the headline number, in a row above every bar, dot and paper's value
+                    ax.text(xi, 1.015, f"{b.mean(metric):.2f}", rotation=90, ha="center",
                             va="bottom", fontsize=6, zorder=3)
                 if len(vals) > 1:
                     ax.plot([xi] * len(vals), vals, "o", ms=3.2, mfc="white", mec="black", mew=0.7, zorder=4,
